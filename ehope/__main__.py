@@ -1,0 +1,5 @@
+import sys
+
+from ehope.cli import main
+
+sys.exit(main())

@@ -1,0 +1,66 @@
+"""The ``ehope`` command: a thin face over library functions (DESIGN.md §8).
+
+Each subcommand lives in a module that defines ``add_arguments(parser)`` and
+``run(args) -> int``. The table below is the whole list; modules are imported only when
+their command runs, so ``ehope --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ehope.errors import EhopeError
+from ehope.io import OutputExistsError
+
+# (name, module, one-line purpose) — add a line here when a command works end to end.
+COMMANDS: list[tuple[str, str, str]] = [
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ehope",
+        description="Enhanced HOPE: LID-routed adaptive LiDAR 3D perception (see README.md).",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run 'ehope COMMAND --help' for the options of a command.",
+    )
+    from ehope import __version__
+
+    parser.add_argument("--version", action="version", version=f"ehope {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    for name, module, purpose in COMMANDS:
+        p = sub.add_parser(name, help=purpose, description=purpose)
+        p.set_defaults(_module=module)
+        # Arguments are added lazily below for the chosen command only.
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    # Find the chosen command, then let its module add its own arguments.
+    names = {name: (module, purpose) for name, module, purpose in COMMANDS}
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    if chosen in names:
+        module_name, purpose = names[chosen]
+        module = importlib.import_module(module_name)
+        sub_action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        module.add_arguments(sub_action.choices[chosen])
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except (EhopeError, OutputExistsError, FileNotFoundError) as err:
+        print(f"ehope {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ehope {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
