@@ -1,0 +1,24 @@
+"""``ehope bench NAME``: speed and memory benchmarks that print medians and ratios.
+
+Each benchmark module defines ``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+
+# (name, module, one-line purpose) — one line per working benchmark.
+BENCHMARKS: list[tuple[str, str, str]] = [
+]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="benchmark", metavar="NAME", title="benchmarks", required=True)
+    for name, module, purpose in BENCHMARKS:
+        p = sub.add_parser(name, help=purpose, description=purpose)
+        p.set_defaults(_bench_module=module)
+        importlib.import_module(module).add_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(importlib.import_module(args._bench_module).run(args) or 0)
