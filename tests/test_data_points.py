@@ -1,0 +1,41 @@
+"""read_pcd_bin: round trips, the 20-byte record rule, and non-finite rows."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra.numpy import arrays
+
+from ehope.data import load_pcd_bin, read_pcd_bin
+from ehope.errors import DataError
+
+finite_or_not = st.floats(width=32, allow_nan=True, allow_infinity=True)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float32, st.tuples(st.integers(0, 50), st.just(5)), elements=finite_or_not))
+def test_round_trip_drops_exactly_the_nonfinite_rows(tmp_path_factory, pts):
+    path = tmp_path_factory.mktemp("pcd") / "x.pcd.bin"
+    pts.tofile(path)
+    pf = load_pcd_bin(path)
+    keep = np.isfinite(pts).all(axis=1)
+    assert pf.num_raw == len(pts) and pf.num_dropped == int((~keep).sum())
+    assert pf.points.dtype == np.float32 and pf.points.shape == (int(keep.sum()), 5)
+    assert np.array_equal(pf.points, pts[keep])
+    assert np.array_equal(read_pcd_bin(path), pts[keep])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 200).filter(lambda n: n % 20))
+def test_sizes_that_are_not_whole_records_are_rejected(tmp_path_factory, nbytes):
+    path = tmp_path_factory.mktemp("pcd") / "bad.pcd.bin"
+    path.write_bytes(b"\0" * nbytes)
+    with pytest.raises(DataError, match=rf"bad\.pcd\.bin has {nbytes} bytes, not a multiple of 20"):
+        read_pcd_bin(path)
+
+
+def test_missing_and_empty_files(tmp_path):
+    with pytest.raises(DataError, match="LiDAR file not found: .*gone.pcd.bin"):
+        read_pcd_bin(tmp_path / "gone.pcd.bin")
+    (tmp_path / "empty.pcd.bin").write_bytes(b"")
+    assert read_pcd_bin(tmp_path / "empty.pcd.bin").shape == (0, 5)
+    with pytest.raises(DataError, match="LiDAR file not found"):
+        read_pcd_bin(tmp_path)  # a folder is not a file
