@@ -1,0 +1,577 @@
+"""Training: a plain PyTorch loop, one process or many under ``torchrun``.
+
+    model.training_loss(batch) ─► loss["loss"] ─► backward ─► clip ─► AdamW ─► one-cycle / cosine
+
+What the loop owns (the losses themselves are the model's, ``EnhancedHOPE.training_loss``):
+
+- AdamW (no weight decay on biases, norms and other 1-D parameters) with a one-cycle or a
+  warm-up + cosine learning-rate schedule, gradient clipping, mixed precision on CUDA only
+  (bf16 where supported, otherwise fp16 with a grad scaler).
+- The router's warm-up (paper §3.1, Eq. 1): soft routing first, then β annealed, then the
+  straight-through hard gate; the loop tells the router where it is in training
+  (``router_progress``) and the router's own schedule decides β and hard/soft.
+- Distributed data parallel when started by ``torchrun`` (gloo on CPU, nccl on CUDA): the
+  global batch ``batch_size`` is split over the ranks by a ``DistributedSampler``, so N
+  ranks and one process see the same frames per step; only rank 0 writes.
+- Exact resume: ``NAME.state.pt`` beside the weights holds optimizer, scheduler, scaler,
+  every rank's RNG states and the data position (epoch, batches consumed); a resumed run
+  reproduces the uninterrupted one (with ``num_workers=0``; worker processes draw their own
+  seeds, so with workers the data order is exact but augmentation randomness is not).
+- A tqdm bar with loss and frames/s; scalars to ``log.jsonl`` always and to TensorBoard
+  when the ``tensorboard`` package is installed.
+
+Outputs in ``out/``: ``last.safetensors|.json|.state.pt`` (resumable, every
+``checkpoint_every`` steps and on interruption), ``final.safetensors|.json`` at the end,
+``log.jsonl``, ``train_config.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import BatchSampler, Dataset, DistributedSampler
+
+from ehope.checkpoint import (
+    TrainingState,
+    capture_rng,
+    checkpoint_paths,
+    load_training_state,
+    load_weights,
+    restore_rng,
+    save_training_state,
+    save_weights,
+)
+from ehope.errors import CheckpointError, ConfigError, EhopeError
+from ehope.io import atomic_write_json, check_writable
+
+
+class TrainingError(EhopeError, RuntimeError):
+    """Training cannot go on (e.g. a non-finite loss); the message names the step."""
+
+
+@dataclass
+class TrainConfig:
+    """Options of one training run (``ehope train --help`` mirrors them)."""
+
+    out: str = "runs/train"
+    steps: int = 2000  # optimizer steps in total
+    batch_size: int = 4  # global batch: frames per step over all ranks
+    lr: float = 2e-3  # peak learning rate
+    weight_decay: float = 0.01
+    schedule: str = "onecycle"  # "onecycle" or "cosine" (linear warm-up, cosine decay)
+    warmup_frac: float = 0.1  # share of steps spent warming the learning rate up
+    grad_clip: float = 10.0  # max global grad norm; 0 disables clipping
+    seed: int = 0
+    device: str = "cpu"
+    amp: bool = True  # mixed precision; used only on CUDA
+    num_workers: int = 0  # DataLoader workers (0 keeps resume bit-exact)
+    shuffle: bool = True
+    threads: int | None = None  # torch intra-op threads; None leaves torch's default
+    log_every: int = 10
+    checkpoint_every: int = 200  # resumable checkpoint period, in steps
+    stop_after: int | None = None  # stop resumably after this many steps (tests, time slicing)
+    progress: bool = True
+    tensorboard: bool = True  # write TensorBoard scalars when the package is installed
+
+    # Fields that must match for a resume to continue the same run exactly.
+    resume_keys = ("steps", "batch_size", "lr", "weight_decay", "schedule", "warmup_frac", "grad_clip", "seed", "shuffle")
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError(f"steps must be >= 1, got {self.steps}")
+        if self.batch_size < 1:
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.schedule not in ("onecycle", "cosine"):
+            raise ConfigError(f"schedule must be 'onecycle' or 'cosine', got {self.schedule!r}")
+        if not 0.0 <= self.warmup_frac < 1.0:
+            raise ConfigError(f"warmup_frac must be in [0, 1), got {self.warmup_frac}")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class TrainResult:
+    step: int  # steps completed
+    finished: bool  # False when stopped early (stop_after, signal)
+    checkpoint: Path | None  # final weights (finished) or last resumable checkpoint
+    wall_s: float
+    frames_per_s: float
+    last_loss: float
+    history: list[dict] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------------------
+# Distributed set-up
+
+
+@dataclass
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed(device: str) -> tuple[DistInfo, torch.device]:
+    """Join the process group when launched by torchrun (WORLD_SIZE > 1); pick the device."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    info = DistInfo(int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0")))
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r} requested but CUDA is not available")
+    if info.enabled:
+        if dev.type == "cuda":
+            dev = torch.device("cuda", info.local_rank)
+            torch.cuda.set_device(dev)
+        if not dist.is_initialized():
+            dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+    return info, dev
+
+
+class _LossModule(nn.Module):
+    """``forward`` = the model's ``training_loss``, so DDP's gradient hooks see the call."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch, route=None):
+        return self.model.training_loss(batch, route=route)
+
+
+# ---------------------------------------------------------------------------------------
+# Optimizer, schedule, router warm-up
+
+
+def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        # Biases, norm scales and scalar gates (β, router centres, η) are not regularised.
+        (no_decay if p.ndim <= 1 else decay).append(p)
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW([g for g in groups if g["params"]], lr=cfg.lr, betas=(0.9, 0.99))
+
+
+def build_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """Learning-rate factor per step (a LambdaLR, so its state is one integer).
+
+    onecycle: linear ramp from lr/10 to lr over the warm-up, cosine down to lr/1000
+    (the one-cycle policy without momentum cycling; torch's OneCycleLR divides by zero
+    on very short schedules). cosine: linear ramp from 0, cosine down to lr/100.
+    """
+    warm = max(1, int(round(cfg.warmup_frac * cfg.steps)))
+    start, floor = (0.1, 1e-3) if cfg.schedule == "onecycle" else (0.0, 1e-2)
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return start + (1.0 - start) * (step + 1) / warm
+        t = min(1.0, (step + 1 - warm) / max(1, cfg.steps - warm))
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def set_router_progress(model: nn.Module, progress: float) -> dict:
+    """Tell every router in ``model`` how far training is (0 → 1); returns what it reported.
+
+    The router owns its schedule (soft warm-up, β annealing, straight-through hard gate);
+    a router exposes it as ``set_progress(progress)``. Models without a router are fine.
+    """
+    report = {}
+    for name, module in model.named_modules():
+        setter = getattr(module, "set_progress", None)
+        if callable(setter) and module is not model:
+            out = setter(float(progress))
+            if isinstance(out, dict):
+                report.update({f"{name}.{k}" if name else k: v for k, v in out.items()})
+            beta = getattr(module, "beta", None)
+            if beta is not None:
+                report[f"{name}.beta"] = float(beta.detach().mean()) if torch.is_tensor(beta) else float(beta)
+    return report
+
+
+# ---------------------------------------------------------------------------------------
+# Data
+
+
+class _EpochBatches:
+    """Batches of one rank for one epoch, optionally skipping those already consumed."""
+
+    def __init__(self, dataset: Dataset, per_rank: int, info: DistInfo, cfg: TrainConfig):
+        self.sampler = DistributedSampler(
+            dataset, num_replicas=info.world_size, rank=info.rank, shuffle=cfg.shuffle, seed=cfg.seed, drop_last=True
+        )
+        self.per_rank = per_rank
+        self.batches_per_epoch = len(self.sampler) // per_rank
+        if self.batches_per_epoch == 0:
+            raise ConfigError(
+                f"dataset has {len(dataset)} frames, fewer than one global batch of {per_rank * info.world_size}"
+            )
+
+    def epoch(self, epoch: int, skip: int = 0) -> list[list[int]]:
+        self.sampler.set_epoch(epoch)
+        batches = list(BatchSampler(list(iter(self.sampler)), self.per_rank, drop_last=True))
+        return batches[skip:]
+
+
+def _to_device(batch, device: torch.device):
+    """Move the tensors of a batch (dataclass, list or tensor) to ``device``."""
+    if device.type == "cpu":
+        return batch
+    if torch.is_tensor(batch):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, list):
+        return [_to_device(b, device) for b in batch]
+    if dataclasses.is_dataclass(batch) and not isinstance(batch, type):
+        changes = {}
+        for f in dataclasses.fields(batch):
+            value = getattr(batch, f.name)
+            if torch.is_tensor(value) or (isinstance(value, list) and value and torch.is_tensor(value[0])):
+                changes[f.name] = _to_device(value, device)
+        return dataclasses.replace(batch, **changes) if changes else batch
+    return batch
+
+
+def _default_collate():
+    from ehope.data import collate_frames
+
+    return collate_frames
+
+
+# ---------------------------------------------------------------------------------------
+# Logging
+
+
+class _Log:
+    def __init__(self, out: Path, enabled: bool, tensorboard: bool, resume_step: int | None):
+        self.path = out / "log.jsonl"
+        self.enabled = enabled
+        self.writer = None
+        if not enabled:
+            return
+        if resume_step is not None and self.path.exists():
+            # Drop entries written after the checkpoint we resume from: they will be redone.
+            keep = [ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= resume_step]
+            self.path.write_text("".join(k + "\n" for k in keep))
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:  # tensorboard not installed: the JSONL log is the record
+                SummaryWriter = None
+            if SummaryWriter is not None:
+                self.writer = SummaryWriter(str(out / "tensorboard"))
+        self.fh = open(self.path, "a", encoding="utf-8")
+
+    def write(self, step: int, scalars: dict) -> None:
+        if not self.enabled:
+            return
+        self.fh.write(json.dumps({"step": step, **scalars}) + "\n")
+        self.fh.flush()
+        if self.writer is not None:
+            for k, v in scalars.items():
+                self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.enabled:
+            self.fh.close()
+            if self.writer is not None:
+                self.writer.close()
+
+
+# ---------------------------------------------------------------------------------------
+# The loop
+
+
+def train(
+    model: nn.Module,
+    dataset: Dataset,
+    cfg: TrainConfig,
+    collate_fn=None,
+    model_config=None,
+    resume: str | Path | None = None,
+) -> TrainResult:
+    """Train ``model`` (anything with ``training_loss(batch, route=None) -> dict``) on ``dataset``.
+
+    ``model_config`` (a dataclass) is stored in the checkpoints' JSON so that ``ehope eval``
+    can rebuild the model. ``resume`` is a checkpoint written by an earlier call with the
+    same ``TrainConfig`` (its ``resume_keys``); the run then continues exactly.
+    """
+    collate_fn = collate_fn or _default_collate()
+    info, device = setup_distributed(cfg.device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.batch_size % info.world_size:
+        raise ConfigError(f"batch_size {cfg.batch_size} is not divisible by the {info.world_size} ranks")
+    per_rank = cfg.batch_size // info.world_size
+    out = Path(cfg.out)
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "train_config.json", cfg.to_dict(), indent=2)
+
+    model.to(device)
+    model.train()
+    optimizer = build_optimizer(model, cfg)
+    scheduler = build_scheduler(optimizer, cfg)
+    use_amp = cfg.amp and device.type == "cuda"
+    amp_dtype = torch.bfloat16 if use_amp and torch.cuda.is_bf16_supported() else torch.float16
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and amp_dtype == torch.float16)
+
+    step, epoch, skip = 0, 0, 0
+    torch.manual_seed(cfg.seed + info.rank)  # per-rank randomness (dropout, augmentation)
+    if resume is not None:
+        step, epoch, skip = _resume(resume, model, optimizer, scheduler, scaler, cfg, info)
+
+    loss_module = _LossModule(model)
+    if info.enabled:
+        # Routes run only their own path, so parameters of the other paths get no gradient.
+        loss_module = nn.parallel.DistributedDataParallel(
+            loss_module, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+        )
+
+    batches = _EpochBatches(dataset, per_rank, info, cfg)
+    log = _Log(out, info.is_main, cfg.tensorboard, step if resume is not None else None)
+    stop_at = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
+
+    # SIGTERM (torchrun, a scheduler, `kill`) ends the run at a step boundary with a
+    # resumable checkpoint instead of losing the work since the last one.
+    interrupted = {"flag": False}
+    try:
+        old_handler = signal.signal(signal.SIGTERM, lambda *_: interrupted.__setitem__("flag", True))
+    except ValueError:  # not the main thread: no handler
+        old_handler = None
+
+    def stop_requested() -> bool:
+        if not info.enabled:
+            return interrupted["flag"]
+        # Every rank must stop at the same step, or the others would wait in all-reduce.
+        flag = torch.tensor([float(interrupted["flag"])], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+    def save_resumable() -> Path:
+        rng = capture_rng()
+        rank_rng = [rng]
+        if info.enabled:
+            rank_rng = [None] * info.world_size
+            dist.all_gather_object(rank_rng, rng)
+        if not info.is_main:
+            return checkpoint_paths(out / "last")[0]
+        path = save_weights(
+            out / "last", model, model_config, step=step, epoch=epoch, metrics={"loss": last_loss},
+            extra={"train_config": cfg.to_dict(), "world_size": info.world_size},
+        )
+        save_training_state(path, TrainingState(
+            step=step, epoch=epoch, batch_in_epoch=consumed,
+            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+            scaler=scaler.state_dict() if scaler.is_enabled() else None,
+            rng=rng, rank_rng=rank_rng, world_size=info.world_size, train_config=cfg.to_dict(),
+        ))
+        return path
+
+    bar = None
+    if info.is_main and cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
+    history: list[dict] = []
+    last_loss = float("nan")
+    t_start = time.perf_counter()
+    frames_seen = 0
+    checkpoint = None
+    consumed = skip
+    epoch_batches = batches.epoch(epoch, skip)
+    try:
+        while step < stop_at and not stop_requested():
+            if not epoch_batches:
+                epoch, consumed = epoch + 1, 0
+                epoch_batches = batches.epoch(epoch)
+            index = epoch_batches.pop(0)
+            batch = _to_device(collate_fn([dataset[i] for i in index]), device)
+            router = set_router_progress(model, step / max(1, cfg.steps - 1))
+
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
+                losses = loss_module(batch)
+            loss = losses["loss"]
+            if not torch.isfinite(loss):
+                raise TrainingError(f"loss is {loss.item()} at step {step} (epoch {epoch}); lower --lr or check the data")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+            grad_norm = (
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip) if cfg.grad_clip > 0 else torch.tensor(0.0)
+            )
+            scaler.step(optimizer)
+            scaler.update()
+            scheduler.step()
+            step += 1
+            consumed += 1
+            frames_seen += len(index) * info.world_size
+            last_loss = float(loss.detach())
+
+            if step % cfg.log_every == 0 or step == stop_at:
+                rate = frames_seen / max(time.perf_counter() - t_start, 1e-9)
+                scalars = {k: float(v.detach()) for k, v in losses.items() if torch.is_tensor(v) and v.numel() == 1}
+                scalars.update(lr=scheduler.get_last_lr()[0], grad_norm=float(grad_norm), frames_per_s=rate, epoch=epoch)
+                scalars.update({f"router/{k}": v for k, v in router.items() if isinstance(v, (int, float))})
+                history.append({"step": step, **scalars})
+                log.write(step, scalars)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{last_loss:.3f}", fps=f"{frames_seen / max(time.perf_counter() - t_start, 1e-9):.1f}")
+            if step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                checkpoint = save_resumable()
+    except KeyboardInterrupt:
+        checkpoint = save_resumable()
+        if info.is_main:
+            print(f"\ninterrupted at step {step}; resume with --resume {checkpoint}", file=sys.stderr)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        log.close()
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+
+    finished = step >= cfg.steps
+    if finished:
+        if info.is_main:
+            checkpoint = save_weights(
+                out / "final", model, model_config, step=step, epoch=epoch, metrics={"loss": last_loss},
+                extra={"train_config": cfg.to_dict(), "world_size": info.world_size,
+                       "wall_s": time.perf_counter() - t_start},
+            )
+        else:
+            checkpoint = checkpoint_paths(out / "final")[0]
+    else:
+        checkpoint = save_resumable()
+    if info.enabled:
+        dist.barrier()
+    wall = time.perf_counter() - t_start
+    return TrainResult(step, finished, checkpoint, wall, frames_seen / max(wall, 1e-9), last_loss, history)
+
+
+def _resume(path, model, optimizer, scheduler, scaler, cfg: TrainConfig, info: DistInfo) -> tuple[int, int, int]:
+    state = load_training_state(path)
+    saved = state.train_config or {}
+    diff = [f"{k}: saved {saved[k]!r}, now {getattr(cfg, k)!r}" for k in cfg.resume_keys if k in saved and saved[k] != getattr(cfg, k)]
+    if diff:
+        raise ConfigError(f"cannot resume {path} exactly; options differ: " + "; ".join(diff))
+    if state.world_size != info.world_size:
+        raise ConfigError(
+            f"checkpoint {path} was written by {state.world_size} rank(s), this run has {info.world_size}; "
+            "the data partition would differ, so the resume would not be exact"
+        )
+    load_weights(path, model)
+    try:
+        optimizer.load_state_dict(state.optimizer)
+        scheduler.load_state_dict(state.scheduler)
+    except (ValueError, KeyError) as err:
+        raise CheckpointError(f"training state {checkpoint_paths(path)[2]} does not fit this model's optimizer: {err}") from None
+    if state.scaler is not None and scaler.is_enabled():
+        scaler.load_state_dict(state.scaler)
+    rngs = state.rank_rng or [state.rng]
+    restore_rng(rngs[info.rank] if info.rank < len(rngs) else state.rng)
+    return state.step, state.epoch, state.batch_in_epoch
+
+
+# ---------------------------------------------------------------------------------------
+# Command line: ehope train
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    d = TrainConfig()
+    p.add_argument("--config", default="configs/ehope_tiny.yaml", help="model config YAML (default: %(default)s)")
+    p.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot, e.g. from 'ehope simulate'")
+    p.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default: %(default)s)")
+    p.add_argument("--split", default="synth_train", help="split to train on (default: %(default)s)")
+    p.add_argument("--out", default=d.out, help="output folder for checkpoints and logs (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=d.steps, help="optimizer steps (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="global batch, frames per step over all ranks (default: %(default)s)")
+    p.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (default: %(default)s)")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay (default: %(default)s)")
+    p.add_argument("--schedule", choices=("onecycle", "cosine"), default=d.schedule, help="learning-rate schedule (default: %(default)s)")
+    p.add_argument("--warmup-frac", type=float, default=d.warmup_frac, help="share of steps warming up the learning rate (default: %(default)s)")
+    p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="max gradient norm, 0 = off (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=d.seed, help="random seed (default: %(default)s)")
+    p.add_argument("--device", default=d.device, help="torch device, e.g. cpu or cuda (default: %(default)s)")
+    p.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA (it is never used on CPU)")
+    p.add_argument("--num-workers", type=int, default=d.num_workers, help="DataLoader workers; 0 keeps resume bit-exact (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--log-every", type=int, default=d.log_every, help="steps between log lines (default: %(default)s)")
+    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="steps between resumable checkpoints (default: %(default)s)")
+    p.add_argument("--stop-after", type=int, default=None, help="stop resumably after this many steps (the schedule still spans --steps)")
+    p.add_argument("--resume", default=None, help="resume from a checkpoint (out/last.safetensors); 'auto' = OUT/last if present")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the split (smoke runs)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="train into a non-empty --out folder (overwrites its checkpoints)")
+
+
+def build_model(config_path: str | Path):
+    """``EnhancedHOPE`` and its config from a YAML file."""
+    from ehope.model import EnhancedHOPE, load_config
+
+    config = load_config(config_path)
+    return EnhancedHOPE(config), config
+
+
+def build_dataset(dataroot, version: str, split: str, model_config=None, max_frames: int | None = None):
+    from ehope.data import FrameDataset, NuScenesFrames
+
+    sweeps = int(getattr(model_config, "sweeps", 1) or 1)
+    frames = NuScenesFrames(dataroot, version=version, split=split, sweeps=sweeps, with_annotations=True)
+    dataset = FrameDataset(frames)
+    if max_frames is not None:
+        dataset = torch.utils.data.Subset(dataset, list(range(min(max_frames, len(dataset)))))
+    return dataset
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    resume = args.resume
+    if resume == "auto":
+        resume = out / "last.safetensors" if checkpoint_paths(out / "last")[2].exists() else None
+    if resume is None and int(os.environ.get("RANK", "0")) == 0:
+        check_writable(out, force=args.force)
+    cfg = TrainConfig(
+        out=str(out), steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+        schedule=args.schedule, warmup_frac=args.warmup_frac, grad_clip=args.grad_clip, seed=args.seed,
+        device=args.device, amp=not args.no_amp, num_workers=args.num_workers, threads=args.threads,
+        log_every=args.log_every, checkpoint_every=args.checkpoint_every, stop_after=args.stop_after,
+        progress=not args.no_progress,
+    )
+    torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
+    model, model_config = build_model(args.config)
+    dataset = build_dataset(args.dataroot, args.version, args.split, model_config, args.max_frames)
+    result = train(model, dataset, cfg, model_config=model_config, resume=resume)
+    if int(os.environ.get("RANK", "0")) == 0:
+        state = "finished" if result.finished else "stopped (resumable)"
+        print(
+            f"{state} at step {result.step}/{cfg.steps}: loss {result.last_loss:.4f}, "
+            f"{result.frames_per_s:.2f} frames/s, {result.wall_s:.0f} s; weights {result.checkpoint}"
+        )
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0

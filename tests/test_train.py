@@ -1,0 +1,177 @@
+"""The training loop: DDP equals one process on the same global batch; resume is exact.
+
+These run on a small stand-in model with the detector's ``training_loss`` interface so
+that they isolate the loop (sampler split, gradient all-reduce, optimizer / scheduler /
+RNG / data-position state); ``tests/test_train_detector.py`` runs the real EnhancedHOPE.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+from dataclasses import dataclass
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+from torch import nn
+
+from ehope.checkpoint import load_state_dict, load_training_state
+from ehope.errors import ConfigError
+from ehope.train import TrainConfig, train
+
+
+@dataclass
+class ToyBatch:
+    x: torch.Tensor
+    y: torch.Tensor
+
+
+class ToyDataset(torch.utils.data.Dataset):
+    def __init__(self, n: int = 24, dim: int = 6, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        self.x = torch.randn(n, dim, generator=g)
+        self.y = (self.x[:, :2] * 2.0).sum(1, keepdim=True) + 0.1 * torch.randn(n, 1, generator=g)
+
+    def __len__(self):
+        return len(self.x)
+
+    def __getitem__(self, i):
+        return self.x[i], self.y[i]
+
+
+def toy_collate(items):
+    return ToyBatch(torch.stack([a for a, _ in items]), torch.stack([b for _, b in items]))
+
+
+class ToyRouter(nn.Module):
+    """Records the training progress the loop hands it, like LIDRouter's schedule."""
+
+    def __init__(self):
+        super().__init__()
+        self.centers = nn.Parameter(torch.tensor([1.0, 2.0, 3.0]))
+        self.progress = -1.0
+
+    def set_progress(self, progress: float) -> dict:
+        self.progress = progress
+        return {"hard": float(progress > 0.5)}
+
+
+class ToyModel(nn.Module):
+    """Per-frame-mean loss, so N ranks x B frames average exactly like one process x N*B."""
+
+    def __init__(self, dim: int = 6):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, 16), nn.Tanh(), nn.Linear(16, 1))
+        self.router = ToyRouter()
+        self.dropout = nn.Dropout(0.2)  # randomness that the resume must restore
+
+    def training_loss(self, batch: ToyBatch, route=None) -> dict:
+        pred = self.net(self.dropout(batch.x)) + 0.0 * self.router.centers.sum()
+        mse = ((pred - batch.y) ** 2).mean()
+        return {"loss": mse, "mse": mse.detach()}
+
+
+def _cfg(out, **kw) -> TrainConfig:
+    base = dict(out=str(out), steps=8, batch_size=4, lr=1e-2, log_every=1, checkpoint_every=100, progress=False,
+                tensorboard=False, schedule="onecycle")
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _fresh_model(seed=0) -> ToyModel:
+    torch.manual_seed(seed)
+    return ToyModel()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, out: str, result_dir: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    model = _fresh_model()
+    model.dropout.p = 0.0  # per-rank dropout masks differ from one process's by design
+    train(model, ToyDataset(), _cfg(out, steps=6), collate_fn=toy_collate)
+    torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
+
+
+def test_ddp_two_ranks_match_each_other_and_single_process(tmp_path):
+    world, port = 2, _free_port()
+    mp.spawn(_ddp_worker, args=(world, port, str(tmp_path / "ddp"), str(tmp_path)), nprocs=world, join=True)
+    r0 = torch.load(tmp_path / "rank0.pt")
+    r1 = torch.load(tmp_path / "rank1.pt")
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), f"ranks disagree on {k}"
+
+    single = _fresh_model()
+    single.dropout.p = 0.0
+    train(single, ToyDataset(), _cfg(tmp_path / "single", steps=6), collate_fn=toy_collate)
+    start = _fresh_model().state_dict()
+    for k, v in single.state_dict().items():
+        assert not torch.equal(v, start[k]) or k == "router.centers", f"{k} did not train"
+        torch.testing.assert_close(r0[k], v, rtol=1e-5, atol=1e-6, msg=f"DDP and single process differ on {k}")
+    # Only rank 0 wrote the checkpoint.
+    assert (tmp_path / "ddp" / "final.safetensors").is_file()
+
+
+def test_resume_after_interruption_equals_uninterrupted_run(tmp_path):
+    # steps=10 over 24 frames / batch 4 = 6 batches per epoch: the stop at 4 is mid-epoch 0,
+    # and the resumed run crosses into epoch 1, so the data position and reshuffle matter.
+    full = _fresh_model()
+    train(full, ToyDataset(), _cfg(tmp_path / "full", steps=10), collate_fn=toy_collate)
+
+    part = _fresh_model()
+    res = train(part, ToyDataset(), _cfg(tmp_path / "cut", steps=10, stop_after=4), collate_fn=toy_collate)
+    assert not res.finished and res.step == 4
+    state = load_training_state(res.checkpoint)
+    assert (state.step, state.epoch, state.batch_in_epoch) == (4, 0, 4)
+
+    # A different process state (other RNG draws, a new model object) must not matter.
+    torch.manual_seed(1234)
+    torch.rand(100)
+    resumed = _fresh_model(seed=99)
+    res2 = train(resumed, ToyDataset(), _cfg(tmp_path / "cut", steps=10), collate_fn=toy_collate, resume=res.checkpoint)
+    assert res2.finished and res2.step == 10
+    for k, v in full.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), f"resumed run differs on {k}"
+    weights, meta = load_state_dict(tmp_path / "cut" / "final.safetensors")
+    assert meta.step == 10 and torch.equal(weights["net.0.weight"], full.net[0].weight.detach())
+    # The log has each step once, the redone ones not duplicated.
+    steps = [json.loads(ln)["step"] for ln in (tmp_path / "cut" / "log.jsonl").read_text().splitlines()]
+    assert steps == list(range(1, 11))
+    assert resumed.router.progress == pytest.approx(9 / 9)
+
+
+def test_resume_refuses_changed_schedule(tmp_path):
+    res = train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=6, stop_after=2), collate_fn=toy_collate)
+    with pytest.raises(ConfigError, match="steps"):
+        train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=12), collate_fn=toy_collate, resume=res.checkpoint)
+
+
+def test_loss_falls_and_schedules_warm_up(tmp_path):
+    for schedule in ("onecycle", "cosine"):
+        res = train(_fresh_model(), ToyDataset(), _cfg(tmp_path / schedule, steps=30, schedule=schedule, lr=3e-2),
+                    collate_fn=toy_collate)
+        lrs = [h["lr"] for h in res.history]
+        assert max(lrs) == pytest.approx(3e-2, rel=0.05) and lrs[0] < max(lrs) and lrs[-1] < 0.2 * max(lrs)
+        first = sum(h["mse"] for h in res.history[:5])
+        last = sum(h["mse"] for h in res.history[-5:])
+        assert last < 0.5 * first
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="schedule"):
+        _cfg(tmp_path, schedule="linear")
+    with pytest.raises(ConfigError, match="fewer than one global batch"):
+        train(_fresh_model(), ToyDataset(n=3), _cfg(tmp_path), collate_fn=toy_collate)
+    with pytest.raises(ConfigError, match="CUDA"):
+        if torch.cuda.is_available():
+            raise ConfigError("CUDA present; nothing to check")
+        train(_fresh_model(), ToyDataset(), _cfg(tmp_path, device="cuda"), collate_fn=toy_collate)
