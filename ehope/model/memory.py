@@ -1,0 +1,428 @@
+"""Titans-style episodic memory for agents across frames (paper §3.4, Eq. 4; DESIGN.md §6).
+
+Three parts, combined by :class:`EpisodicMemory`:
+
+* :class:`ShortTermMemory` (STM) — multi-head cross-attention from the current frame's
+  agent tokens to a fixed-size ring buffer of the last ``horizon`` (T = 50) frames' tokens.
+  Positions are stored in the global frame and re-expressed in the *current* ego frame at
+  read time, so ego motion is compensated; keys carry a sinusoidal encoding of their age.
+  At most ``tokens_per_frame`` tokens are kept per frame, so the cost per frame is bounded
+  by ``L · T · tokens_per_frame``.
+* :class:`NeuralMemory` (LTM) — a small MLP ``M`` whose *weights* are the memory (Titans,
+  arXiv 2501.00663). Writing is a gradient step on the associative loss
+  ``ℓ = ½ ||M(k) − v||²``; the gradient is the "surprise", accumulated with momentum
+  (``S_t = η S_{t−1} − θ ∇ℓ``) and applied with a forgetting gate
+  (``W_t = (1 − α) W_{t−1} + S_t``). Reading is ``M(q)`` with no update. ``reset()`` restores
+  the learned initial weights at each episode (scene).
+* :class:`ContextualGate` — Eq. 4, ``g_t = σ(w_s s_t + w_r r_t + b)`` with surprise
+  ``s_t`` (normalised prediction error of the LTM before the write) and reliability
+  ``r_t = 1 − σ(noise_t)``; ``g_t`` scales the write, so high surprise writes and low
+  reliability (noisy sensor) suppresses writes. ``w_s``, ``w_r``, ``b`` are parameters.
+
+:func:`sensor_noise` is the per-frame noise estimate fed to the gate: the share of
+isolated LiDAR returns (spurious rain / fog / snow echoes have no neighbours), mapped to a
+signed score by :class:`NoiseConfig`.
+
+Everything is batch-free (one episode at a time, tokens ``(L, C)``), as a car runs it.
+History in the STM buffer is stored detached: gradients reach the current frame and the
+projections applied at read time, not the past frames' encoders (bounded memory in training).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.func import functional_call, grad, vmap
+
+from ehope.errors import ConfigError
+
+# ---------------------------------------------------------------------------------------
+# Configuration
+
+
+@dataclass
+class MemoryConfig:
+    dim: int = 64  # agent token width C
+    heads: int = 4  # STM attention heads
+    horizon: int = 50  # STM ring buffer length T, frames
+    tokens_per_frame: int = 64  # cap on tokens stored per frame (highest-scoring first)
+    pos_scale: float = 50.0  # metres; positions are divided by this before encoding
+    time_scale: float = 5.0  # seconds; longest period of the age encoding
+    ltm_key_dim: int = 32  # LTM key/value width
+    ltm_hidden: int = 64  # LTM MLP hidden width
+    ltm_lr: float = 1.0  # θ: step size of a write (per unit gate)
+    ltm_momentum: float = 0.5  # η: how much past surprise keeps flowing
+    ltm_decay: float = 0.002  # α: forgetting per write step (per frame)
+    gate_ws: float = 5.0  # Eq. 4 initial w_s
+    gate_wr: float = 10.0  # Eq. 4 initial w_r
+    gate_b: float = -11.0  # Eq. 4 initial b
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.dim % self.heads:
+            raise ConfigError(f"MemoryConfig: dim {self.dim} is not divisible by heads {self.heads}")
+        for name in ("dim", "heads", "horizon", "tokens_per_frame", "ltm_key_dim", "ltm_hidden"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"MemoryConfig: {name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.ltm_momentum < 1.0:
+            raise ConfigError(f"MemoryConfig: ltm_momentum must be in [0, 1), got {self.ltm_momentum}")
+        if not 0.0 <= self.ltm_decay < 1.0:
+            raise ConfigError(f"MemoryConfig: ltm_decay must be in [0, 1), got {self.ltm_decay}")
+
+
+@dataclass
+class MemoryReadout:
+    """What :meth:`EpisodicMemory.forward` returns for one frame."""
+
+    tokens: Tensor  # (L, C) refined agent tokens
+    surprise: Tensor  # (L,) normalised LTM prediction error before the write (s_t per token)
+    reliability: Tensor  # () r_t = 1 − σ(noise_t)
+    gate: Tensor  # (L,) Eq. 4 write gate per token
+
+    @property
+    def frame_surprise(self) -> float:
+        return float(self.surprise.detach().mean()) if self.surprise.numel() else 0.0
+
+    @property
+    def frame_gate(self) -> float:
+        return float(self.gate.detach().mean()) if self.gate.numel() else 0.0
+
+
+# ---------------------------------------------------------------------------------------
+# Encodings shared by the STM
+
+
+def fourier_features(x: Tensor, num_bands: int, max_period: float) -> Tensor:
+    """(..., D) → (..., 2·D·num_bands) sin/cos at periods max_period / 2^i."""
+    freqs = (2 * math.pi / max_period) * (2.0 ** torch.arange(num_bands, device=x.device, dtype=x.dtype))
+    angles = x[..., None] * freqs  # (..., D, bands)
+    return torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(-2)
+
+
+def to_ego_xy(global_xy: Tensor, ego_to_global: Tensor) -> Tensor:
+    """(..., 2) global ground-plane positions → the ego frame of ``ego_to_global`` (4x4)."""
+    rot = ego_to_global[:2, :2]
+    return (global_xy - ego_to_global[:2, 3]) @ rot  # R^T (p − t), written as row vectors
+
+
+def to_global_xy(ego_xy: Tensor, ego_to_global: Tensor) -> Tensor:
+    return ego_xy @ ego_to_global[:2, :2].T + ego_to_global[:2, 3]
+
+
+# ---------------------------------------------------------------------------------------
+# Short-term memory: cross-attention to a ring buffer
+
+
+class ShortTermMemory(nn.Module):
+    """Cross-attention from current agents to the last T frames' agents (paper §3.4, STM)."""
+
+    def __init__(self, config: MemoryConfig):
+        super().__init__()
+        self.config = config
+        c = config.dim
+        self.pos_bands, self.time_bands = 6, 6
+        self.pos_embed = nn.Linear(2 * 2 * self.pos_bands, c)
+        self.time_embed = nn.Linear(2 * self.time_bands, c)
+        self.norm_q = nn.LayerNorm(c)
+        self.norm_kv = nn.LayerNorm(c)
+        self.to_q = nn.Linear(c, c, bias=False)
+        self.to_k = nn.Linear(c, c, bias=False)
+        self.to_v = nn.Linear(c, c, bias=False)
+        self.proj = nn.Linear(c, c)
+        # Start as an identity map: an untrained memory must not scramble the detector's features.
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+        t, k = config.horizon, config.tokens_per_frame
+        # Fixed-size ring buffer (non-persistent: it is episode state, not a learned weight).
+        self.register_buffer("buf_tokens", torch.zeros(t, k, c), persistent=False)
+        self.register_buffer("buf_xy", torch.zeros(t, k, 2), persistent=False)  # global frame
+        self.register_buffer("buf_time", torch.zeros(t), persistent=False)
+        self.register_buffer("buf_valid", torch.zeros(t, k, dtype=torch.bool), persistent=False)
+        self.head = 0  # next slot to write
+        self.frames_seen = 0
+
+    def reset(self) -> None:
+        self.buf_valid.zero_()
+        self.head = 0
+        self.frames_seen = 0
+
+    def encode_pos(self, xy: Tensor) -> Tensor:
+        return self.pos_embed(fourier_features(xy / self.config.pos_scale, self.pos_bands, 4.0))
+
+    def encode_age(self, age: Tensor) -> Tensor:
+        return self.time_embed(fourier_features(age[..., None], self.time_bands, 4.0 * self.config.time_scale))
+
+    def attend(self, tokens: Tensor, positions: Tensor, mem_tokens: Tensor, mem_positions: Tensor,
+               mem_age: Tensor, mem_valid: Tensor) -> Tensor:
+        """Pure read: (L, C) queries against (M, C) memory entries already in the current ego frame.
+
+        ``mem_age`` (M,) seconds since each entry was stored; ``mem_valid`` (M,) bool.
+        Returns the refined tokens (L, C): ``tokens + proj(attention)``.
+        """
+        if tokens.shape[0] == 0 or not bool(mem_valid.any()):
+            return tokens
+        h, c = self.config.heads, self.config.dim
+        q = self.to_q(self.norm_q(tokens) + self.encode_pos(positions))
+        kv_in = self.norm_kv(mem_tokens[mem_valid]) + self.encode_pos(mem_positions[mem_valid]) \
+            + self.encode_age(mem_age[mem_valid])
+        k, v = self.to_k(kv_in), self.to_v(kv_in)
+        split = lambda x: x.view(x.shape[0], h, c // h).transpose(0, 1)  # (H, n, C/H)
+        drop = self.config.dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(split(q), split(k), split(v), dropout_p=drop)
+        return tokens + self.proj(out.transpose(0, 1).reshape(-1, c))
+
+    def read(self, tokens: Tensor, positions: Tensor, ego_to_global: Tensor, timestamp: float) -> Tensor:
+        """Attend to the buffer, with stored global positions re-expressed in this ego frame."""
+        mem_tokens = self.buf_tokens.flatten(0, 1)
+        mem_xy = to_ego_xy(self.buf_xy.flatten(0, 1), ego_to_global)
+        age = (timestamp - self.buf_time)[:, None].expand(-1, self.config.tokens_per_frame).reshape(-1)
+        return self.attend(tokens, positions, mem_tokens, mem_xy, age, self.buf_valid.flatten())
+
+    @torch.no_grad()
+    def push(self, tokens: Tensor, positions: Tensor, ego_to_global: Tensor, timestamp: float) -> None:
+        """Store this frame (at most ``tokens_per_frame`` tokens, the first ones) in the ring."""
+        n = min(tokens.shape[0], self.config.tokens_per_frame)
+        slot = self.head
+        self.buf_valid[slot] = False
+        self.buf_tokens[slot, :n] = tokens[:n].detach().to(self.buf_tokens.dtype)
+        self.buf_xy[slot, :n] = to_global_xy(positions[:n].detach(), ego_to_global).to(self.buf_xy.dtype)
+        self.buf_valid[slot, :n] = True
+        self.buf_time[slot] = float(timestamp)
+        self.head = (slot + 1) % self.config.horizon
+        self.frames_seen += 1
+
+
+# ---------------------------------------------------------------------------------------
+# Long-term memory: an MLP trained at test time (Titans)
+
+
+class NeuralMemory(nn.Module):
+    """Titans neural long-term memory: weights updated by surprise at test time.
+
+    The memory MLP is ``M(k) = W2 · silu(W1 · k)``. Its learned *initial* weights are
+    parameters; the per-episode weights ``state`` and momentum ``momentum`` are tensors that
+    :meth:`write` replaces each step (differentiably when grad is enabled, so the projections
+    and the gate can be trained through the inner loop).
+    """
+
+    def __init__(self, dim_in: int, key_dim: int = 32, hidden: int = 64, lr: float = 0.5,
+                 momentum: float = 0.5, decay: float = 0.002, project: bool = True):
+        super().__init__()
+        self.key_dim, self.hidden = key_dim, hidden
+        self.lr, self.momentum_coef, self.decay = lr, momentum, decay
+        if project:
+            self.to_k = nn.Linear(dim_in, key_dim, bias=False)
+            self.to_v = nn.Linear(dim_in, key_dim, bias=False)
+            self.to_q = nn.Linear(dim_in, key_dim, bias=False)
+        else:  # raw keys/values of width key_dim (used for rule slots)
+            if dim_in != key_dim:
+                raise ConfigError(f"NeuralMemory(project=False) needs dim_in == key_dim, got {dim_in} vs {key_dim}")
+            self.to_k = self.to_v = self.to_q = nn.Identity()
+        # Keys are unit vectors, so unit-variance rows give O(1) pre-activations; the hidden
+        # layer is scaled by 1/sqrt(hidden) (in ``apply``) so ||silu(W1 k)|| is O(1) and a
+        # step size θ ≈ 1 is stable whatever the width.
+        self.init_w1 = nn.Parameter(torch.randn(hidden, key_dim))
+        self.init_w2 = nn.Parameter(torch.randn(key_dim, hidden) * 0.1)
+        self.state: dict[str, Tensor] = {}
+        self.velocity: dict[str, Tensor] = {}
+        self.reset()
+
+    # -- state ----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Start a new episode: weights back to the learned initial values, momentum zero."""
+        self.state = {"w1": self.init_w1.clone(), "w2": self.init_w2.clone()}
+        self.velocity = {k: torch.zeros_like(v) for k, v in self.state.items()}
+
+    def detach_(self) -> None:
+        """Cut the inner-loop graph (truncated back-propagation between training chunks)."""
+        self.state = {k: v.detach() for k, v in self.state.items()}
+        self.velocity = {k: v.detach() for k, v in self.velocity.items()}
+
+    # -- the memory function ----------------------------------------------------------------
+    @staticmethod
+    def apply(weights: dict[str, Tensor], keys: Tensor) -> Tensor:
+        hidden = F.silu(keys @ weights["w1"].T) / math.sqrt(weights["w1"].shape[0])
+        return hidden @ weights["w2"].T
+
+    @staticmethod
+    def _normalise(x: Tensor) -> Tensor:
+        return F.normalize(x, dim=-1)
+
+    def keys_values(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        return self._normalise(self.to_k(x)), self.to_v(x)
+
+    def retrieve(self, x: Tensor) -> Tensor:
+        """Read ``M(q)`` for inputs (n, dim_in) without changing the memory."""
+        return self.apply(self.state, self._normalise(self.to_q(x)))
+
+    def recall(self, keys: Tensor) -> Tensor:
+        """Read with raw keys (already in key space), e.g. rule slots."""
+        return self.apply(self.state, self._normalise(keys))
+
+    def surprise(self, keys: Tensor, values: Tensor) -> Tensor:
+        """Per-pair normalised prediction error ||M(k) − v||² / (||v||² + ε), before a write."""
+        err = (self.apply(self.state, keys) - values).pow(2).sum(-1)
+        return err / (values.pow(2).sum(-1) + 1e-6)
+
+    # -- writing ------------------------------------------------------------------------------
+    @staticmethod
+    def _loss(weights: dict[str, Tensor], keys: Tensor, values: Tensor, strength: Tensor) -> Tensor:
+        # Normalised by the total write strength (floor 1): a lone key gets a full step,
+        # many keys share one, so a crowded frame cannot blow the weights up.
+        err = (NeuralMemory.apply(weights, keys) - values).pow(2).sum(-1)
+        return 0.5 * (strength * err).sum() / strength.sum().clamp(min=1.0)
+
+    def write(self, keys: Tensor, values: Tensor, strength: Tensor | None = None) -> None:
+        """One frame's write: keys (n, d) normalised, values (n, d), strength (n,) in [0, 1]."""
+        if strength is None:
+            strength = torch.ones(keys.shape[0], device=keys.device, dtype=keys.dtype)
+        self.write_chunk(keys[None], values[None], strength[None])
+
+    def write_chunk(self, keys: Tensor, values: Tensor, strength: Tensor) -> None:
+        """Write c frames at once: keys/values (c, n, d), strength (c, n).
+
+        As in Titans' parallel form, all c gradients are taken at the weights of the chunk's
+        start (so frames inside a chunk do not see each other's writes); the momentum and
+        forgetting recurrences are then solved in closed form. With c = 1 this is exactly
+        the frame-by-frame update.
+        """
+        c = keys.shape[0]
+        grads = vmap(grad(self._loss), in_dims=(None, 0, 0, 0))(self.state, keys, values, strength)
+        eta, alpha, theta = self.momentum_coef, self.decay, self.lr
+        steps = torch.arange(c, device=keys.device)
+        # S_t = η S_{t-1} − θ u_t  →  S_t = η^t S_0 − θ Σ_{s≤t} η^{t−s} u_s     (t = 1..c)
+        # W_t = (1−α) W_{t-1} + S_t  →  W_c = (1−α)^c W_0 + Σ_t (1−α)^{c−t} S_t
+        lag = (steps[:, None] - steps[None, :]).to(keys.dtype)  # (t, s)
+        tri = lag >= 0
+        mix = torch.where(tri, torch.as_tensor(eta, dtype=keys.dtype) ** lag.clamp(min=0), torch.zeros_like(lag))
+        pow_eta = torch.as_tensor(eta, dtype=keys.dtype) ** (steps + 1).to(keys.dtype)  # η^t
+        keep = torch.as_tensor(1 - alpha, dtype=keys.dtype) ** (c - 1 - steps).to(keys.dtype)  # (1−α)^{c−t}
+        new_state, new_vel = {}, {}
+        for name, w0 in self.state.items():
+            u = grads[name]  # (c, *shape)
+            flat_u = u.reshape(c, -1)
+            s_all = pow_eta[:, None] * self.velocity[name].reshape(1, -1) - theta * (mix @ flat_u)  # (c, P)
+            w_c = (1 - alpha) ** c * w0.reshape(-1) + (keep[:, None] * s_all).sum(0)
+            new_state[name] = w_c.reshape(w0.shape)
+            new_vel[name] = s_all[-1].reshape(w0.shape)
+        self.state, self.velocity = new_state, new_vel
+
+
+# ---------------------------------------------------------------------------------------
+# Contextual gate (Eq. 4)
+
+
+class ContextualGate(nn.Module):
+    """Eq. 4: g_t = σ(w_s · s_t + w_r · r_t + b), r_t = 1 − σ(noise_t)."""
+
+    def __init__(self, ws: float = 5.0, wr: float = 10.0, b: float = -11.0):
+        super().__init__()
+        self.ws = nn.Parameter(torch.tensor(float(ws)))
+        self.wr = nn.Parameter(torch.tensor(float(wr)))
+        self.b = nn.Parameter(torch.tensor(float(b)))
+
+    @staticmethod
+    def reliability(noise: Tensor | float) -> Tensor:
+        return 1.0 - torch.sigmoid(torch.as_tensor(noise, dtype=torch.float32))
+
+    def forward(self, surprise: Tensor, reliability: Tensor) -> Tensor:
+        return torch.sigmoid(self.ws * surprise + self.wr * reliability.to(surprise.dtype) + self.b)
+
+
+# ---------------------------------------------------------------------------------------
+# Sensor-noise estimate (input of the gate)
+
+
+@dataclass
+class NoiseConfig:
+    """Maps the isolated-return share p to noise_t = (p − midpoint) / scale.
+
+    Defaults are calibrated on the embedded world (docs/memory.md): clear scenes sit below
+    the midpoint (noise < 0, r_t → 1), rain / fog / snow above it (noise > 0, r_t → 0).
+    """
+
+    angular_radius: float = 0.03  # a return is isolated if no other return lies within range × this
+    min_radius: float = 0.3  # metres, floor of that radius near the sensor
+    max_points: int = 20000  # random subsample for speed
+    midpoint: float = 0.02
+    scale: float = 0.005
+    seed: int = 0
+
+
+def isolated_share(points: np.ndarray, config: NoiseConfig | None = None) -> float:
+    """Share of returns with no neighbour within a range-proportional radius (0 for < 2 points)."""
+    from scipy.spatial import cKDTree
+
+    config = config or NoiseConfig()
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    if len(xyz) < 2:
+        return 0.0
+    tree = cKDTree(xyz)  # neighbours are searched in the full cloud ...
+    if len(xyz) > config.max_points:  # ... for a random subsample of query points
+        rng = np.random.default_rng(config.seed)
+        query = xyz[rng.choice(len(xyz), config.max_points, replace=False)]
+    else:
+        query = xyz
+    dist, _ = tree.query(query, k=2)
+    radius = np.maximum(config.min_radius, np.linalg.norm(query, axis=1) * config.angular_radius)
+    return float(np.mean(dist[:, 1] > radius))
+
+
+def sensor_noise(points: np.ndarray, config: NoiseConfig | None = None) -> float:
+    """Per-frame noise_t for Eq. 4 from raw points (N, ≥3) in the ego frame."""
+    config = config or NoiseConfig()
+    return (isolated_share(points, config) - config.midpoint) / config.scale
+
+
+# ---------------------------------------------------------------------------------------
+# The combined episodic memory
+
+
+class EpisodicMemory(nn.Module):
+    """STM cross-attention + Titans LTM + Eq. 4 gate over one episode's agent tokens."""
+
+    def __init__(self, config: MemoryConfig | None = None):
+        super().__init__()
+        self.config = config = config or MemoryConfig()
+        self.stm = ShortTermMemory(config)
+        self.ltm = NeuralMemory(config.dim, config.ltm_key_dim, config.ltm_hidden, config.ltm_lr,
+                                config.ltm_momentum, config.ltm_decay)
+        self.gate = ContextualGate(config.gate_ws, config.gate_wr, config.gate_b)
+        self.ltm_out = nn.Linear(config.ltm_key_dim, config.dim)
+        nn.init.zeros_(self.ltm_out.weight)  # identity at start, as for the STM
+        nn.init.zeros_(self.ltm_out.bias)
+
+    def reset(self) -> None:
+        """Call at the start of every episode (scene)."""
+        self.stm.reset()
+        self.ltm.reset()
+
+    def forward(self, tokens: Tensor, positions: Tensor, ego_to_global: Tensor, timestamp: float,
+                noise: float) -> MemoryReadout:
+        """One frame. tokens (L, C); positions (L, 2) ego metres; ego_to_global (4, 4); time s.
+
+        Reads the STM and the LTM, then writes this frame: LTM by a gated surprise step,
+        STM by pushing the tokens into the ring buffer.
+        """
+        cfg = self.config
+        if tokens.dim() != 2 or tokens.shape[1] != cfg.dim:
+            raise ConfigError(f"EpisodicMemory: tokens must be (L, {cfg.dim}), got {tuple(tokens.shape)}")
+        if positions.shape != (tokens.shape[0], 2):
+            raise ConfigError(f"EpisodicMemory: positions must be ({tokens.shape[0]}, 2), got {tuple(positions.shape)}")
+        ego_to_global = torch.as_tensor(ego_to_global, dtype=tokens.dtype, device=tokens.device)
+        positions = positions.to(tokens.dtype)
+        out = self.stm.read(tokens, positions, ego_to_global, timestamp)
+        out = out + self.ltm_out(self.ltm.retrieve(tokens))
+        keys, values = self.ltm.keys_values(tokens)
+        surprise = self.ltm.surprise(keys, values)
+        reliability = ContextualGate.reliability(noise).to(tokens.device)
+        gate = self.gate(surprise, reliability)
+        if tokens.shape[0]:
+            n = min(tokens.shape[0], cfg.tokens_per_frame)  # same cap as the STM: bounded write cost
+            self.ltm.write(keys[:n], values[:n], gate[:n])
+        self.stm.push(tokens, positions, ego_to_global, timestamp)
+        return MemoryReadout(out, surprise, reliability, gate)
