@@ -1,0 +1,321 @@
+"""One dataclass tree configures the whole detector; ``load_config`` reads it from YAML.
+
+Keys are lower case and mirror the field names below one to one. An unknown key, a value
+of the wrong type or an inconsistent setting raises ``ConfigError`` naming the file and
+the dotted key, so a typo never silently falls back to a default.
+
+Routes are indexed 0 (shallow), 1 (medium), 2 (deep) everywhere (paper §3.1-3.2).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ehope.errors import ConfigError
+from ehope.structures import DETECTION_CLASSES
+
+NUM_ROUTES = 3
+INTERACTION_KINDS = ("ghn", "transformer", "euclidean", "pairwise", "none")
+ROUTING_MODES = ("lid", "static_deep", "random")
+
+
+@dataclass
+class PillarConfig:
+    """Pillar grid and the PFN layer (PointPillars)."""
+
+    # x_min, y_min, z_min, x_max, y_max, z_max in the ego frame, metres.
+    point_range: list[float] = field(default_factory=lambda: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0])
+    pillar_size: list[float] = field(default_factory=lambda: [0.8, 0.8])  # x, y metres
+    channels: int = 32  # PFN output width = BEV input channels
+    # nuScenes writes intensity in 0..255; scale it to ~0..1 before the PFN.
+    intensity_scale: float = 1.0 / 255.0
+
+    @property
+    def grid_size(self) -> tuple[int, int]:
+        """(nx, ny) number of pillars along x and y."""
+        x0, y0, _, x1, y1, _ = self.point_range
+        return (round((x1 - x0) / self.pillar_size[0]), round((y1 - y0) / self.pillar_size[1]))
+
+    def validate(self, where: str) -> None:
+        if len(self.point_range) != 6:
+            raise ConfigError(f"{where}.point_range: expected 6 numbers, got {len(self.point_range)}")
+        if len(self.pillar_size) != 2 or min(self.pillar_size) <= 0:
+            raise ConfigError(f"{where}.pillar_size: expected two positive numbers, got {self.pillar_size}")
+        x0, y0, z0, x1, y1, z1 = self.point_range
+        if not (x1 > x0 and y1 > y0 and z1 > z0):
+            raise ConfigError(f"{where}.point_range: every max must exceed its min, got {self.point_range}")
+        for axis, (lo, hi, size) in enumerate([(x0, x1, self.pillar_size[0]), (y0, y1, self.pillar_size[1])]):
+            n = (hi - lo) / size
+            if abs(n - round(n)) > 1e-6:
+                raise ConfigError(f"{where}.pillar_size[{axis}]={size} does not divide the range {hi - lo}")
+        _positive(self.channels, f"{where}.channels")
+
+
+@dataclass
+class BackboneConfig:
+    """2-D BEV CNN: stages of (strided conv + blocks), blocks per stage chosen by route."""
+
+    channels: list[int] = field(default_factory=lambda: [32, 64, 128])
+    strides: list[int] = field(default_factory=lambda: [2, 2, 2])  # each stage's downsampling
+    # blocks[route][stage]: 3x3 conv blocks after the strided conv. Deeper routes must use at
+    # least as many blocks in every stage: their extra blocks follow the shared ones.
+    blocks: list[list[int]] = field(default_factory=lambda: [[1, 1, 1], [2, 3, 3], [3, 5, 5]])
+    neck_channels: int = 32  # each stage is resampled to out_stride with this many channels
+    out_stride: int = 2  # head resolution relative to the pillar grid
+    groups: int = 8  # GroupNorm groups (GroupNorm: batch-size-1 CPU training, no SyncBN in DDP)
+
+    def validate(self, where: str) -> None:
+        n = len(self.channels)
+        if n == 0 or len(self.strides) != n:
+            raise ConfigError(f"{where}: channels and strides need the same (non-zero) length")
+        if len(self.blocks) != NUM_ROUTES or any(len(b) != n for b in self.blocks):
+            raise ConfigError(f"{where}.blocks: expected {NUM_ROUTES} routes x {n} stages, got {self.blocks}")
+        for s in range(n):
+            counts = [self.blocks[r][s] for r in range(NUM_ROUTES)]
+            if min(counts) < 0 or counts != sorted(counts):
+                raise ConfigError(f"{where}.blocks: stage {s} block counts must be >= 0 and non-decreasing "
+                                  f"from shallow to deep, got {counts}")
+        for c in self.channels + [self.neck_channels]:
+            _positive(c, f"{where}.channels")
+            if c % self.groups:
+                raise ConfigError(f"{where}.groups={self.groups} must divide every channel count, not {c}")
+        cumulative = 1
+        for s, stride in enumerate(self.strides):
+            _positive(stride, f"{where}.strides[{s}]")
+            cumulative *= stride
+            if cumulative % self.out_stride and self.out_stride % cumulative:
+                raise ConfigError(f"{where}.out_stride={self.out_stride} must be a multiple or divisor of "
+                                  f"every stage's cumulative stride ({cumulative})")
+        if self.out_stride < 1:
+            raise ConfigError(f"{where}.out_stride must be >= 1")
+
+
+@dataclass
+class HeadConfig:
+    """CenterPoint-style centre head and its training targets."""
+
+    channels: int = 32  # shared 3x3 conv width
+    num_classes: int = len(DETECTION_CLASSES)
+    min_radius: int = 2  # Gaussian radius floor in head cells (CenterPoint)
+    gaussian_overlap: float = 0.1  # CenterNet radius from this min IoU
+    max_objects: int = 256  # per frame; extra ground truth boxes are dropped from regression
+    velocity: bool = True  # regress (vx, vy); meaningful with stacked sweeps (time-lag column)
+
+    def validate(self, where: str) -> None:
+        _positive(self.channels, f"{where}.channels")
+        if self.num_classes != len(DETECTION_CLASSES):
+            raise ConfigError(f"{where}.num_classes must be {len(DETECTION_CLASSES)} (the nuScenes classes)")
+        _positive(self.min_radius, f"{where}.min_radius")
+        if not 0 < self.gaussian_overlap < 1:
+            raise ConfigError(f"{where}.gaussian_overlap must lie in (0, 1), got {self.gaussian_overlap}")
+        _positive(self.max_objects, f"{where}.max_objects")
+
+
+@dataclass
+class AgentConfig:
+    """Top-L heatmap peaks become agents for the interaction module (paper §3.2)."""
+
+    num_agents: int = 128  # L
+    dim: int = 64  # agent token width C (input and output of the interaction module)
+    min_score: float = 0.0  # peaks below this heatmap score are masked out
+    match_radius: float = 1.5  # metres: an agent this close to a ground-truth centre learns that box
+    hidden: int = 128  # box-head MLP width
+
+    def validate(self, where: str) -> None:
+        _positive(self.num_agents, f"{where}.num_agents")
+        _positive(self.dim, f"{where}.dim")
+        _positive(self.hidden, f"{where}.hidden")
+        if not 0 <= self.min_score < 1:
+            raise ConfigError(f"{where}.min_score must lie in [0, 1), got {self.min_score}")
+        if self.match_radius <= 0:
+            raise ConfigError(f"{where}.match_radius must be > 0")
+
+
+@dataclass
+class InteractionConfig:
+    """Which module refines the agents; ``options`` go to ``make_interaction`` as keywords."""
+
+    kind: str = "ghn"
+    options: dict = field(default_factory=dict)
+
+    def validate(self, where: str) -> None:
+        if self.kind not in INTERACTION_KINDS:
+            raise ConfigError(f"{where}.kind must be one of {INTERACTION_KINDS}, got {self.kind!r}")
+
+
+@dataclass
+class RoutingConfig:
+    """How a frame's route is chosen (Eq. 1), and the soft warm-up of training."""
+
+    mode: str = "lid"  # lid | static_deep | random
+    # Keyword arguments for ehope.lid.LIDConfig and ehope.lid.LIDRouter (owned by LID).
+    monitor: dict = field(default_factory=dict)
+    router: dict = field(default_factory=dict)
+    seed: int = 0  # random routing draws from a generator seeded with this
+
+    def validate(self, where: str) -> None:
+        if self.mode not in ROUTING_MODES:
+            raise ConfigError(f"{where}.mode must be one of {ROUTING_MODES}, got {self.mode!r}")
+
+
+@dataclass
+class DecodeConfig:
+    """From agent boxes to detections: score threshold and per-class circle NMS."""
+
+    score_threshold: float = 0.1
+    # Centre-distance NMS radius per class, metres, in DETECTION_CLASSES order; 0 disables.
+    nms_radius: list[float] = field(default_factory=lambda: [4.0, 6.0, 8.0, 8.0, 6.0, 0.5, 1.0, 1.0, 0.5, 1.0])
+    max_detections: int = 200
+
+    def validate(self, where: str) -> None:
+        if not 0 <= self.score_threshold < 1:
+            raise ConfigError(f"{where}.score_threshold must lie in [0, 1)")
+        if len(self.nms_radius) != len(DETECTION_CLASSES) or min(self.nms_radius) < 0:
+            raise ConfigError(f"{where}.nms_radius: expected {len(DETECTION_CLASSES)} radii >= 0")
+        _positive(self.max_detections, f"{where}.max_detections")
+
+
+@dataclass
+class LossConfig:
+    """Loss weights (CenterPoint: focal heatmap + masked L1; the box head on agents)."""
+
+    heatmap: float = 1.0
+    regression: float = 0.25
+    # Per-term weights of the regression code (dx, dy, z, log w, log l, log h, sin, cos, vx, vy).
+    code_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2])
+    agent_class: float = 1.0
+    agent_box: float = 0.25
+
+    def validate(self, where: str) -> None:
+        if len(self.code_weights) != 10 or min(self.code_weights) < 0:
+            raise ConfigError(f"{where}.code_weights: expected 10 weights >= 0")
+        for name in ("heatmap", "regression", "agent_class", "agent_box"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{where}.{name} must be >= 0")
+
+
+@dataclass
+class EHopeConfig:
+    """The whole detector. ``EnhancedHOPE(config)`` builds everything from this."""
+
+    name: str = "ehope"
+    pillars: PillarConfig = field(default_factory=PillarConfig)
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    agents: AgentConfig = field(default_factory=AgentConfig)
+    interaction: InteractionConfig = field(default_factory=InteractionConfig)
+    routing: RoutingConfig = field(default_factory=RoutingConfig)
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def validate(self, source: str = "config") -> "EHopeConfig":
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if hasattr(value, "validate"):
+                value.validate(f"{source}: {f.name}")
+        nx, ny = self.pillars.grid_size
+        total = math.prod(self.backbone.strides)
+        if nx % total or ny % total:
+            raise ConfigError(f"{source}: the pillar grid {nx}x{ny} must be divisible by the backbone's "
+                              f"total stride {total}")
+        if self.backbone.out_stride > total:
+            raise ConfigError(f"{source}: backbone.out_stride={self.backbone.out_stride} exceeds the total stride {total}")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @property
+    def head_grid(self) -> tuple[int, int]:
+        """(nx, ny) cells of the head's output map."""
+        nx, ny = self.pillars.grid_size
+        return nx // self.backbone.out_stride, ny // self.backbone.out_stride
+
+    @property
+    def head_cell(self) -> tuple[float, float]:
+        """Head cell size in metres (x, y)."""
+        s = self.backbone.out_stride
+        return self.pillars.pillar_size[0] * s, self.pillars.pillar_size[1] * s
+
+
+def _positive(value, where: str) -> None:
+    if not isinstance(value, (int, float)) or value <= 0:
+        raise ConfigError(f"{where} must be a positive number, got {value!r}")
+
+
+def _convert(value, hint, where: str):
+    """Check/convert one YAML value against a type hint (the few kinds the tree uses)."""
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        return _build(hint, value, where)
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"{where}: unsupported type {hint}")  # not used by the tree
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if hint is dict or origin is dict:
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return dict(value)
+    if origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        (item,) = typing.get_args(hint)
+        return [_convert(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    raise ConfigError(f"{where}: unsupported type {hint}")
+
+
+def _build(cls, data: dict, where: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; expected some of {sorted(names)}")
+    kwargs = {k: _convert(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict, source: str = "config") -> EHopeConfig:
+    """Build and validate an ``EHopeConfig`` from a plain mapping (e.g. a checkpoint's JSON)."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level")
+    try:
+        config = _build(EHopeConfig, data, "")
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from None
+    return config.validate(source)
+
+
+def load_config(path) -> EHopeConfig:
+    """Read an ``EHopeConfig`` from a YAML file (see ``configs/``)."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path} is not valid YAML: {err}") from None
+    return config_from_dict(data or {}, str(path))

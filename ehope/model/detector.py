@@ -1,0 +1,326 @@
+"""Enhanced HOPE, assembled (paper Figure 2, DESIGN.md §1).
+
+    points ─► LID monitor + LIDRouter (Eq. 1) ─► route r ∈ {0 shallow, 1 medium, 2 deep}
+      └─► PillarEncoder ─► BEVBackbone(depth of r) ─► CenterHead ─► top-L agents
+            ─► interaction(route r: GHN (ℓ, k) of r, or a baseline) ─► [EpisodicMemory] ─► AgentBoxHead ─► boxes
+
+Routing at inference is hard: only the selected backbone prefix and the selected
+interaction depth run. In training there are two regimes (``soft_routing``):
+
+* soft (warm-up): the Eq. 1 weights mix the three paths. The backbone's paths are nested,
+  so one deep pass yields all three and they are mixed after every stage
+  (``BEVBackbone.forward_mixed``); the interaction module runs once per route and its
+  outputs are mixed with the same weights. Every path and the router's centres learn.
+* hard (after warm-up): each frame runs only its route's path; the path's output is
+  multiplied by the straight-through gate, whose forward value is 1, so the result is
+  unchanged but the router's centres receive the gradient of the selected path's weight
+  (Bengio et al. 2013, the paper's ref. 5).
+
+The trainer flips ``soft_routing`` and anneals ``router.beta``; nothing here keeps a step count.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ehope.errors import ConfigError
+from ehope.model.agents import AgentBoxHead, AgentEncoder, AgentOutput, Agents, agent_losses, agent_targets
+from ehope.model.backbone import BEVBackbone
+from ehope.model.config import NUM_ROUTES, EHopeConfig
+from ehope.model.decode import boxes_from_tensors
+from ehope.model.head import CenterHead, HeadOutput
+from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
+from ehope.model.pillars import PillarEncoder, Pillars
+from ehope.model.targets import build_targets
+from ehope.structures import Boxes, Frame
+
+
+@dataclass
+class Detections:
+    """The model's output for one frame."""
+
+    boxes: Boxes  # ego frame, with scores and velocities
+    route: int  # 0 shallow, 1 medium, 2 deep
+    d_hat: float  # LID estimate that chose the route (NaN when the routing mode does not use it)
+    agent_features: torch.Tensor  # (N, C) refined token of the agent behind each box (CPU)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage for this frame
+    route_weights: np.ndarray | None = None  # (3,) Eq. 1 weights (one-hot for static/random/explicit)
+
+
+@dataclass
+class ForwardOutput:
+    """Everything one batched forward pass produced (for losses, prediction and the memory)."""
+
+    head: HeadOutput
+    agents: Agents
+    refined: torch.Tensor  # (B, L, C) agent tokens after interaction (and memory, when used)
+    out: AgentOutput
+    pillars: Pillars
+    timings: dict[str, float]
+
+
+@dataclass
+class Routing:
+    """A batch's route decision plus the d̂ behind it."""
+
+    gate: torch.Tensor  # (B, 3) mixing weights (soft) or straight-through one-hot (hard)
+    weights: torch.Tensor  # (B, 3) Eq. 1 weights
+    index: torch.Tensor  # (B,) long
+    d_hat: np.ndarray  # (B,) float, NaN where not estimated
+    soft: bool  # mix all paths (True) or run only each frame's own path (False)
+
+
+class _NoInteraction(nn.Module):
+    """Identity used only while ``ehope.model.interaction`` is absent (kind "none" only)."""
+
+    def forward(self, features, positions, mask, route: int):
+        return features
+
+    def flops(self, num_agents: int, route: int) -> dict[str, int]:
+        return {}
+
+
+def build_interaction(config: EHopeConfig) -> nn.Module:
+    """The interaction module of ``config.interaction`` (``ehope.model.interaction.make_interaction``)."""
+    kind = config.interaction.kind
+    try:
+        from ehope.model.interaction import make_interaction
+
+        return make_interaction(kind, config.agents.dim, **config.interaction.options)
+    except ImportError:
+        if kind == "none":
+            return _NoInteraction()
+        raise ConfigError(f"interaction.kind={kind!r} needs ehope.model.interaction, which is not installed") from None
+    except TypeError as err:
+        raise ConfigError(f"interaction.options {config.interaction.options} do not fit {kind!r}: {err}") from None
+
+
+class EnhancedHOPE(nn.Module):
+    def __init__(self, config: EHopeConfig, device: str | torch.device = "cpu"):
+        super().__init__()
+        self.config = config.validate()
+        self.pillars = PillarEncoder(config.pillars)
+        self.backbone = BEVBackbone(config.pillars.channels, config.backbone)
+        self.head = CenterHead(self.backbone.out_channels, config.head)
+        self.agent_encoder = AgentEncoder(self.backbone.out_channels, config)
+        self.interaction = build_interaction(config)
+        self.box_head = AgentBoxHead(config)
+        self.monitor = None
+        self.router = None
+        if config.routing.mode == "lid":
+            from ehope.lid import LIDConfig, LIDMonitor, LIDRouter, RouterConfig
+
+            try:
+                self.monitor = LIDMonitor(LIDConfig(**config.routing.monitor))
+                self.router = LIDRouter(RouterConfig(**config.routing.router))
+            except TypeError as err:
+                raise ConfigError(f"routing.monitor/router: {err}") from None
+        self.memory = None  # an ehope.model.memory.EpisodicMemory, attached by the caller
+        self.soft_routing = False  # the trainer sets True during the warm-up
+        self._generator = torch.Generator().manual_seed(config.routing.seed)
+        self._d_hat_cache: dict[tuple[str, int], tuple[float, bool]] = {}
+        self._memory_scene: str | None = None
+        self.to(device)
+
+    @property
+    def device(self) -> torch.device:
+        return self.head.heatmap[-1].weight.device
+
+    # ------------------------------------------------------------------ routing
+    def _estimate_d_hat(self, frames: list[Frame], points: list[torch.Tensor]) -> tuple[np.ndarray, np.ndarray]:
+        """d̂ per frame from the LID monitor; cached per sample unless it reads the learned stem."""
+        stem_space = self.monitor.config.feature_space == "stem"
+        d_hat, valid = np.full(len(points), math.nan), np.zeros(len(points), bool)
+        for i, pts in enumerate(points):
+            token = frames[i].sample_token if frames is not None and i < len(frames) else ""
+            key = (token, int(pts.shape[0]))
+            if token and not stem_space and key in self._d_hat_cache:
+                d_hat[i], valid[i] = self._d_hat_cache[key]
+                continue
+            stem = self.pillars.embed(pts) if stem_space else None
+            est = self.monitor.estimate(pts.detach().cpu().numpy(), stem=stem)
+            d_hat[i], valid[i] = est.d_hat, est.valid
+            if token and not stem_space:
+                if len(self._d_hat_cache) > 100_000:
+                    self._d_hat_cache.clear()
+                self._d_hat_cache[key] = (est.d_hat, est.valid)
+        return d_hat, valid
+
+    def _routing(self, frames, points: list[torch.Tensor], route, hard: bool) -> Routing:
+        b, dev = len(points), self.device
+        nan = np.full(b, math.nan)
+        if route is not None:
+            if hasattr(route, "gate") and hasattr(route, "index"):  # a RouteDecision
+                return Routing(route.gate.to(dev), route.weights.to(dev), route.index.to(dev), nan, not hard)
+            route = torch.as_tensor(route, device=dev)
+            if route.is_floating_point() and route.ndim == 2:
+                if route.shape != (b, NUM_ROUTES):
+                    raise ValueError(f"route weights must be ({b}, 3), got {tuple(route.shape)}")
+                return Routing(route, route, route.argmax(dim=1), nan, True)
+            index = route.long().reshape(-1).expand(b) if route.numel() == 1 else route.long().reshape(-1)
+            if len(index) != b or index.min() < 0 or index.max() >= NUM_ROUTES:
+                raise ValueError(f"route must be an int in 0..2 or {b} of them, got {route.tolist()}")
+            one_hot = F.one_hot(index, NUM_ROUTES).float()
+            return Routing(one_hot, one_hot, index, nan, False)
+        mode = self.config.routing.mode
+        if mode == "static_deep":
+            index = torch.full((b,), NUM_ROUTES - 1, dtype=torch.long, device=dev)
+        elif mode == "random":
+            index = torch.randint(NUM_ROUTES, (b,), generator=self._generator).to(dev)
+        else:
+            d_hat, valid = self._estimate_d_hat(frames, points)
+            decision = self.router(torch.as_tensor(d_hat, dtype=torch.float32, device=dev),
+                                   torch.as_tensor(valid, device=dev), hard=hard)
+            return Routing(decision.gate, decision.weights, decision.index, d_hat, not hard)
+        one_hot = F.one_hot(index, NUM_ROUTES).float()
+        return Routing(one_hot, one_hot, index, nan, False)
+
+    def route_of(self, frames: list[Frame], hard: bool = True):
+        """``RouteDecision`` (ehope.lid) of frames under the configured routing mode."""
+        from ehope.lid import RouteDecision
+
+        points = [torch.as_tensor(np.asarray(f.points, np.float32), device=self.device) for f in frames]
+        r = self._routing(frames, points, None, hard)
+        fallback = torch.zeros(len(frames), dtype=torch.bool) if self.config.routing.mode != "lid" else \
+            torch.as_tensor(~np.isfinite(r.d_hat))
+        return RouteDecision(weights=r.weights, gate=r.gate, index=r.index, fallback=fallback)
+
+    # ------------------------------------------------------------------ forward
+    def _run_routed(self, fn, gate: torch.Tensor, index: torch.Tensor, soft: bool, batch_size: int, *args):
+        """Apply ``fn(route, rows, *args)`` per route group (hard) or mix all routes by ``gate`` (soft)."""
+        if soft:
+            out = None
+            for r in range(NUM_ROUTES):
+                y = fn(r, slice(None), *args)
+                w = gate[:, r].reshape(-1, *([1] * (y.ndim - 1))).to(y.dtype)
+                out = y * w if out is None else out + y * w
+            return out
+        pieces, order = [], []
+        for r in torch.unique(index).tolist():
+            rows = torch.nonzero(index == r).flatten()
+            y = fn(r, rows, *args)
+            pieces.append(y * gate[rows, r].reshape(-1, *([1] * (y.ndim - 1))).to(y.dtype))
+            order.append(rows)
+        order = torch.cat(order)
+        out = torch.cat(pieces)
+        return out[torch.argsort(order)] if len(pieces) > 1 else out
+
+    def forward_batch(self, points: list[torch.Tensor], routing: Routing) -> ForwardOutput:
+        """One batched pass up to the refined agents and their boxes (no loss, no decoding)."""
+        timings = {}
+        t = time.perf_counter()
+        bev, pillars = self.pillars(points)
+        timings["pillars"] = time.perf_counter() - t
+        t = time.perf_counter()
+        if routing.soft:
+            feat = self.backbone.forward_mixed(bev, routing.gate)
+        else:
+            feat = self._run_routed(lambda r, rows: self.backbone(bev[rows], r), routing.gate, routing.index,
+                                    False, len(points))
+        timings["backbone"] = time.perf_counter() - t
+        t = time.perf_counter()
+        head = self.head(feat)
+        agents = self.agent_encoder(feat, head)
+        timings["head"] = time.perf_counter() - t
+        t = time.perf_counter()
+        refined = self._run_routed(
+            lambda r, rows: self.interaction(agents.features[rows], agents.positions[rows], agents.mask[rows], r),
+            routing.gate, routing.index, routing.soft, len(points))
+        timings["interaction"] = time.perf_counter() - t
+        return ForwardOutput(head, agents, refined, None, pillars, timings)
+
+    def _finish(self, fwd: ForwardOutput) -> ForwardOutput:
+        t = time.perf_counter()
+        fwd.out = self.box_head(fwd.refined, fwd.agents)
+        fwd.timings["box_head"] = time.perf_counter() - t
+        return fwd
+
+    def training_loss(self, batch, route=None) -> dict[str, torch.Tensor]:
+        """CenterPoint losses on the head + the box head's losses on the agents; "loss" is the total.
+
+        ``batch`` is an ``ehope.data.FrameBatch``. ``route``: None (the configured routing,
+        soft while ``soft_routing``), an int or (B,) ints (fixed routes), (B, 3) mixing
+        weights, or a ``RouteDecision``.
+        """
+        points = [torch.as_tensor(p, dtype=torch.float32).to(self.device) for p in batch.points]
+        routing = self._routing(batch.frames, points, route, hard=not self.soft_routing)
+        fwd = self._finish(self.forward_batch(points, routing))
+        cfg = self.config
+        targets = build_targets(batch.boxes, cfg, self.device)
+        weights = torch.tensor(cfg.loss.code_weights, device=self.device)
+        losses = {
+            "heatmap": focal_heatmap_loss(fwd.head.heatmap, targets.heatmap),
+            "regression": masked_l1_loss(gather_cells(fwd.head.regression, targets.index), targets.code,
+                                         targets.mask, weights),
+        }
+        losses.update(agent_losses(fwd.out, fwd.agents, agent_targets(fwd.agents, batch.boxes, cfg), cfg))
+        l = cfg.loss
+        losses["loss"] = (l.heatmap * losses["heatmap"] + l.regression * losses["regression"]
+                          + l.agent_class * losses["agent_class"] + l.agent_box * losses["agent_box"])
+        return losses
+
+    # ------------------------------------------------------------------ inference
+    def _apply_memory(self, frames: list[Frame], fwd: ForwardOutput) -> None:
+        """Refine each frame's agent tokens with the episodic memory, in frame order (paper §3.4).
+
+        The memory is reset when the scene changes. ``noise`` is a point-cloud-only proxy for
+        sensor noise: the share of returns alone in their pillar (rain, fog and snow add
+        scattered single returns).
+        """
+        refined = fwd.refined.clone()
+        pillars = fwd.pillars
+        for i, frame in enumerate(frames):
+            if frame.scene_token != self._memory_scene:
+                self.memory.reset()
+                self._memory_scene = frame.scene_token
+            rows = pillars.batch == i
+            total = pillars.counts[rows].sum().clamp(min=1)
+            noise = float(pillars.counts[rows & (pillars.counts == 1)].sum() / total)
+            mask = fwd.agents.mask[i]
+            readout = self.memory(
+                tokens=refined[i][mask], positions=fwd.agents.positions[i][mask],
+                ego_to_global=torch.as_tensor(frame.ego_to_global, dtype=torch.float32, device=self.device),
+                timestamp=frame.timestamp * 1e-6, noise=noise)
+            refined[i, mask] = readout.tokens.to(refined.dtype)
+        fwd.refined = refined
+
+    @torch.no_grad()
+    def predict(self, frames: list[Frame], route: int | None = None) -> list[Detections]:
+        """Detections for frames (in order; with a memory attached they must be in scene order)."""
+        if len(frames) == 0:
+            return []
+        t0 = time.perf_counter()
+        points = [torch.as_tensor(np.asarray(f.points, np.float32), device=self.device) for f in frames]
+        routing = self._routing(frames, points, route, hard=True)
+        t_route = time.perf_counter() - t0
+        fwd = self.forward_batch(points, routing)
+        if self.memory is not None:
+            t = time.perf_counter()
+            self._apply_memory(frames, fwd)
+            fwd.timings["memory"] = time.perf_counter() - t
+        self._finish(fwd)
+        t = time.perf_counter()
+        probs = torch.sigmoid(fwd.out.logits)
+        score, label = probs.max(dim=-1)
+        results = []
+        for i in range(len(frames)):
+            boxes, idx = boxes_from_tensors(fwd.out.boxes[i], score[i], label[i], self.config, fwd.agents.mask[i])
+            results.append((boxes, fwd.refined[i, idx].detach().cpu()))
+        t_decode = (time.perf_counter() - t) / len(frames)
+        b = len(frames)
+        # Stages ran batched: each frame is charged an equal share (call with one frame for latency).
+        shared = {k: v / b for k, v in fwd.timings.items()}
+        shared["route"] = t_route / b
+        dets = []
+        for i, (boxes, feats) in enumerate(results):
+            timings = dict(shared, decode=t_decode)
+            timings["total"] = sum(timings.values())
+            dets.append(Detections(boxes, int(routing.index[i]), float(routing.d_hat[i]), feats, timings,
+                                   routing.weights[i].detach().cpu().numpy()))
+        return dets

@@ -1,0 +1,48 @@
+"""CenterPoint losses: focal loss on heatmaps (CenterNet's variant) and masked L1 on codes."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+    """Penalty-reduced pixel-wise focal loss (CenterNet, Zhou et al. 2019), mean over positives.
+
+    Cells where ``target == 1`` are positives; elsewhere the (1 - target)^beta factor
+    forgives predictions near a centre, where the Gaussian is high.
+    """
+    log_p = F.logsigmoid(logits)
+    log_1mp = F.logsigmoid(-logits)
+    p = log_p.exp()
+    pos = target.eq(1).to(logits.dtype)
+    pos_loss = -(log_p * (1 - p).pow(alpha) * pos).sum()
+    neg_loss = -(log_1mp * p.pow(alpha) * (1 - target).pow(beta) * (1 - pos)).sum()
+    return (pos_loss + neg_loss) / pos.sum().clamp(min=1.0)
+
+
+def masked_l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Sum of |pred - target| * weights over the slots in ``mask``, divided by their count.
+
+    pred, target: (..., D); mask: (...) bool; weights: (D,).
+    """
+    m = mask.to(pred.dtype).unsqueeze(-1)
+    loss = ((pred - target).abs() * m * weights).sum()
+    return loss / mask.sum().clamp(min=1).to(pred.dtype)
+
+
+def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0, normaliser=None) -> torch.Tensor:
+    """Binary focal loss (Lin et al. 2017) summed, divided by ``normaliser`` (default: #positives)."""
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    pt = p * target + (1 - p) * (1 - target)
+    loss = (ce * (1 - pt).pow(gamma)).sum()
+    if normaliser is None:
+        normaliser = target.sum()
+    return loss / torch.as_tensor(normaliser, dtype=logits.dtype).clamp(min=1.0)
+
+
+def gather_cells(feature: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """(B, D, H, W) map, (B, M) flat cell indices → (B, M, D)."""
+    b, d = feature.shape[:2]
+    flat = feature.reshape(b, d, -1)
+    return flat.gather(2, index.unsqueeze(1).expand(b, d, index.shape[1])).transpose(1, 2)
