@@ -19,6 +19,7 @@ from ehope.geometry import invert_transform, make_transform
 from ehope.structures import CLASS_INDEX, Boxes
 
 SWEEPS_PER_KEY = 5  # key frames at 2 Hz, LiDAR at 10 Hz
+SIZES = {"cat-vehicle.car": [1.9, 4.6, 1.7], "cat-vehicle.bus.rigid": [2.9, 11.0, 3.4], "cat-vehicle.bicycle": [0.6, 1.7, 1.3]}
 
 
 def _quat(yaw=0.0, pitch=0.0, roll=0.0) -> list[float]:
@@ -27,8 +28,16 @@ def _quat(yaw=0.0, pitch=0.0, roll=0.0) -> list[float]:
     return list(q.elements)
 
 
-def write_mini_layout(root, scenes=("scene-0061", "scene-0103"), keys=3, seed=0):
-    """A tiny dataroot laid out like nuScenes v1.0-mini (tables, samples/, sweeps/, maps/)."""
+DEFAULT_INSTANCES = (("vehicle.car", "vehicle.moving"), ("human.pedestrian.adult", "pedestrian.standing"),
+                     ("animal", None))
+
+
+def write_mini_layout(root, scenes=("scene-0061", "scene-0103"), keys=3, seed=0, instances=DEFAULT_INSTANCES):
+    """A tiny dataroot laid out like nuScenes v1.0-mini (tables, samples/, sweeps/, maps/).
+
+    ``instances``: (category name, attribute name or None) per object; object i starts at
+    global (410 + 3 i, 1105 - 2 i) and moves 2 m in x per key frame.
+    """
     rng = np.random.default_rng(seed)
     version = root / "v1.0-mini"
     for d in (version, root / "samples" / "LIDAR_TOP", root / "sweeps" / "LIDAR_TOP", root / "maps"):
@@ -36,10 +45,9 @@ def write_mini_layout(root, scenes=("scene-0061", "scene-0103"), keys=3, seed=0)
     Image.new("L", (8, 8)).save(root / "maps" / "map0.png")
     t = {name: [] for name in ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor",
                                "ego_pose", "log", "scene", "sample", "sample_data", "sample_annotation", "map")}
-    t["category"] = [{"token": f"cat-{n}", "name": n, "description": ""}
-                     for n in ("vehicle.car", "human.pedestrian.adult", "animal")]
+    t["category"] = [{"token": f"cat-{n}", "name": n, "description": ""} for n in sorted({c for c, _ in instances})]
     t["attribute"] = [{"token": f"attr-{n}", "name": n, "description": ""}
-                      for n in ("vehicle.moving", "pedestrian.standing")]
+                      for n in sorted({a for _, a in instances if a})]
     t["visibility"] = [{"token": "4", "level": "v80-100", "description": ""}]
     t["sensor"] = [{"token": "sensor-lidar", "channel": "LIDAR_TOP", "modality": "lidar"}]
     t["calibrated_sensor"] = [{"token": "cs-lidar", "sensor_token": "sensor-lidar",
@@ -48,9 +56,8 @@ def write_mini_layout(root, scenes=("scene-0061", "scene-0103"), keys=3, seed=0)
     t["log"] = [{"token": "log0", "logfile": "", "vehicle": "n015", "date_captured": "2018-07-24",
                  "location": "singapore-onenorth"}]
     t["map"] = [{"token": "map0", "log_tokens": ["log0"], "category": "semantic_prior", "filename": "maps/map0.png"}]
-    instances = [("inst-car", "cat-vehicle.car", "attr-vehicle.moving"),
-                 ("inst-ped", "cat-human.pedestrian.adult", "attr-pedestrian.standing"),
-                 ("inst-dog", "cat-animal", None)]
+    short = {"vehicle.car": "car", "human.pedestrian.adult": "ped", "animal": "dog"}
+    instances = [(f"inst-{short[c] if c in short else c.split('.')[1]}", f"cat-{c}", f"attr-{a}" if a else None) for c, a in instances]
     for s_idx, name in enumerate(scenes):
         scene_token = f"scene{s_idx}"
         t0 = 1_532_402_927_000_000 + s_idx * 100_000_000
@@ -83,12 +90,12 @@ def write_mini_layout(root, scenes=("scene-0061", "scene-0103"), keys=3, seed=0)
                 if prev_sd:
                     next(r for r in t["sample_data"] if r["token"] == prev_sd)["next"] = sd_token
                 prev_sd = sd_token
-            for i, (inst, _, attr) in enumerate(instances):
+            for i, (inst, cat, attr) in enumerate(instances):
                 ann_token = f"ann{s_idx}-{k}-{i}"
                 rec = {"token": ann_token, "sample_token": sample_tokens[k], "instance_token": inst,
                        "visibility_token": "4", "attribute_tokens": [attr] if attr else [],
                        "translation": [410.0 + 3 * i + 2.0 * k, 1105.0 - 2 * i + 0.5 * k, 0.8],
-                       "size": [1.9, 4.6, 1.7] if i == 0 else [0.7, 0.8, 1.8],
+                       "size": SIZES.get(cat, [0.7, 0.8, 1.8]),
                        "rotation": _quat(0.3 + 0.2 * i + 0.05 * k, 0.03, 0.0),
                        "prev": ann_prev[inst], "next": "", "num_lidar_pts": 10 + i + k, "num_radar_pts": 0}
                 if ann_prev[inst]:

@@ -1,0 +1,121 @@
+"""evaluate_detections: the devkit's DetectionEval on known predictions, and LT-mAP by hand."""
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from test_data_loader import write_mini_layout
+
+from ehope.data import NuScenesFrames
+from ehope.errors import DataError
+from ehope.eval.detection import (
+    VALID_ATTRIBUTES, default_attribute, evaluate_detections, format_report, write_nuscenes_results,
+)
+from ehope.io import OutputExistsError
+from ehope.structures import CLASS_INDEX, DETECTION_CLASSES, LONG_TAIL_CLASSES
+
+INSTANCES = (("vehicle.car", "vehicle.moving"), ("vehicle.bus.rigid", "vehicle.moving"),
+             ("vehicle.bicycle", "cycle.with_rider"), ("human.pedestrian.adult", "pedestrian.moving"))
+
+
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory):
+    root = write_mini_layout(tmp_path_factory.mktemp("evalmini"), keys=4, instances=INSTANCES)
+    frames = NuScenesFrames(root, "v1.0-mini", split="mini_val")
+    return root, frames
+
+
+def gt_detections(frames):
+    return ({f.sample_token: f.boxes for f in frames}, {f.sample_token: f.meta["attributes"] for f in frames})
+
+
+def test_ground_truth_as_predictions_scores_one(mini, tmp_path):
+    root, frames = mini
+    dets, attrs = gt_detections(frames)
+    report = evaluate_detections(root, "v1.0-mini", "mini_val", dets, tmp_path / "ev", nusc=frames.nusc,
+                                 attributes=attrs)
+    assert report.present_classes == ["car", "bus", "pedestrian", "bicycle"]  # devkit class order
+    for c in report.present_classes:
+        assert report.per_class_ap[c] == pytest.approx(1.0)
+        assert report.per_class_tp[c]["trans_err"] == pytest.approx(0.0, abs=1e-6)
+        assert report.per_class_tp[c]["attr_err"] == pytest.approx(0.0)
+    # The devkit averages over all 10 classes: absent ones count as AP 0.
+    assert report.map == pytest.approx(4 / 10)
+    assert report.map_present == pytest.approx(1.0) and report.nds_present == pytest.approx(1.0, abs=1e-3)
+    assert report.lt_classes == ["bus", "bicycle"] and report.lt_map == pytest.approx(1.0)
+    assert report.num_samples == 4 and report.num_gt_boxes == 16 == report.num_pred_boxes
+    written = json.loads((tmp_path / "ev" / "report.json").read_text())
+    assert written["lt_map"] == pytest.approx(1.0) and written["split"] == "mini_val"
+    assert (tmp_path / "ev" / "metrics_summary.json").is_file()
+    assert "LT-mAP 1.000" in format_report(report)
+
+
+def test_shifted_boxes_lose_the_tight_thresholds(mini, tmp_path):
+    """A 1.5 m shift matches at 2 m and 4 m but not at 0.5 m and 1 m: AP = 2/4, ATE = 1.5."""
+    root, frames = mini
+    dets, attrs = gt_detections(frames)
+    shifted = {t: replace(b, center=b.center + [1.5 * np.cos(0.4), 1.5 * np.sin(0.4), 0.0]) for t, b in dets.items()}
+    report = evaluate_detections(root, "v1.0-mini", "mini_val", shifted, tmp_path / "ev", nusc=frames.nusc,
+                                 attributes=attrs)
+    for c in report.present_classes:
+        assert report.per_class_ap[c] == pytest.approx(0.5)
+        assert report.per_class_tp[c]["trans_err"] == pytest.approx(1.5, abs=1e-3)  # ego pitch tilts the shift slightly
+    assert report.map_present == pytest.approx(0.5)
+
+
+def test_lt_map_is_the_mean_over_present_long_tail_classes(mini, tmp_path):
+    root, frames = mini
+    dets, attrs = gt_detections(frames)
+    bike = CLASS_INDEX["bicycle"]
+    # Bicycles shifted 1.5 m (AP 0.5), buses missed entirely (AP 0), cars exact (AP 1).
+    changed = {}
+    for t, b in dets.items():
+        center = b.center.copy()
+        center[b.label == bike] += [1.5, 0.0, 0.0]
+        keep = b.label != CLASS_INDEX["bus"]
+        changed[t] = replace(b, center=center).subset(keep)
+    attrs = {t: [a for a, k in zip(attrs[t], dets[t].label != CLASS_INDEX["bus"]) if k] for t in attrs}
+    report = evaluate_detections(root, "v1.0-mini", "mini_val", changed, tmp_path / "ev", nusc=frames.nusc,
+                                 attributes=attrs)
+    ap = report.per_class_ap
+    assert ap["bicycle"] == pytest.approx(0.5) and ap["bus"] == 0.0 and ap["car"] == pytest.approx(1.0)
+    assert report.lt_classes == [c for c in LONG_TAIL_CLASSES if c in ("bus", "bicycle")]
+    assert report.lt_map == pytest.approx((ap["bus"] + ap["bicycle"]) / 2) == pytest.approx(0.25)
+    assert report.map == pytest.approx(sum(ap.values()) / 10)
+    assert any("trailer" in n for n in report.notes)
+
+
+def test_result_file_conventions(mini, tmp_path):
+    root, frames = mini
+    dets, _ = gt_detections(frames)
+    first = frames.sample_tokens()[0]
+    payload = write_nuscenes_results(frames.nusc, "mini_val", {first: dets[first]}, tmp_path / "r.json")
+    assert set(payload["results"]) == set(frames.sample_tokens())  # every sample, even without detections
+    assert all(payload["results"][t] == [] for t in frames.sample_tokens()[1:])
+    ann = frames.nusc.get("sample_annotation", frames.nusc.get("sample", first)["anns"][0])
+    entry = payload["results"][first][0]
+    assert type(entry["detection_score"]) is float
+    assert np.allclose(entry["translation"], ann["translation"], atol=1e-6)  # back in the global frame
+    v_global = frames.nusc.box_velocity(ann["token"])[:2]
+    assert np.allclose(entry["velocity"], v_global, atol=2e-2)  # global velocity (ego pitch drops vz)
+    for e in payload["results"][first]:
+        assert e["attribute_name"] in VALID_ATTRIBUTES[e["detection_name"]]
+    with pytest.raises(OutputExistsError):
+        write_nuscenes_results(frames.nusc, "mini_val", {}, tmp_path / "r.json")
+    with pytest.raises(DataError, match="not in split 'mini_val'"):
+        write_nuscenes_results(frames.nusc, "mini_val", {"nope": dets[first]}, tmp_path / "s.json")
+    with pytest.raises(DataError, match="attribute 'vehicle.moving' is not valid for class 'bicycle'"):
+        write_nuscenes_results(frames.nusc, "mini_val", {first: dets[first]}, tmp_path / "t.json",
+                               attributes={first: ["vehicle.moving"] * len(dets[first])})
+    bad = replace(dets[first], center=np.full_like(dets[first].center, np.nan))
+    with pytest.raises(DataError, match="non-finite translation"):
+        write_nuscenes_results(frames.nusc, "mini_val", {first: bad}, tmp_path / "u.json")
+    bad = replace(dets[first], label=np.full_like(dets[first].label, 10))
+    with pytest.raises(DataError, match="class index 10"):
+        write_nuscenes_results(frames.nusc, "mini_val", {first: bad}, tmp_path / "v.json")
+
+
+def test_default_attributes_are_valid_for_every_class():
+    for name in DETECTION_CLASSES:
+        for speed in (0.0, 5.0):
+            assert default_attribute(name, speed) in VALID_ATTRIBUTES[name]
