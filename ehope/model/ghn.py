@@ -1,0 +1,411 @@
+"""Grassmannian hypergraph network over detected agents (paper §3.2–3.3, Eq. 2–3).
+
+Each agent i carries a subspace S_i ∈ Gr(k, R^n) with orthonormal basis U_i ∈ R^{n×k}.
+Per round t (ℓ rounds):
+
+    M_e   = (1/|e|) Σ_{j∈e} φ(U_j),       φ(U) = (A_t U)(A_t U)ᵀ                      (Eq. 2)
+    Ū_i   = U_i + η_t Σ_{e∋i} ψ(M_e, U_i), ψ(M, U) = (I − UUᵀ) M U                      (Eq. 3)
+    U_i  ← qr(Ū_i)                         (retraction, diag(R) > 0)
+
+Why these φ, ψ: φ(U) depends on the subspace only (φ(UR) = φ(U) for orthogonal R), so M_e
+is a learnable (A_t-warped) mean of the members' projectors, a point-free "hyperedge
+subspace". ψ is the Riemannian gradient on Gr(k, n) of ½·tr(UᵀM_eU): each round moves S_i
+toward the dominant subspace of its hyperedge, and ψ(M, UR) = ψ(M, U)R keeps the update
+basis-equivariant. ψ lies in the tangent space (UᵀΨ = 0), which makes the Cholesky-QR
+retraction exact and stable (see layers/grassmann.py).
+
+Factored messages: with W_j = A_t U_j and W_e = [W_j]_{j∈e} ∈ R^{n×|e|k}, M_e = W_eW_eᵀ/|e|.
+M_e·U_i for all members costs 4n(|e|k)² flops per hyperedge in factored form
+(W_e(W_eᵀU_e)) and 4n²|e|k in projector form (forming M_e); the cheaper one is used per
+hyperedge size (factored iff |e|·k < n) and counted.
+
+Routes: route r selects (ℓ, k) from ``GHNConfig.routes``. Weight sharing: the input map is
+one (k_max, n, C) tensor whose first k columns serve route k (k-column truncation); round t
+uses the same A_t on every route that runs ≥ t+1 rounds; the probes of the read-out are
+shared; the step sizes η_{r,t} and the last read-out linear are per route (the read-out
+statistics scale with k). A forward on route r touches only rounds 0..ℓ_r−1, the first k_r
+columns and read-out r.
+
+Read-out: r_p(U) = ‖U_iᵀ q_p‖² for P learnable probes q_p ∈ R^n (invariant to the basis of
+S_i); the feature update is Linear_r((n/k)·(r(U^{(ℓ)}) − r(U^{(0)}))), added to the input (residual):
+the module is the identity when message passing leaves the subspaces where they started.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from ehope.errors import ConfigError
+from ehope.model.interaction import check_inputs
+from ehope.model.layers.grassmann import (
+    cholesky_qr,
+    cholesky_qr_flops,
+    householder_qr_flops,
+    qr_retraction,
+)
+from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors
+
+
+@dataclass
+class GHNConfig:
+    """Configuration of the Grassmannian hypergraph network and its ablations."""
+
+    dim: int = 128  # agent feature width C
+    n: int = 64  # ambient dimension of Gr(k, R^n)
+    routes: tuple[tuple[int, int], ...] = ((2, 8), (4, 16), (6, 32))  # (ℓ, k) per route
+    eps_s: float = 8.0  # spatial radius ε_s (m): hyperedge diameter / pairwise radius
+    h_max: int = 8  # most members of a hyperedge (pairwise: most neighbours + self)
+    overlap_ratio: float = 1.0  # Grassmann test: join when overlap ≥ ratio·k/n (k/n = chance)
+    grassmann_passes: int = 2  # anchors tried per cell before an agent becomes a singleton
+    shift_grid: bool = True  # shift the grid by half a cell on odd rounds
+    probes: int = 64  # read-out probes P
+    eta_init: float = 0.5  # initial step size η
+    retraction: str = "cholesky"  # "cholesky" (Cholesky-QR, same Q) or "qr" (Householder)
+    edges: str = "hyper"  # "hyper" (Eq. 2–3) or "pairwise" (radius graph, ablation d)
+
+    def __post_init__(self) -> None:
+        if self.dim <= 0 or self.n <= 0 or self.probes <= 0 or self.h_max < 1:
+            raise ConfigError(f"GHNConfig: dim, n, probes must be > 0 and h_max ≥ 1, got {self}")
+        if not self.routes or any(l < 1 or not 1 <= k <= self.n for l, k in self.routes):
+            raise ConfigError(f"GHNConfig.routes must be (ℓ ≥ 1, 1 ≤ k ≤ n={self.n}) pairs, got {self.routes}")
+        if self.eps_s <= 0:
+            raise ConfigError(f"GHNConfig.eps_s must be > 0 metres, got {self.eps_s}")
+        if self.retraction not in ("cholesky", "qr"):
+            raise ConfigError(f"GHNConfig.retraction must be 'cholesky' or 'qr', got {self.retraction!r}")
+        if self.edges not in ("hyper", "pairwise"):
+            raise ConfigError(f"GHNConfig.edges must be 'hyper' or 'pairwise', got {self.edges!r}")
+        self.routes = tuple((int(l), int(k)) for l, k in self.routes)
+
+    @property
+    def max_rounds(self) -> int:
+        return max(l for l, _ in self.routes)
+
+    @property
+    def max_k(self) -> int:
+        return max(k for _, k in self.routes)
+
+
+@dataclass
+class InteractionStats:
+    """What the last forward did: per-round hyperedge size histograms and the FLOPs
+    counted from them (exact for that input, not the analytic bound)."""
+
+    route: int
+    agents: int
+    sizes: list[dict[int, int]] = field(default_factory=list)  # per round: {size m: count}
+    flops: dict[str, int] = field(default_factory=dict)
+
+
+def _add(tally: dict[str, int], key: str, value: int) -> None:
+    tally[key] = tally.get(key, 0) + int(value)
+
+
+def message_flops(n: int, k: int, m: int, edges: int) -> tuple[int, str]:
+    """FLOPs of M_e·U_i for all members of ``edges`` hyperedges of size m, and the form used."""
+    width = m * k
+    if width < n:
+        return 4 * n * width * width * edges, "factored"
+    return 4 * n * n * width * edges, "projector"
+
+
+def _finish(tally: dict[str, int]) -> dict[str, int]:
+    tally["total"] = sum(v for key, v in tally.items() if key != "total")
+    return tally
+
+
+class GrassmannRound(nn.Module):
+    """One round of Eq. 2–3 with its own A_t (shared by every route that runs round t)."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        # Start near the identity: φ(U) ≈ UUᵀ, M_e ≈ the members' mean projector.
+        self.A = nn.Parameter(torch.eye(n) + torch.randn(n, n) / (8.0 * math.sqrt(n)))
+
+    def hyperedge_messages(self, u: torch.Tensor, w: torch.Tensor, edges: Hyperedges, tally: dict[str, int]) -> torch.Tensor:
+        """Σ_{e∋i} M_e U_i for every agent (each agent is in one hyperedge per round)."""
+        n_agents, n, k = u.shape
+        pieces, rows = [], []
+        for m, members in edges.buckets():
+            count = members.shape[0]
+            # (E_m, n, m·k): the members' bases side by side.
+            w_e = w[members].permute(0, 2, 1, 3).reshape(count, n, m * k)
+            u_e = u[members].permute(0, 2, 1, 3).reshape(count, n, m * k)
+            flops, form = message_flops(n, k, m, count)
+            if form == "factored":
+                y_e = w_e @ (w_e.transpose(1, 2) @ u_e)
+            else:
+                y_e = (w_e @ w_e.transpose(1, 2)) @ u_e
+            _add(tally, "message", flops)
+            pieces.append(y_e.reshape(count, n, m, k).permute(0, 2, 1, 3).reshape(count * m, n, k) / m)
+            _add(tally, "scale", count * m * n * k)
+            rows.append(members.reshape(-1))
+        inverse = torch.empty(n_agents, dtype=torch.long, device=u.device)
+        inverse[torch.cat(rows)] = torch.arange(n_agents, device=u.device)
+        return torch.cat(pieces)[inverse]
+
+    def pairwise_messages(self, u: torch.Tensor, w: torch.Tensor, neighbors: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
+        """Mean over {i} ∪ N(i) of φ(U_j)U_i = W_j(W_jᵀU_i): one message per edge (ablation d)."""
+        n_agents, n, k = u.shape
+        table = torch.cat([torch.arange(n_agents, device=u.device).unsqueeze(1), neighbors], dim=1)
+        valid = table >= 0
+        width = table.shape[1]
+        w_nb = (w[table.clamp_min(0)] * valid[:, :, None, None].to(w.dtype)).permute(0, 2, 1, 3).reshape(n_agents, n, width * k)
+        y = w_nb @ (w_nb.transpose(1, 2) @ u)
+        _add(tally, "message", 4 * n * width * k * k * n_agents)
+        _add(tally, "scale", n * k * n_agents)
+        return y / valid.sum(dim=1).to(u.dtype)[:, None, None]
+
+    def forward(self, u, graph, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
+        n_agents, n, k = u.shape
+        w = self.A @ u  # φ's factor W_j = A_t U_j
+        _add(tally, "phi", 2 * n * n * k * n_agents)
+        if isinstance(graph, Hyperedges):
+            y = self.hyperedge_messages(u, w, graph, tally)
+        else:
+            y = self.pairwise_messages(u, w, graph, tally)
+        psi = y - u @ (u.transpose(1, 2) @ y)  # tangent projection (I − UUᵀ)·M_e·U
+        _add(tally, "tangent", (4 * n * k * k + n * k) * n_agents)
+        u_bar = u + eta * psi
+        _add(tally, "update", 2 * n * k * n_agents)
+        if retraction == "cholesky":
+            _add(tally, "retraction", cholesky_qr_flops(n, k) * n_agents)
+            return cholesky_qr(u_bar)
+        _add(tally, "retraction", householder_qr_flops(n, k) * n_agents)
+        return qr_retraction(u_bar)
+
+
+class _AgentEmbedding(nn.Module):
+    """Features (N, C) → raw bases (N, n, k): the first k of k_max shared columns."""
+
+    def __init__(self, dim: int, n: int, max_k: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(max_k, n, dim) / math.sqrt(dim))
+        # A random full-rank offset keeps the map full rank even for all-zero features.
+        self.bias = nn.Parameter(torch.randn(max_k, n) / math.sqrt(n))
+
+    def forward(self, x: torch.Tensor, k: int, tally: dict[str, int]) -> torch.Tensor:
+        _, n, dim = self.weight.shape
+        z = x @ self.weight[:k].reshape(k * n, dim).t() + self.bias[:k].reshape(k * n)
+        _add(tally, "embed", (2 * dim * n * k + n * k) * x.shape[0])
+        return z.reshape(-1, k, n).transpose(1, 2)
+
+
+class _Flattened:
+    """The real (unmasked) agents of a (B, L) batch as one list with frame ids."""
+
+    def __init__(self, features, positions, mask):
+        b, l, c = features.shape
+        self.shape = (b, l, c)
+        self.index = mask.reshape(-1).nonzero().squeeze(1)
+        self.x = features.reshape(b * l, c)[self.index]
+        self.pos = positions.reshape(b * l, 2)[self.index].to(features.dtype)
+        self.frame = torch.div(self.index, l, rounding_mode="floor")
+
+    def scatter_residual(self, features, delta):
+        b, l, c = self.shape
+        full = torch.zeros(b * l, c, dtype=delta.dtype, device=delta.device).index_copy(0, self.index, delta)
+        return features + full.reshape(b, l, c)
+
+
+class GrassmannHypergraphNet(nn.Module):
+    """Eq. 2–3 message passing on Gr(k, R^n) over hyperedges of nearby, similar agents."""
+
+    def __init__(self, config: GHNConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        self.embed = _AgentEmbedding(c.dim, c.n, c.max_k)
+        self.rounds = nn.ModuleList(GrassmannRound(c.n) for _ in range(c.max_rounds))
+        self.log_eta = nn.Parameter(torch.full((len(c.routes), c.max_rounds), math.log(c.eta_init)))
+        self.probes = nn.Parameter(torch.randn(c.probes, c.n) / math.sqrt(c.n))
+        self.readout = nn.ModuleList(nn.Linear(c.probes, c.dim, bias=False) for _ in c.routes)
+        self.last_stats: InteractionStats | None = None
+
+    def _graph(self, u, agents: _Flattened, t: int, k: int, neighbors):
+        c = self.config
+        if c.edges == "pairwise":
+            return neighbors
+        side = c.eps_s / math.sqrt(2.0)
+        offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
+        with torch.no_grad():
+            return build_hyperedges(agents.pos, agents.frame, c.eps_s, c.h_max, offset=offset,
+                                    bases=u.detach(), min_overlap=c.overlap_ratio * k / c.n,
+                                    passes=c.grassmann_passes)
+
+    def _probe_energy(self, u: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
+        """r_p = ‖Uᵀq_p‖²: how much of probe p lies in the agent's subspace."""
+        p, n = self.probes.shape
+        k = u.shape[-1]
+        _add(tally, "readout", (2 * p * n * k + 2 * p * k) * u.shape[0])
+        return (self.probes @ u).square().sum(dim=-1)
+
+    def forward(self, features: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, route: int) -> torch.Tensor:
+        c = self.config
+        check_inputs(features, positions, mask, route, len(c.routes))
+        if features.shape[-1] != c.dim:
+            raise ValueError(f"features have width {features.shape[-1]}, the GHN was built for dim={c.dim}")
+        rounds, k = c.routes[route]
+        agents = _Flattened(features, positions, mask)
+        n_agents = agents.x.shape[0]
+        tally: dict[str, int] = {}
+        stats = InteractionStats(route=route, agents=n_agents)
+        if n_agents == 0:
+            self.last_stats = stats
+            return features
+        u = qr_retraction(self.embed(agents.x, k, tally))
+        _add(tally, "qr_init", householder_qr_flops(c.n, k) * n_agents)
+        u0 = u
+        neighbors = None
+        if c.edges == "pairwise":
+            neighbors = radius_neighbors(agents.pos, agents.frame, c.eps_s, c.h_max - 1)
+            # Compute only as many neighbour slots as the densest agent needs.
+            neighbors = neighbors[:, : int((neighbors >= 0).sum(dim=1).max())]
+        eta = self.log_eta[route].exp()
+        for t in range(rounds):
+            graph = self._graph(u, agents, t, k, neighbors)
+            if isinstance(graph, Hyperedges):
+                _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * graph.checked)
+                stats.sizes.append(graph.size_histogram())
+            else:
+                stats.sizes.append({int(graph.shape[1]) + 1: n_agents})
+            u = self.rounds[t](u, graph, eta[t], c.retraction, tally)
+        # × n/k: probe energies of a k-subspace are ≈ k/n of the probe's norm; rescaling
+        # gives every route an O(1) read-out at initialisation.
+        diff = (self._probe_energy(u, tally) - self._probe_energy(u0, tally)) * (c.n / k)
+        delta = self.readout[route](diff)
+        _add(tally, "readout", (2 * c.probes + 2 * c.probes * c.dim + c.dim) * n_agents)
+        stats.flops = _finish(tally)
+        self.last_stats = stats
+        return agents.scatter_residual(features, delta)
+
+    def flops(self, num_agents: int, route: int, members: int | None = None) -> dict[str, int]:
+        """Analytic FLOPs of one forward on ``num_agents`` real agents.
+
+        Assumes every hyperedge has ``members`` members (default ``h_max``, the worst case
+        under bounded density; the last one takes the remainder) and every non-anchor passes
+        the Grassmann test at the first anchor. For the pairwise variant, every agent has
+        h_max − 1 neighbours. Matmuls count 2 FLOPs per multiply-add; QR, Cholesky and the
+        triangular solve use the textbook counts in layers/grassmann.py; index/gather ops
+        move data and count 0.
+        """
+        c = self.config
+        if not 0 <= route < len(c.routes):
+            raise ConfigError(f"route must be in [0, {len(c.routes)}), got {route!r}")
+        rounds, k = c.routes[route]
+        n, big_n = c.n, int(num_agents)
+        m = c.h_max if members is None else int(members)
+        if m < 1:
+            raise ConfigError(f"members must be ≥ 1, got {m}")
+        tally: dict[str, int] = {}
+        if big_n == 0:
+            return _finish(tally)
+        _add(tally, "embed", (2 * c.dim * n * k + n * k) * big_n)
+        _add(tally, "qr_init", householder_qr_flops(n, k) * big_n)
+        full, rest = divmod(big_n, m)
+        hist = {m: full} if full else {}
+        if rest:
+            hist[rest] = hist.get(rest, 0) + 1
+        edges = sum(hist.values())
+        retraction = cholesky_qr_flops(n, k) if c.retraction == "cholesky" else householder_qr_flops(n, k)
+        for _ in range(rounds):
+            _add(tally, "phi", 2 * n * n * k * big_n)
+            if c.edges == "hyper":
+                _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))
+                for size, count in hist.items():
+                    _add(tally, "message", message_flops(n, k, size, count)[0])
+                _add(tally, "scale", n * k * big_n)
+            else:
+                _add(tally, "message", 4 * n * c.h_max * k * k * big_n)
+                _add(tally, "scale", n * k * big_n)
+            _add(tally, "tangent", (4 * n * k * k + n * k) * big_n)
+            _add(tally, "update", 2 * n * k * big_n)
+            _add(tally, "retraction", retraction * big_n)
+        _add(tally, "readout", (2 * (2 * c.probes * n * k + 2 * c.probes * k) + 2 * c.probes + 2 * c.probes * c.dim + c.dim) * big_n)
+        return _finish(tally)
+
+
+class EuclideanHypergraphNet(nn.Module):
+    """Ablation (c), "w/o Grassmann": the same hyperedges and rounds, but agent i carries an
+    unconstrained X_i ∈ R^{n×k} (a vector of n·k numbers) instead of a subspace.
+
+        M_e = (1/|e|) Σ_{j∈e} A_t X_j,   X_i ← norm(X_i + η_t (M_e − X_i))
+
+    ``norm`` rescales X_i to unit RMS (the Euclidean stand-in for the retraction). Hyperedges
+    are spatial only (there is no Grassmann distance between vectors to test). The read-out
+    is a per-route linear map of vec(X^{(ℓ)} − X^{(0)}).
+    """
+
+    def __init__(self, config: GHNConfig):
+        super().__init__()
+        self.config = config
+        c = config
+        self.embed = _AgentEmbedding(c.dim, c.n, c.max_k)
+        self.A = nn.ParameterList(nn.Parameter(torch.eye(c.n) + torch.randn(c.n, c.n) / (8.0 * math.sqrt(c.n)))
+                                  for _ in range(c.max_rounds))
+        self.log_eta = nn.Parameter(torch.full((len(c.routes), c.max_rounds), math.log(c.eta_init)))
+        self.readout = nn.ModuleList(nn.Linear(c.n * k, c.dim, bias=False) for _, k in c.routes)
+        self.last_stats: InteractionStats | None = None
+
+    @staticmethod
+    def _normalise(x: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
+        _add(tally, "norm", 4 * x[0].numel() * x.shape[0])
+        return x * torch.rsqrt(x.square().mean(dim=(1, 2), keepdim=True) + 1e-6)
+
+    def forward(self, features: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, route: int) -> torch.Tensor:
+        c = self.config
+        check_inputs(features, positions, mask, route, len(c.routes))
+        if features.shape[-1] != c.dim:
+            raise ValueError(f"features have width {features.shape[-1]}, the network was built for dim={c.dim}")
+        rounds, k = c.routes[route]
+        agents = _Flattened(features, positions, mask)
+        n_agents, n = agents.x.shape[0], c.n
+        tally: dict[str, int] = {}
+        stats = InteractionStats(route=route, agents=n_agents)
+        if n_agents == 0:
+            self.last_stats = stats
+            return features
+        x = self._normalise(self.embed(agents.x, k, tally), tally)
+        x0 = x
+        side = c.eps_s / math.sqrt(2.0)
+        eta = self.log_eta[route].exp()
+        for t in range(rounds):
+            offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
+            with torch.no_grad():
+                edges = build_hyperedges(agents.pos, agents.frame, c.eps_s, c.h_max, offset=offset)
+            stats.sizes.append(edges.size_histogram())
+            w = self.A[t] @ x
+            _add(tally, "phi", 2 * n * n * k * n_agents)
+            mean = torch.zeros(edges.num_edges, n, k, dtype=x.dtype, device=x.device).index_add(0, edges.edge_of, w)
+            mean = mean / edges.sizes.to(x.dtype)[:, None, None]
+            _add(tally, "mean", n * k * (n_agents + edges.num_edges))
+            x = self._normalise(x + eta[t] * (mean[edges.edge_of] - x), tally)
+            _add(tally, "update", 3 * n * k * n_agents)
+        delta = self.readout[route]((x - x0).reshape(n_agents, n * k))
+        _add(tally, "readout", (n * k + 2 * n * k * c.dim + c.dim) * n_agents)
+        stats.flops = _finish(tally)
+        self.last_stats = stats
+        return agents.scatter_residual(features, delta)
+
+    def flops(self, num_agents: int, route: int, members: int | None = None) -> dict[str, int]:
+        """Analytic FLOPs (all hyperedges with ``members`` members, default h_max)."""
+        c = self.config
+        if not 0 <= route < len(c.routes):
+            raise ConfigError(f"route must be in [0, {len(c.routes)}), got {route!r}")
+        rounds, k = c.routes[route]
+        n, big_n = c.n, int(num_agents)
+        m = c.h_max if members is None else int(members)
+        edges = -(-big_n // m)
+        tally: dict[str, int] = {}
+        if big_n == 0:
+            return _finish(tally)
+        _add(tally, "embed", (2 * c.dim * n * k + n * k) * big_n)
+        _add(tally, "norm", 4 * n * k * big_n * (rounds + 1))
+        for _ in range(rounds):
+            _add(tally, "phi", 2 * n * n * k * big_n)
+            _add(tally, "mean", n * k * (big_n + edges))
+            _add(tally, "update", 3 * n * k * big_n)
+        _add(tally, "readout", (n * k + 2 * n * k * c.dim + c.dim) * big_n)
+        return _finish(tally)

@@ -1,0 +1,74 @@
+"""Grassmann-manifold primitives for the hypergraph network (paper §3.2).
+
+A point of Gr(k, R^n) is stored as an orthonormal basis U ∈ R^{n×k} (UᵀU = I); two bases
+span the same point when U' = U·R for an orthogonal R. Everything here works on batches
+``(..., n, k)``.
+
+Retraction. The paper retracts with a QR decomposition. Householder QR (``qr_retraction``)
+is used for the first orthonormalisation of a raw, possibly ill-conditioned map of the
+features. Inside the message-passing rounds the update is Ū = U + η·Ψ with Ψ in the
+tangent space at U (UᵀΨ = 0), so ŪᵀŪ = I + η²ΨᵀΨ has every eigenvalue ≥ 1: Cholesky-QR
+(``cholesky_qr``: R = chol(ŪᵀŪ), Q = Ū R⁻¹) is then numerically safe and returns exactly
+the Q factor of QR with a positive diagonal of R, i.e. the same basis as Householder QR with
+the sign fix (tested in tests/test_ghn.py; which one is faster is measured by
+``ehope bench scaling``).
+"""
+from __future__ import annotations
+
+import torch
+
+
+def qr_retraction(x: torch.Tensor) -> torch.Tensor:
+    """Householder QR with the sign fix: the unique Q with diag(R) > 0 (for full-rank x)."""
+    q, r = torch.linalg.qr(x, mode="reduced")
+    # sign(0) would zero a column; treat it as +1 so Q stays orthonormal.
+    sign = torch.where(torch.diagonal(r, dim1=-2, dim2=-1) < 0, -1.0, 1.0).to(x.dtype)
+    return q * sign.unsqueeze(-2)
+
+
+def cholesky_qr(x: torch.Tensor) -> torch.Tensor:
+    """Q factor of x = QR with diag(R) > 0 via R = chol(xᵀx). Safe when xᵀx is well conditioned.
+
+    Falls back to Householder QR for the (rare) batch where the Cholesky factorisation fails,
+    so the result is always an orthonormal basis of span(x).
+    """
+    gram = x.transpose(-2, -1) @ x
+    r, info = torch.linalg.cholesky_ex(gram, upper=True)
+    if bool((info != 0).any()):
+        return qr_retraction(x)
+    return torch.linalg.solve_triangular(r, x, upper=True, left=False)
+
+
+def orthonormality_error(u: torch.Tensor) -> torch.Tensor:
+    """max over the batch of ‖UᵀU − I‖_F."""
+    k = u.shape[-1]
+    eye = torch.eye(k, dtype=u.dtype, device=u.device)
+    err = torch.linalg.matrix_norm(u.transpose(-2, -1) @ u - eye)
+    return err.max() if err.numel() else torch.zeros((), dtype=u.dtype, device=u.device)
+
+
+def subspace_overlap(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """‖UᵀV‖²_F / k ∈ [0, 1]: 1 for the same subspace, k/n on average for random ones.
+
+    The normalised projection distance is d_p(U, V)² = 1 − overlap
+    (d_p = ‖UUᵀ − VVᵀ‖_F / √(2k)).
+    """
+    k = u.shape[-1]
+    return (u.transpose(-2, -1) @ v).square().sum(dim=(-2, -1)) / k
+
+
+def projection_distance(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Normalised projection (chordal) distance √(1 − ‖UᵀV‖²_F / k) ∈ [0, 1]."""
+    return (1.0 - subspace_overlap(u, v)).clamp_min(0.0).sqrt()
+
+
+def householder_qr_flops(n: int, k: int) -> int:
+    """Householder QR of an n×k matrix with the explicit thin Q (Golub & Van Loan 5.2):
+    2nk² − (2/3)k³ for R plus the same again to accumulate Q, i.e. 4nk² − (4/3)k³."""
+    return 4 * n * k * k - (4 * k ** 3) // 3
+
+
+def cholesky_qr_flops(n: int, k: int) -> int:
+    """Gram xᵀx (2nk², as the batched matmul computes it), Cholesky (k³/3), and the
+    triangular solve Q = x R⁻¹ (nk²)."""
+    return 2 * n * k * k + k ** 3 // 3 + n * k * k

@@ -1,0 +1,170 @@
+"""Hyperedges over agents in O(L) per frame (paper §3.2, Proposition 3.1).
+
+A hyperedge is a group of agents that are (a) spatially close: all members lie in one cell
+of a square grid of side ε_s/√2, so any two members are at most ε_s apart; (b) close on the
+Grassmannian: every member's subspace overlaps the hyperedge's anchor (the member nearest
+the cell corner) by at least ``min_overlap`` (overlap = ‖U_aᵀU_i‖²_F/k = 1 − d_p²); and
+(c) bounded: at most ``h_max`` members (larger groups are cut into chunks, nearest the
+corner first). Agents that fail the Grassmann test against ``passes`` successive anchors of
+their cell become singleton hyperedges.
+
+The hypergraph is a partition, so every agent is in exactly one hyperedge per round; the
+grid is shifted by half a cell on odd rounds (as Swin shifts windows) so information crosses
+cell borders over rounds. Cost: a grid hash (``torch.unique`` on integer cell coordinates,
+i.e. a sort) plus one k×k overlap per checked agent; no L×L matrix or mask is ever formed.
+
+``radius_neighbors`` builds the pairwise baseline's graph (the ``max_neighbors`` nearest
+agents within ε_s) with scipy's cKDTree, also without any L×L object.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ehope.model.layers.grassmann import subspace_overlap
+
+
+@dataclass
+class Hyperedges:
+    """A partition of ``num_agents`` agents into hyperedges.
+
+    ``order`` lists agent indices grouped by hyperedge (hyperedge e owns
+    ``order[starts[e] : starts[e] + sizes[e]]``); ``edge_of[i]`` is agent i's hyperedge;
+    ``checked`` counts the Grassmann overlaps computed (for FLOP accounting).
+    """
+
+    order: torch.Tensor
+    starts: torch.Tensor
+    sizes: torch.Tensor
+    edge_of: torch.Tensor
+    checked: int = 0
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.sizes.numel())
+
+    def buckets(self) -> list[tuple[int, torch.Tensor]]:
+        """[(m, members (E_m, m))] for every hyperedge size m present: equal-size batches
+        let the messages run as dense batched matmuls without padding."""
+        out = []
+        for m in torch.unique(self.sizes).tolist():
+            edges = (self.sizes == m).nonzero().squeeze(1)
+            slots = self.starts[edges].unsqueeze(1) + torch.arange(m, device=self.order.device)
+            out.append((int(m), self.order[slots]))
+        return out
+
+    def size_histogram(self) -> dict[int, int]:
+        sizes, counts = torch.unique(self.sizes, return_counts=True)
+        return {int(m): int(c) for m, c in zip(sizes.tolist(), counts.tolist())}
+
+
+def _group_starts(sorted_groups: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For a sorted group-id vector: (is_first flags, index of each element's group start)."""
+    first = torch.ones_like(sorted_groups, dtype=torch.bool)
+    first[1:] = sorted_groups[1:] != sorted_groups[:-1]
+    idx = torch.arange(sorted_groups.numel(), device=sorted_groups.device)
+    start = torch.cummax(torch.where(first, idx, torch.zeros_like(idx)), dim=0).values
+    return first, start
+
+
+def _sort_by(groups: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
+    """Permutation sorting by (group, key); ties in key keep input order."""
+    order = torch.argsort(key, stable=True)
+    return order[torch.argsort(groups[order], stable=True)]
+
+
+def build_hyperedges(
+    positions: torch.Tensor,
+    batch: torch.Tensor,
+    eps: float,
+    h_max: int,
+    offset: float = 0.0,
+    bases: torch.Tensor | None = None,
+    min_overlap: float | None = None,
+    passes: int = 2,
+) -> Hyperedges:
+    """Hyperedges of the agents with ``positions (N, 2)`` in frames ``batch (N,)``.
+
+    ``offset`` shifts the grid (metres, both axes). With ``bases (N, n, k)`` and
+    ``min_overlap`` the Grassmann criterion is applied; without, grouping is spatial only.
+    """
+    device = positions.device
+    n_agents = positions.shape[0]
+    if n_agents == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return Hyperedges(empty, empty, empty, empty)
+    side = eps / math.sqrt(2.0)
+    shifted = positions + offset
+    cell_xy = torch.floor(shifted / side)
+    # Order inside a cell: distance to the cell's corner (a function of position only, so
+    # the grouping does not depend on the order agents are listed in).
+    key = (shifted - cell_xy * side).norm(dim=1)
+    cells = torch.stack([batch.to(torch.long), cell_xy[:, 0].long(), cell_xy[:, 1].long()], dim=1)
+    group = torch.unique(cells, dim=0, return_inverse=True)[1]
+    num_groups = int(group.max()) + 1
+
+    checked = 0
+    if bases is not None and min_overlap is not None:
+        settled = torch.zeros(n_agents, dtype=torch.bool, device=device)
+        for _ in range(passes):
+            active = (~settled).nonzero().squeeze(1)
+            if active.numel() == 0:
+                break
+            local = _sort_by(group[active], key[active])
+            _, start = _group_starts(group[active][local])
+            anchor = torch.empty_like(active)
+            anchor[local] = active[local[start]]
+            is_anchor = anchor == active
+            settled[active[is_anchor]] = True
+            rest = active[~is_anchor]
+            if rest.numel() == 0:
+                break
+            checked += int(rest.numel())
+            join = subspace_overlap(bases[anchor[~is_anchor]], bases[rest]) >= min_overlap
+            settled[rest[join]] = True
+            # Those who fail form a new group per cell and get a fresh anchor next pass.
+            group[rest[~join]] += num_groups
+            num_groups *= 2
+        left = (~settled).nonzero().squeeze(1)
+        group[left] = num_groups + torch.arange(left.numel(), device=device)
+        group = torch.unique(group, return_inverse=True)[1]
+
+    order = _sort_by(group, key)
+    first, start = _group_starts(group[order])
+    rank = torch.arange(n_agents, device=device) - start
+    new_edge = first | (rank % h_max == 0)
+    edge_sorted = torch.cumsum(new_edge.long(), dim=0) - 1
+    num_edges = int(edge_sorted[-1]) + 1
+    edge_of = torch.empty(n_agents, dtype=torch.long, device=device)
+    edge_of[order] = edge_sorted
+    sizes = torch.bincount(edge_sorted, minlength=num_edges)
+    starts = torch.cumsum(sizes, dim=0) - sizes
+    return Hyperedges(order=order, starts=starts, sizes=sizes, edge_of=edge_of, checked=checked)
+
+
+def radius_neighbors(positions: torch.Tensor, batch: torch.Tensor, radius: float, max_neighbors: int) -> torch.Tensor:
+    """(N, max_neighbors) indices of each agent's nearest other agents within ``radius`` in
+    the same frame, nearest first, −1 where there are fewer. KD-tree per frame: O(N log N)."""
+    from scipy.spatial import cKDTree
+
+    pos = positions.detach().to("cpu", torch.float64).numpy()
+    frame = batch.detach().cpu().numpy()
+    out = np.full((pos.shape[0], max_neighbors), -1, dtype=np.int64)
+    if max_neighbors <= 0:
+        return torch.from_numpy(out).to(positions.device)
+    for b in np.unique(frame):
+        rows = np.nonzero(frame == b)[0]
+        count = rows.size
+        query_k = min(max_neighbors + 1, count)
+        _, idx = cKDTree(pos[rows]).query(pos[rows], k=query_k, distance_upper_bound=radius)
+        idx = idx.reshape(count, query_k)
+        keep = (idx < count) & (idx != np.arange(count)[:, None])
+        pick = np.argsort(~keep, axis=1, kind="stable")[:, :max_neighbors]
+        vals = np.take_along_axis(idx, pick, axis=1)
+        ok = np.take_along_axis(keep, pick, axis=1)
+        width = vals.shape[1]
+        out[rows, :width] = np.where(ok, rows[np.minimum(vals, count - 1)], -1)
+    return torch.from_numpy(out).to(positions.device)
