@@ -16,6 +16,7 @@ from ehope.io import OutputExistsError
 # (name, module, one-line purpose) — add a line here when a command works end to end.
 COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "ehope.bench.cli", "speed and memory benchmarks (medians, ratios, CSV and PNG)"),
+    ("flops", "ehope.model.flops", "analytic GFLOPs per frame, per route and per stage, of a model config"),
 ]
 
 
