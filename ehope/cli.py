@@ -17,6 +17,8 @@ from ehope.io import OutputExistsError
 COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "ehope.bench.cli", "speed and memory benchmarks (medians, ratios, CSV and PNG)"),
     ("flops", "ehope.model.flops", "analytic GFLOPs per frame, per route and per stage, of a model config"),
+    ("viz", "ehope.viz", "bird's-eye-view PNG of a frame (points, boxes by class, ids) or GIF of a scene"),
+    ("summary", "ehope.summary", "table of a dataroot: frames, points, objects per class, occlusion events"),
 ]
 
 

@@ -1,0 +1,193 @@
+"""What is in a dataroot: ``summarize_dataset`` and the ``ehope summary`` command.
+
+Per scene family (from the simulator's side table; real nuScenes has none, so everything is
+one group "all"): scenes, frames, LiDAR points per frame, annotated objects per detection
+class, and occlusion events (DESIGN.md §7: an object inside its class range, seen before
+and after ≥ 5.0 s with 0 LiDAR points; counted from the side table's occlusion intervals).
+
+Point counts are the records in each key frame's ``.pcd.bin`` (file size / 20 bytes), so
+the summary reads no point data and stays fast on large dataroots.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ehope.data.loader import LIDAR_CHANNEL, open_nuscenes, split_scene_names
+from ehope.data.points import RECORD_BYTES
+from ehope.io import atomic_write_json, atomic_write_text, check_writable
+from ehope.structures import DETECTION_CLASSES
+
+OCCLUSION_MIN_S = 5.0  # DESIGN.md §7
+ALL = "all"
+
+
+@dataclass
+class GroupSummary:
+    """One row of the summary table (a scene family, or every scene)."""
+
+    name: str
+    scenes: int
+    frames: int
+    points_mean: float
+    points_min: int
+    points_max: int
+    objects: dict[str, int]  # annotated boxes (object × frame) per detection class
+    instances: dict[str, int]  # distinct objects per detection class
+    occlusion_events: int | None  # None when there is no side table
+
+    @property
+    def total_objects(self) -> int:
+        return int(sum(self.objects.values()))
+
+
+@dataclass
+class DatasetSummary:
+    dataroot: str
+    version: str
+    split: str | None
+    groups: list[GroupSummary]  # families in first-seen order, then "all"
+    side_table: bool
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def to_markdown(self) -> str:
+        head = f"# Data set summary\n\n`{self.dataroot}` · version `{self.version}` · split `{self.split or 'all scenes'}`\n\n"
+        cols = ["family", "scenes", "frames", "points/frame (mean, min–max)", "objects", "occlusion events"]
+        rows = []
+        for g in self.groups:
+            occ = "n/a" if g.occlusion_events is None else str(g.occlusion_events)
+            pts = f"{g.points_mean:,.0f} ({g.points_min:,}–{g.points_max:,})" if g.frames else "–"
+            name = f"**{g.name}**" if g.name == ALL else g.name
+            rows.append([name, str(g.scenes), str(g.frames), pts, f"{g.total_objects:,}", occ])
+        text = head + _table(cols, rows)
+        cls_cols = ["family"] + [c for c in DETECTION_CLASSES]
+        cls_rows = [[g.name] + [f"{g.objects[c]:,} ({g.instances[c]})" for c in DETECTION_CLASSES] for g in self.groups]
+        text += "\n\nObjects per class: annotated boxes (distinct objects)\n\n" + _table(cls_cols, cls_rows)
+        if self.notes:
+            text += "\n\n" + "\n".join(f"- {n}" for n in self.notes)
+        return text + "\n"
+
+
+def _table(cols: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(c), *(len(r[i]) for r in rows)) if rows else len(c) for i, c in enumerate(cols)]
+    fmt = lambda cells: "| " + " | ".join(x.ljust(w) for x, w in zip(cells, widths)) + " |"  # noqa: E731
+    return "\n".join([fmt(cols), "|" + "|".join("-" * (w + 2) for w in widths) + "|", *(fmt(r) for r in rows)])
+
+
+def _side_info(dataroot: Path, scenes: list[str]):
+    """(family per scene name, occlusion events per scene name) from the side table, or None."""
+    try:
+        from ehope.data.side_table import load_side_table
+    except ImportError:
+        return None
+    if not any((dataroot / name).exists() for name in ("ehope_side_table.json", "side_table.json", "side_table")):
+        # Let the side-table module decide what its file is called; only skip the obvious absence.
+        pass
+    try:
+        table = load_side_table(dataroot)
+    except (FileNotFoundError, OSError):
+        return None
+    except Exception as err:  # a present but broken side table is a data error, not a silent "n/a"
+        from ehope.errors import DataError
+
+        if isinstance(err, DataError) and "not found" in str(err):
+            return None
+        raise
+    families = {name: table.scene_family(name) for name in scenes}
+    events = {name: table.occlusion_event_count(name, min_duration=OCCLUSION_MIN_S) for name in scenes}
+    return families, events
+
+
+def summarize_dataset(dataroot: str | os.PathLike, version: str = "v1.0-ehope", split: str | None = None,
+                      nusc=None) -> DatasetSummary:
+    """Count frames, points, objects and occlusion events per scene family."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    root = Path(dataroot)
+    nusc = nusc if nusc is not None else open_nuscenes(root, version)
+    scenes = split_scene_names(nusc, split)
+    side = _side_info(root, scenes)
+    notes = []
+    if side is None:
+        notes.append("no simulator side table: scene families and occlusion events are not available (n/a)")
+    family_of = side[0] if side else {name: ALL for name in scenes}
+
+    # Per scene: point counts per frame, boxes and instances per class.
+    per_scene = {}
+    for name in scenes:
+        scene = nusc.get("scene", nusc.field2token("scene", "name", name)[0])
+        points, objects, instances = [], dict.fromkeys(DETECTION_CLASSES, 0), {c: set() for c in DETECTION_CLASSES}
+        token = scene["first_sample_token"]
+        while token:
+            sample = nusc.get("sample", token)
+            sd = nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
+            path = root / sd["filename"]
+            points.append(path.stat().st_size // RECORD_BYTES if path.is_file() else 0)
+            for ann_token in sample["anns"]:
+                ann = nusc.get("sample_annotation", ann_token)
+                cls = category_to_detection_name(ann["category_name"])
+                if cls is not None:
+                    objects[cls] += 1
+                    instances[cls].add(ann["instance_token"])
+            token = sample["next"]
+        per_scene[name] = (points, objects, instances)
+    missing = sum(1 for p, _, _ in per_scene.values() for n in p if n == 0)
+    if missing:
+        notes.append(f"{missing} frame(s) have an empty or missing LiDAR file")
+
+    order = list(dict.fromkeys(family_of[name] for name in scenes))
+    groups = [_group(fam, [n for n in scenes if family_of[n] == fam], per_scene, side) for fam in order if fam != ALL]
+    groups.append(_group(ALL, scenes, per_scene, side))
+    return DatasetSummary(str(root), version, split, groups, side is not None, notes)
+
+
+def _group(name: str, scenes: list[str], per_scene: dict, side) -> GroupSummary:
+    points = np.array([n for s in scenes for n in per_scene[s][0]], dtype=np.int64)
+    objects = {c: int(sum(per_scene[s][1][c] for s in scenes)) for c in DETECTION_CLASSES}
+    instances = {c: len(set().union(*(per_scene[s][2][c] for s in scenes))) if scenes else 0 for c in DETECTION_CLASSES}
+    events = None if side is None else int(sum(side[1][s] for s in scenes))
+    return GroupSummary(
+        name=name, scenes=len(scenes), frames=len(points),
+        points_mean=float(points.mean()) if len(points) else 0.0,
+        points_min=int(points.min()) if len(points) else 0, points_max=int(points.max()) if len(points) else 0,
+        objects=objects, instances=instances, occlusion_events=events,
+    )
+
+
+def write_summary(summary: DatasetSummary, out_dir: str | os.PathLike, force: bool = False) -> tuple[Path, Path]:
+    """``summary.md`` and ``summary.json`` in ``out_dir`` (atomic; no overwrite without force)."""
+    out_dir = Path(out_dir)
+    md, js = out_dir / "summary.md", out_dir / "summary.json"
+    for p in (md, js):
+        check_writable(p, force)
+    atomic_write_text(md, summary.to_markdown())
+    atomic_write_json(js, summary.to_dict(), indent=2)
+    return md, js
+
+
+# --- the ``ehope summary`` command ---------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataroot", help="nuScenes-schema dataroot (real nuScenes or from 'ehope simulate')")
+    parser.add_argument("--version", default="v1.0-ehope", help="table folder inside DATAROOT (default: %(default)s)")
+    parser.add_argument("--split", default=None, help="summarise one split only (default: every scene)")
+    parser.add_argument("--out", default=None, help="also write summary.md and summary.json into this folder")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of the markdown table")
+    parser.add_argument("--force", action="store_true", help="overwrite summary files in --out")
+
+
+def run(args) -> int:
+    summary = summarize_dataset(args.dataroot, args.version, args.split)
+    print(json.dumps(summary.to_dict(), indent=2) if args.json else summary.to_markdown(), end="")
+    if args.out:
+        md, js = write_summary(summary, args.out, args.force)
+        print(f"\nwrote {md} and {js}")
+    return 0
