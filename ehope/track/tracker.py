@@ -1,0 +1,443 @@
+"""Multi-object tracking with object permanence (paper §3.4, §4.6; DESIGN.md §6-7).
+
+Three trackers share one interface and one motion model so the comparison is fair:
+
+* :class:`GreedyTracker` — CenterPoint-style, memoryless: detections are back-projected
+  with their own velocity and matched greedily (highest score first) to the tracks' last
+  positions within a per-class distance; an unmatched track is kept 3 frames for matching
+  and never reported unobserved.
+* :class:`KalmanTracker` — AB3DMOT-style: a constant-velocity Kalman filter per track,
+  Hungarian association on predicted centre distance per class, a *long* max age (3 s);
+  tracks are reported only in frames where they are matched.
+* :class:`HOPETracker` — the memory-aided tracker. Same filter and first association
+  stage, plus object permanence:
+
+  - a confirmed track that loses its detection becomes *held*: it stays alive, predicted
+    by its motion state, and is reported with ``held=True`` — while the points say the
+    object may be hidden. If rays pass *through* its predicted box to hit things behind
+    it (visible free space) for a few frames, the object is gone and the track ends. A
+    larger max age alone cannot tell "hidden" from "gone"; this test can;
+  - held tracks are re-identified in a second association stage whose gate grows with
+    the time held (the motion prediction gets less certain) and whose cost adds a shape
+    term and an *LTM recall* term: a Titans :class:`NeuralMemory` is written, through the
+    Eq. 4 gate, with the association "what the object looks like (class, size) → its
+    track code", and a new detection queries it. A detection that recalls the held
+    track's code is a better match than one that merely lands nearby;
+  - a :class:`RuleMonitor` with memory keeps the work-zone rules.
+
+All state is in the global frame; detections arrive and tracks leave in the ego frame.
+No tracker reads ground truth.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+
+from ehope.errors import DataError
+from ehope.geometry import box_corners_bev, invert_transform, points_in_boxes
+from ehope.model.memory import ContextualGate, NeuralMemory, NoiseConfig, sensor_noise
+from ehope.structures import DETECTION_CLASSES, Boxes, wrap_angle
+from ehope.track.rules import Rule, RuleMonitor
+
+# Association distance per class (metres), CenterPoint's nuScenes values where it tracks the
+# class; static classes (cones, barriers) get tight gates.
+CLASS_DISTANCE: dict[str, float] = {
+    "car": 4.0, "truck": 4.0, "bus": 5.5, "trailer": 3.0, "construction_vehicle": 4.0,
+    "pedestrian": 1.0, "motorcycle": 13.0, "bicycle": 3.0, "traffic_cone": 1.0, "barrier": 1.0,
+}
+_DIST = np.array([CLASS_DISTANCE[c] for c in DETECTION_CLASSES])
+
+
+@dataclass
+class TrackedFrame:
+    """One frame of tracker output (ego frame)."""
+
+    boxes: Boxes  # with track_id and score
+    held: np.ndarray  # (N,) bool: memory-held, not observed in this frame
+    rules: list[Rule] = field(default_factory=list)
+    timestamp: float = 0.0  # seconds
+
+    def to_dict(self) -> dict:
+        b = self.boxes
+        return {
+            "timestamp": self.timestamp,
+            "boxes": [
+                {"center": b.center[i].tolist(), "size": b.size[i].tolist(), "yaw": float(b.yaw[i]),
+                 "label": DETECTION_CLASSES[int(b.label[i])], "velocity": b.velocity[i].tolist(),
+                 "score": float(b.score[i]), "track_id": int(b.track_id[i]), "held": bool(self.held[i])}
+                for i in range(len(b))
+            ],
+            "rules": [r.to_dict() for r in self.rules],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrackedFrame":
+        rows = d.get("boxes", [])
+        if not rows:
+            boxes, held = Boxes.empty(), np.zeros(0, bool)
+        else:
+            boxes = Boxes(
+                [r["center"] for r in rows], [r["size"] for r in rows], [r["yaw"] for r in rows],
+                [DETECTION_CLASSES.index(r["label"]) for r in rows], [r["velocity"] for r in rows],
+                [r["score"] for r in rows], [r["track_id"] for r in rows],
+            )
+            held = np.array([r.get("held", False) for r in rows], bool)
+        rules = [Rule(r["kind"], r["value"], tuple(r["position"]), r["source"], r.get("confidence", 1.0))
+                 for r in d.get("rules", [])]
+        return cls(boxes, held, rules, float(d.get("timestamp", 0.0)))
+
+
+@dataclass
+class TrackerConfig:
+    # motion model (constant velocity, global frame)
+    meas_std: float = 0.3  # metres, detection centre noise
+    accel_std: float = 1.5  # m/s², process noise
+    init_vel_std: float = 3.0  # m/s, when the detection carries no velocity
+    birth_score: float = 0.3  # a detection starts a track if its score is at least this
+    confirm_hits: int = 3  # matches before a track counts as confirmed
+    max_age: float = 0.3  # seconds an unmatched track survives (baselines; tentative HOPE tracks)
+    report_unmatched: bool = False
+    # HOPE object permanence
+    max_hold: float = 20.0  # seconds a confirmed track may be held
+    hold_range: float = 70.0  # metres: beyond this from the ego, held tracks end
+    gate_growth: float = 0.6  # m per second held added to the re-identification gate ...
+    gate_max: float = 12.0  # ... up to this
+    shape_weight: float = 0.5
+    memory_weight: float = 0.5
+    free_space_frames: int = 3  # frames of visible free space that end a held track
+    sensor_xyz: tuple[float, float, float] = (0.94, 0.0, 1.84)  # LiDAR in the ego frame
+    code_dim: int = 32
+
+
+@dataclass
+class Track:
+    id: int
+    label: int
+    state: np.ndarray  # (4,) x, y, vx, vy global
+    cov: np.ndarray  # (4, 4)
+    z: float
+    size: np.ndarray
+    yaw: float
+    score: float
+    hits: int = 1
+    last_seen: float = 0.0  # timestamp of the last match
+    held: bool = False
+    free_frames: int = 0
+    descriptor: np.ndarray | None = None
+
+
+class _Tracker:
+    """Shared state handling: frames, motion prediction, birth, output in the ego frame."""
+
+    uses_memory = False
+
+    def __init__(self, config: TrackerConfig | None = None, device="cpu"):
+        self.config = config or TrackerConfig()
+        self.device = torch.device(device)
+        self.rules = RuleMonitor(use_memory=self.uses_memory, device=self.device)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new episode (scene)."""
+        self.tracks: list[Track] = []
+        self.next_id = 0
+        self.time: float | None = None
+        self.rules.reset()
+
+    # -- motion ---------------------------------------------------------------------------
+    def _predict(self, dt: float) -> None:
+        if dt <= 0:
+            return
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        q = self.config.accel_std ** 2 * np.array(
+            [[dt ** 4 / 4, 0, dt ** 3 / 2, 0], [0, dt ** 4 / 4, 0, dt ** 3 / 2],
+             [dt ** 3 / 2, 0, dt ** 2, 0], [0, dt ** 3 / 2, 0, dt ** 2]])
+        for t in self.tracks:
+            t.state = f @ t.state
+            t.cov = f @ t.cov @ f.T + q
+
+    def _correct(self, t: Track, det: Boxes, j: int, now: float) -> None:
+        h = np.zeros((2, 4))
+        h[0, 0] = h[1, 1] = 1
+        r = np.eye(2) * self.config.meas_std ** 2
+        innov = det.center[j, :2] - h @ t.state
+        s = h @ t.cov @ h.T + r
+        k = t.cov @ h.T @ np.linalg.inv(s)
+        t.state = t.state + k @ innov
+        t.cov = (np.eye(4) - k @ h) @ t.cov
+        t.z, t.size, t.yaw, t.score = det.center[j, 2], det.size[j].copy(), float(det.yaw[j]), float(det.score[j])
+        t.hits += 1
+        t.last_seen = now
+        t.held = False
+        t.free_frames = 0
+
+    def _birth(self, det: Boxes, j: int, now: float) -> Track:
+        vel = det.velocity[j]
+        known = bool(np.any(vel != 0))
+        v_std = 1.0 if known else self.config.init_vel_std
+        t = Track(self.next_id, int(det.label[j]), np.r_[det.center[j, :2], vel if known else np.zeros(2)],
+                  np.diag([self.config.meas_std ** 2] * 2 + [v_std ** 2] * 2), det.center[j, 2], det.size[j].copy(),
+                  float(det.yaw[j]), float(det.score[j]), last_seen=now)
+        self.next_id += 1
+        self.tracks.append(t)
+        return t
+
+    def _hungarian(self, tracks: list[Track], det: Boxes, det_idx: np.ndarray, cost_fn) -> list[tuple[int, int]]:
+        """Minimum-cost matching; cost_fn returns (cost, valid) arrays of shape (T, D)."""
+        if not tracks or len(det_idx) == 0:
+            return []
+        cost, valid = cost_fn(tracks, det_idx)
+        big = 1e6
+        rows, cols = linear_sum_assignment(np.where(valid, cost, big))
+        return [(tracks[r], int(det_idx[c])) for r, c in zip(rows, cols) if valid[r, c]]
+
+    # -- interface ------------------------------------------------------------------------
+    def update(self, detections: Boxes, ego_to_global: np.ndarray, timestamp: float,
+               points: np.ndarray | None = None) -> TrackedFrame:
+        """One frame: detections (ego frame) → tracked boxes (ego frame), held flags, rules."""
+        ego_to_global = np.asarray(ego_to_global, np.float64)
+        if ego_to_global.shape != (4, 4):
+            raise DataError(f"tracker: ego_to_global must be 4x4, got {ego_to_global.shape}")
+        timestamp = float(timestamp)
+        if self.time is not None and timestamp < self.time:
+            raise DataError(f"tracker: timestamp {timestamp} is before the previous frame {self.time}; call reset() between scenes")
+        dt = 0.0 if self.time is None else timestamp - self.time
+        self.time = timestamp
+        det = detections.transformed(ego_to_global) if len(detections) else detections
+        noise = sensor_noise(points, self.noise_config) if (points is not None and len(points)) else -10.0
+        self._predict(dt)
+        reported = self._associate(det, timestamp, dt, ego_to_global, points, noise)
+        rules = self.rules.update(points, detections, ego_to_global, noise)
+        return self._output(reported, ego_to_global, timestamp, rules)
+
+    noise_config = NoiseConfig()
+
+    def _output(self, reported: list[tuple[Track, bool]], ego_to_global, timestamp, rules) -> TrackedFrame:
+        if not reported:
+            return TrackedFrame(Boxes.empty(), np.zeros(0, bool), rules, timestamp)
+        tr = [t for t, _ in reported]
+        glob = Boxes(
+            np.array([[t.state[0], t.state[1], t.z] for t in tr]), np.array([t.size for t in tr]),
+            np.array([t.yaw for t in tr]), np.array([t.label for t in tr]), np.array([t.state[2:] for t in tr]),
+            np.array([t.score for t in tr]), np.array([t.id for t in tr]),
+        )
+        return TrackedFrame(glob.transformed(invert_transform(ego_to_global)), np.array([h for _, h in reported], bool),
+                            rules, timestamp)
+
+    def _distance_cost(self, tracks, det, det_idx, gate=None):
+        pos = np.array([t.state[:2] for t in tracks])
+        d = np.linalg.norm(pos[:, None] - det.center[det_idx, None, :2].transpose(1, 0, 2), axis=-1)
+        labels = np.array([t.label for t in tracks])
+        same = labels[:, None] == det.label[det_idx][None]
+        thr = _DIST[labels][:, None] if gate is None else gate[:, None]
+        return d, same & (d <= thr)
+
+
+class GreedyTracker(_Tracker):
+    """CenterPoint-style memoryless tracker: velocity back-projection + greedy matching."""
+
+    def _associate(self, det, now, dt, ego_to_global, points, noise):
+        cfg = self.config
+        tracks = [t for t in self.tracks]
+        used_t: set[int] = set()
+        matched: list[Track] = []
+        order = np.argsort(-det.score) if len(det) else np.zeros(0, int)
+        for j in order:
+            back = det.center[j, :2] - det.velocity[j] * dt  # where this object was one frame ago
+            best, best_d = None, _DIST[det.label[j]]
+            for t in tracks:
+                if t.id in used_t or t.label != det.label[j]:
+                    continue
+                d = float(np.hypot(*(t.state[:2] - t.state[2:] * dt - back)))  # last position, not predicted
+                if d <= best_d:
+                    best, best_d = t, d
+            if best is not None:
+                used_t.add(best.id)
+                best.state = np.r_[det.center[j, :2], det.velocity[j]]
+                best.z, best.size, best.yaw, best.score = det.center[j, 2], det.size[j].copy(), float(det.yaw[j]), float(det.score[j])
+                best.hits += 1
+                best.last_seen = now
+                matched.append(best)
+            elif det.score[j] >= cfg.birth_score:
+                t = self._birth(det, j, now)
+                t.state[2:] = det.velocity[j]
+                used_t.add(t.id)
+                matched.append(t)
+        self.tracks = [t for t in self.tracks if now - t.last_seen <= cfg.max_age + 1e-6]
+        return [(t, False) for t in matched]
+
+
+class KalmanTracker(_Tracker):
+    """AB3DMOT-style tracker: Kalman CV filter, Hungarian matching, long max age."""
+
+    def __init__(self, config: TrackerConfig | None = None, device="cpu"):
+        super().__init__(config or TrackerConfig(max_age=3.0), device)
+
+    def _associate(self, det, now, dt, ego_to_global, points, noise):
+        cfg = self.config
+        all_idx = np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+        pairs = self._hungarian(self.tracks, det, all_idx, lambda tr, idx: self._distance_cost(tr, det, idx))
+        taken = set()
+        matched = []
+        for t, j in pairs:
+            self._correct(t, det, j, now)
+            taken.add(j)
+            matched.append(t)
+        for j in all_idx:
+            if j not in taken and det.score[j] >= cfg.birth_score:
+                matched.append(self._birth(det, j, now))
+        self.tracks = [t for t in self.tracks if now - t.last_seen <= cfg.max_age + 1e-6]
+        return [(t, False) for t in matched]
+
+
+class HOPETracker(_Tracker):
+    """Memory-aided tracker with object permanence (see the module docstring)."""
+
+    uses_memory = True
+
+    def __init__(self, config: TrackerConfig | None = None, device="cpu", seed: int = 0):
+        config = config or TrackerConfig()
+        g = torch.Generator().manual_seed(seed)
+        # Fixed random projection of (class, log size) into the memory's key space: the
+        # "appearance" an object keeps while hidden.
+        self._shape_proj = torch.randn(len(DETECTION_CLASSES) + 3, config.code_dim, generator=g)
+        self._code_gen = torch.Generator().manual_seed(seed + 1)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.memory = NeuralMemory(config.code_dim, config.code_dim, 64, lr=1.0, momentum=0.5, decay=0.002,
+                                       project=False)
+        self.memory.requires_grad_(False)
+        self.gate = ContextualGate().requires_grad_(False)
+        self.codes: dict[int, torch.Tensor] = {}
+        super().__init__(config, device)
+        self.memory.to(self.device)
+
+    def reset(self) -> None:
+        super().reset()
+        self.memory.reset()
+        self.codes = {}
+
+    def _descriptor(self, det: Boxes, idx) -> torch.Tensor:
+        idx = np.asarray(idx, int)
+        feats = np.zeros((len(idx), len(DETECTION_CLASSES) + 3))
+        feats[np.arange(len(idx)), det.label[idx]] = 2.0
+        feats[:, len(DETECTION_CLASSES):] = 2.0 * np.log(np.clip(det.size[idx], 0.05, None))
+        return F.normalize(torch.as_tensor(feats, dtype=torch.float32) @ self._shape_proj, dim=-1).to(self.device)
+
+    def _code(self, track_id: int) -> torch.Tensor:
+        if track_id not in self.codes:
+            self.codes[track_id] = F.normalize(torch.randn(self.config.code_dim, generator=self._code_gen), dim=0).to(self.device)
+        return self.codes[track_id]
+
+    def _reid_cost(self, tracks, det, idx, now):
+        cfg = self.config
+        t_held = np.array([now - t.last_seen for t in tracks])
+        labels = np.array([t.label for t in tracks])
+        gate = np.minimum(_DIST[labels] + cfg.gate_growth * t_held, np.maximum(cfg.gate_max, _DIST[labels]))
+        d, valid = self._distance_cost(tracks, det, idx, gate)
+        sizes = np.array([t.size for t in tracks])
+        shape = np.abs(np.log(np.clip(sizes[:, None], 0.05, None) / np.clip(det.size[idx][None], 0.05, None))).sum(-1)
+        with torch.no_grad():
+            recalled = F.normalize(self.memory.recall(self._descriptor(det, idx)), dim=-1)  # (D, code)
+            codes = torch.stack([self._code(t.id) for t in tracks])  # (T, code)
+            sim = (codes @ recalled.T).cpu().numpy()
+        cost = d / gate[:, None] + cfg.shape_weight * shape + cfg.memory_weight * (1 - sim)
+        return cost, valid
+
+    def _visible_empty(self, tracks: list[Track], ego_to_global, points) -> np.ndarray:
+        """Per track: do rays pass through its predicted box (free space) with no return inside?"""
+        out = np.zeros(len(tracks), bool)
+        if points is None or len(points) == 0 or not tracks:
+            return out
+        inv = invert_transform(ego_to_global)
+        sx, sy, sz = self.config.sensor_xyz
+        xyz = np.asarray(points, np.float64)[:, :3]
+        rel = xyz[:, :2] - (sx, sy)
+        az, rng = np.arctan2(rel[:, 1], rel[:, 0]), np.hypot(rel[:, 0], rel[:, 1])
+        for i, t in enumerate(tracks):
+            c = inv[:3, :3] @ np.r_[t.state[:2], t.z] + inv[:3, 3]
+            yaw = t.yaw + np.arctan2(inv[1, 0], inv[0, 0])
+            corners = box_corners_bev(c, t.size, yaw)[0] - (sx, sy)
+            c_az = np.arctan2(c[1] - sy, c[0] - sx)
+            rel_az = wrap_angle(np.arctan2(corners[:, 1], corners[:, 0]) - c_az)
+            r_corner = np.hypot(corners[:, 0], corners[:, 1])
+            r_far, r_c = r_corner.max(), float(np.hypot(c[0] - sx, c[1] - sy))
+            in_sector = (wrap_angle(az - c_az) >= rel_az.min()) & (wrap_angle(az - c_az) <= rel_az.max())
+            beyond = in_sector & (rng > r_far + 0.5)
+            z_at_box = sz + (xyz[beyond, 2] - sz) * (r_c / rng[beyond])
+            bottom, top = c[2] - t.size[2] / 2, c[2] + t.size[2] / 2
+            through = int(np.count_nonzero((z_at_box > bottom + 0.3) & (z_at_box < top)))
+            inside = int(points_in_boxes(xyz[in_sector], c, t.size, yaw).sum())
+            out[i] = inside == 0 and through >= 5
+        return out
+
+    def _associate(self, det, now, dt, ego_to_global, points, noise):
+        cfg = self.config
+        all_idx = np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+        active = [t for t in self.tracks if not t.held]
+        held = [t for t in self.tracks if t.held]
+        # Stage 1: tracks observed recently, standard gate.
+        pairs = self._hungarian(active, det, all_idx, lambda tr, idx: self._distance_cost(tr, det, idx))
+        taken = {j for _, j in pairs}
+        rest = np.array([j for j in all_idx if j not in taken], int)
+        # Stage 2: re-identify held tracks with the memory-aided cost and a growing gate.
+        pairs += self._hungarian(held, det, rest, lambda tr, idx: self._reid_cost(tr, det, idx, now))
+        matched = []
+        for t, j in pairs:
+            self._correct(t, det, j, now)
+            t.descriptor = j
+            matched.append(t)
+        taken = {j for _, j in pairs}
+        for j in all_idx:
+            if j not in taken and det.score[j] >= cfg.birth_score:
+                t = self._birth(det, j, now)
+                t.descriptor = j
+                matched.append(t)
+        # Write "appearance → track code" for confirmed, observed tracks through the Eq. 4 gate.
+        confirmed = [t for t in matched if t.hits >= cfg.confirm_hits]
+        if confirmed:
+            keys = self._descriptor(det, [t.descriptor for t in confirmed])
+            values = torch.stack([self._code(t.id) for t in confirmed])
+            with torch.no_grad():
+                surprise = self.memory.surprise(keys, values)
+                strength = self.gate(surprise, ContextualGate.reliability(noise).to(self.device))
+                self.memory.write(keys, values, strength)
+        # Unmatched tracks: confirmed ones are held (object permanence), tentative ones age out.
+        matched_ids = {t.id for t in matched}
+        survivors = []
+        lost = [t for t in self.tracks if t.id not in matched_ids]
+        empty = self._visible_empty([t for t in lost if t.hits >= cfg.confirm_hits], ego_to_global, points)
+        empty_of = dict(zip([t.id for t in lost if t.hits >= cfg.confirm_hits], empty))
+        ego_xy = ego_to_global[:2, 3]
+        for t in self.tracks:
+            if t.id in matched_ids:
+                survivors.append(t)
+                continue
+            missing = now - t.last_seen
+            if t.hits < cfg.confirm_hits:
+                if missing <= cfg.max_age + 1e-6:
+                    survivors.append(t)
+                continue
+            t.held = True
+            t.free_frames = t.free_frames + 1 if empty_of.get(t.id, False) else 0
+            far = np.hypot(*(t.state[:2] - ego_xy)) > cfg.hold_range
+            if missing <= cfg.max_hold and t.free_frames < cfg.free_space_frames and not far:
+                survivors.append(t)
+        self.tracks = survivors
+        reported = [(t, False) for t in matched] + [(t, True) for t in survivors if t.held]
+        return reported
+
+
+TRACKERS = {"hope": HOPETracker, "greedy": GreedyTracker, "kalman": KalmanTracker}
+
+
+def make_tracker(kind: str, device="cpu") -> _Tracker:
+    """``hope`` | ``greedy`` | ``kalman``."""
+    if kind not in TRACKERS:
+        raise DataError(f"unknown tracker {kind!r}; choose one of {sorted(TRACKERS)}")
+    return TRACKERS[kind](device=device)

@@ -1,0 +1,185 @@
+"""Trackers: ids, object permanence through a 6 s occlusion, free-space ending, rules."""
+import numpy as np
+import pytest
+
+from ehope.errors import DataError
+from ehope.geometry import make_transform
+from ehope.structures import CLASS_INDEX, Boxes
+from ehope.track import GreedyTracker, HOPETracker, KalmanTracker, RuleMonitor, TrackedFrame, make_tracker
+from ehope.track.rules import find_signs
+
+CAR = CLASS_INDEX["car"]
+
+
+def box_surface(center, size, n=12):
+    """Points on a box's faces (ego frame), enough to look like an object to the free-space test."""
+    g = np.linspace(-0.5, 0.5, n)
+    u, v = np.meshgrid(g, g)
+    faces = []
+    for axis in range(3):
+        for sign in (-0.5, 0.5):
+            p = np.zeros((n * n, 3))
+            others = [a for a in range(3) if a != axis]
+            p[:, axis] = sign
+            p[:, others[0]], p[:, others[1]] = u.ravel(), v.ravel()
+            faces.append(p)
+    return np.concatenate(faces) * size + center
+
+
+def wall_behind(x, y0, y1):
+    ys, zs = np.meshgrid(np.linspace(y0, y1, 40), np.linspace(0.2, 2.5, 10))
+    return np.stack([np.full(ys.size, x), ys.ravel(), zs.ravel()], 1)
+
+
+def shadowed(xyz, center, half_width):
+    """Points hidden behind a box of that half width around ``center`` (seen from the origin)."""
+    az, c_az = np.arctan2(xyz[:, 1], xyz[:, 0]), np.arctan2(center[1], center[0])
+    half = np.arctan2(half_width, np.hypot(center[0], center[1]))
+    return (np.abs(az - c_az) < half) & (np.hypot(xyz[:, 0], xyz[:, 1]) > np.hypot(center[0], center[1]))
+
+
+def with_intensity(xyz, value=50.0):
+    return np.concatenate([xyz, np.full((len(xyz), 1), value), np.zeros((len(xyz), 1))], 1).astype(np.float32)
+
+
+def scenario(hidden=range(20, 80), gone=False, frames=110):
+    """Ego drives +x at 5 m/s; a parked car at global (40, 6); a second car moves along y = -4."""
+    out = []
+    for t in range(frames):
+        ts = 0.1 * t
+        pose = make_transform([5.0 * ts, 0.0, 0.0], yaw=0.0)
+        car_g = np.array([40.0, 6.0, 0.8])
+        mover_g = np.array([10.0 + 8.0 * ts, -4.0, 0.8])
+        ego = pose[:3, 3]
+        car = car_g - ego
+        mover = mover_g - ego
+        centers, vel = [mover], [[8.0, 0.0]]
+        wall = wall_behind(60 - ego[0], -10, 20)  # something far behind everything
+        pts = []
+        if t not in hidden:
+            centers.append(car)
+            vel.append([0.0, 0.0])
+            pts.append(box_surface(car, np.array([4.5, 1.9, 1.6])))
+            wall = wall[~shadowed(wall, car, 3.0)]
+        elif not gone:
+            # an occluder (truck) between the sensor and the parked car
+            occ = car * 0.5
+            pts.append(box_surface(occ, np.array([3.0, 3.0, 3.5])))
+            wall = wall[~shadowed(wall, occ, 2.0)]
+        pts.append(wall)
+        pts.append(box_surface(mover, np.array([4.5, 1.9, 1.6])))
+        n = len(centers)
+        det = Boxes(np.array(centers), np.tile([1.9, 4.5, 1.6], (n, 1)), np.zeros(n), np.full(n, CAR),
+                    np.array(vel), np.full(n, 0.9))
+        out.append((det, pose, ts, with_intensity(np.concatenate(pts))))
+    return out
+
+
+def car_ids(frames, tracker):
+    """Track id reported closest to the parked car per frame, and whether it was held."""
+    ids = []
+    tracker.reset()
+    for det, pose, ts, pts in frames:
+        out = tracker.update(det, pose, ts, pts)
+        glob = out.boxes.transformed(pose)
+        d = np.hypot(glob.center[:, 0] - 40, glob.center[:, 1] - 6) if len(glob) else np.zeros(0)
+        k = np.flatnonzero(d < 2.0)
+        ids.append((int(out.boxes.track_id[k[0]]), bool(out.held[k[0]])) if len(k) else (None, None))
+    return ids
+
+
+def test_hope_keeps_the_id_through_a_6s_occlusion_and_baselines_do_not():
+    frames = scenario()
+    hope = car_ids(frames, HOPETracker())
+    before, after = hope[19][0], hope[80][0]
+    assert before is not None and before == after
+    assert all(i == before and held for i, held in hope[20:80])  # reported, held, all through
+    for base in (GreedyTracker(), KalmanTracker()):
+        ids = car_ids(frames, base)
+        assert ids[19][0] is not None and ids[80][0] is not None
+        assert ids[19][0] != ids[80][0]  # a new id after 6 s
+        assert all(i is None for i, _ in ids[25:80])  # nothing reported while hidden
+
+
+def test_kalman_bridges_a_short_gap():
+    ids = car_ids(scenario(hidden=range(20, 40)), KalmanTracker())
+    assert ids[19][0] == ids[40][0]
+
+
+def test_hope_ends_a_held_track_when_its_box_is_visibly_empty():
+    ids = car_ids(scenario(gone=True, frames=60), HOPETracker())
+    held = [i for i, h in ids[20:60] if h]
+    assert 0 < len(held) <= 5  # a few frames of doubt, then the free space ends it
+    assert all(i is None for i, _ in ids[30:60])
+
+
+def test_ids_are_unique_per_frame_and_output_is_in_the_ego_frame():
+    tracker = HOPETracker()
+    for det, pose, ts, pts in scenario(frames=30):
+        out = tracker.update(det, pose, ts, pts)
+        assert len(set(out.boxes.track_id.tolist())) == len(out.boxes)
+        if not out.held.any():
+            assert np.allclose(np.sort(out.boxes.center[:, 0]), np.sort(det.center[:, 0]), atol=0.5)
+
+
+def test_tracked_frame_round_trips_through_json():
+    tracker = HOPETracker()
+    for det, pose, ts, pts in scenario(frames=25):
+        out = tracker.update(det, pose, ts, pts)
+    back = TrackedFrame.from_dict(out.to_dict())
+    assert np.allclose(back.boxes.center, out.boxes.center) and (back.held == out.held).all()
+    assert (back.boxes.track_id == out.boxes.track_id).all()
+
+
+def test_bad_inputs():
+    t = make_tracker("kalman")
+    with pytest.raises(DataError, match="4x4"):
+        t.update(Boxes.empty(), np.eye(3), 0.0)
+    t.update(Boxes.empty(), np.eye(4), 1.0)
+    with pytest.raises(DataError, match="reset"):
+        t.update(Boxes.empty(), np.eye(4), 0.5)
+    with pytest.raises(DataError, match="unknown tracker"):
+        make_tracker("sort")
+
+
+# -- rules ----------------------------------------------------------------------------------
+
+def sign_points(center):
+    ys, zs = np.meshgrid(np.linspace(-0.5, 0.5, 8), np.linspace(-0.4, 0.4, 6))
+    face = np.stack([np.full(ys.size, center[0]), center[1] + ys.ravel(), center[2] + zs.ravel()], 1)
+    return with_intensity(face, 240.0)
+
+
+def test_sign_finder_needs_bright_elevated_compact_returns():
+    assert len(find_signs(sign_points([20.0, 5.0, 2.0]), RuleMonitor().config)) == 1
+    assert len(find_signs(sign_points([20.0, 5.0, 0.3]), RuleMonitor().config)) == 0  # on the ground: a cone/mark
+    dim = sign_points([20.0, 5.0, 2.0])
+    dim[:, 3] = 60
+    assert len(find_signs(dim, RuleMonitor().config)) == 0
+
+
+def test_rules_are_recalled_from_memory_while_the_sign_is_hidden():
+    with_mem, without = RuleMonitor(use_memory=True), RuleMonitor(use_memory=False)
+    sign_g = np.array([60.0, 5.0, 2.0])
+    for t in range(100):  # 10 s: sign visible for 5 s, then hidden
+        pose = make_transform([0.5 * t, 0.0, 0.0], yaw=0.0)
+        pts = sign_points(sign_g - pose[:3, 3]) if t < 50 else with_intensity(np.zeros((0, 3)))
+        r_mem = with_mem.update(pts, Boxes.empty(), pose, noise=-5.0)
+        r_none = without.update(pts, Boxes.empty(), pose, noise=-5.0)
+        if t == 10:
+            assert {r.kind for r in r_none} == {"lane_closure", "speed_limit"}
+    assert r_none == []
+    kinds = {r.kind: r for r in r_mem}
+    assert set(kinds) == {"lane_closure", "speed_limit"} and all(r.source == "memory" for r in r_mem)
+    assert abs(kinds["speed_limit"].value - 30.0) < 3.0
+    assert kinds["lane_closure"].value > 0  # the sign stood on the left
+    assert np.hypot(*(np.array(kinds["lane_closure"].position) - sign_g[:2])) < 3.0
+    with_mem.reset()
+    assert with_mem.update(with_intensity(np.zeros((0, 3))), Boxes.empty(), np.eye(4)) == []
+
+
+def test_low_reliability_keeps_rules_out_of_memory():
+    mon = RuleMonitor()
+    for t in range(30):
+        mon.update(sign_points([20.0, 5.0, 2.0]), Boxes.empty(), np.eye(4), noise=8.0)
+    assert mon.update(with_intensity(np.zeros((0, 3))), Boxes.empty(), np.eye(4), noise=8.0) == []
