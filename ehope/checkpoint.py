@@ -262,10 +262,17 @@ def check_compatible(model: nn.Module, tensors: dict[str, torch.Tensor], source:
         raise CheckpointError(f"checkpoint {source} has tensor '{extra[0]}' that the model does not have ({len(extra)} extra)")
 
 
-def load_weights(path: str | Path, model: nn.Module, strict: bool = True) -> CheckpointMeta | None:
-    """Load ``NAME.safetensors`` into ``model`` (in place) and return its metadata."""
+def load_weights(path: str | Path, model: nn.Module, strict: bool = True,
+                 ignore_prefixes: tuple[str, ...] = ()) -> CheckpointMeta | None:
+    """Load ``NAME.safetensors`` into ``model`` (in place) and return its metadata.
+
+    ``ignore_prefixes``: checkpoint tensors to leave out on purpose (e.g. ``router.`` when
+    weights trained with LID routing are evaluated with static routing).
+    """
     weights_path, _, _ = checkpoint_paths(path)
     tensors, meta = load_state_dict(weights_path)
+    if ignore_prefixes:
+        tensors = {k: v for k, v in tensors.items() if not k.startswith(tuple(ignore_prefixes))}
     if strict:
         check_compatible(model, tensors, weights_path)
     try:
@@ -279,8 +286,12 @@ def load_weights(path: str | Path, model: nn.Module, strict: bool = True) -> Che
 # Training state (resume)
 
 
-def capture_rng() -> dict:
-    """The python, numpy and torch (CPU and CUDA) random states."""
+def capture_rng(model: nn.Module | None = None) -> dict:
+    """The python, numpy and torch (CPU and CUDA) random states, and the model's own generators.
+
+    Modules may hold a ``torch.Generator`` (e.g. random routing draws from one seeded by
+    the config); those states are saved by module name so a resume continues their streams.
+    """
     state = {
         "python": random.getstate(),
         "numpy": np.random.get_state(),
@@ -288,10 +299,24 @@ def capture_rng() -> dict:
     }
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         state["cuda"] = torch.cuda.get_rng_state_all()
+    if model is not None:
+        state["modules"] = {key: g.get_state() for key, g in _module_generators(model)}
     return state
 
 
-def restore_rng(state: dict) -> None:
+def _module_generators(model: nn.Module):
+    for name, module in model.named_modules():
+        for attr, value in vars(module).items():
+            if isinstance(value, torch.Generator):
+                yield f"{name}:{attr}", value
+
+
+def restore_rng(state: dict, model: nn.Module | None = None) -> None:
+    if model is not None and "modules" in state:
+        generators = dict(_module_generators(model))
+        for key, value in state["modules"].items():
+            if key in generators:
+                generators[key].set_state(value)
     random.setstate(state["python"])
     np.random.set_state(state["numpy"])
     torch.set_rng_state(state["torch"])

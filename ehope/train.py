@@ -72,6 +72,7 @@ class TrainConfig:
     schedule: str = "onecycle"  # "onecycle" or "cosine" (linear warm-up, cosine decay)
     warmup_frac: float = 0.1  # share of steps spent warming the learning rate up
     grad_clip: float = 10.0  # max global grad norm; 0 disables clipping
+    router_warmup: float = 0.3  # share of steps with soft routing while β anneals (Eq. 1); then hard
     seed: int = 0
     device: str = "cpu"
     amp: bool = True  # mixed precision; used only on CUDA
@@ -85,7 +86,8 @@ class TrainConfig:
     tensorboard: bool = True  # write TensorBoard scalars when the package is installed
 
     # Fields that must match for a resume to continue the same run exactly.
-    resume_keys = ("steps", "batch_size", "lr", "weight_decay", "schedule", "warmup_frac", "grad_clip", "seed", "shuffle")
+    resume_keys = ("steps", "batch_size", "lr", "weight_decay", "schedule", "warmup_frac", "grad_clip", "seed",
+                   "shuffle", "router_warmup")
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -194,22 +196,25 @@ def build_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim
     return torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
 
-def set_router_progress(model: nn.Module, progress: float) -> dict:
-    """Tell every router in ``model`` how far training is (0 → 1); returns what it reported.
+def set_router_progress(model: nn.Module, step: int, total_steps: int, warmup_frac: float) -> dict:
+    """The router warm-up of Eq. 1: soft mixing with β annealed, then the straight-through hard gate.
 
-    The router owns its schedule (soft warm-up, β annealing, straight-through hard gate);
-    a router exposes it as ``set_progress(progress)``. Models without a router are fine.
+    For the first ``warmup_frac`` of training the model runs soft (``model.soft_routing``:
+    every path is mixed by the Eq. 1 weights, so every path and the centres learn) while
+    ``LIDRouter.anneal`` raises β by the router's own schedule from soft to near one-hot;
+    afterwards each frame runs only its route's path with the straight-through gate.
+    Models without a router (static / random routing, baselines) are left as they are.
+    Returns what was set, for the log.
     """
+    warm = int(round(warmup_frac * total_steps))
     report = {}
+    if hasattr(model, "soft_routing") and getattr(model, "router", None) is not None:
+        model.soft_routing = step < warm
+        report["soft"] = float(model.soft_routing)
     for name, module in model.named_modules():
-        setter = getattr(module, "set_progress", None)
-        if callable(setter) and module is not model:
-            out = setter(float(progress))
-            if isinstance(out, dict):
-                report.update({f"{name}.{k}" if name else k: v for k, v in out.items()})
-            beta = getattr(module, "beta", None)
-            if beta is not None:
-                report[f"{name}.beta"] = float(beta.detach().mean()) if torch.is_tensor(beta) else float(beta)
+        anneal = getattr(module, "anneal", None)
+        if callable(anneal) and hasattr(module, "beta"):
+            report["beta" if not name or name == "router" else f"{name}.beta"] = float(anneal(min(step, warm), max(warm, 1)))
     return report
 
 
@@ -224,6 +229,7 @@ class _EpochBatches:
         self.sampler = DistributedSampler(
             dataset, num_replicas=info.world_size, rank=info.rank, shuffle=cfg.shuffle, seed=cfg.seed, drop_last=True
         )
+        self.dataset = dataset
         self.per_rank = per_rank
         self.batches_per_epoch = len(self.sampler) // per_rank
         if self.batches_per_epoch == 0:
@@ -233,6 +239,8 @@ class _EpochBatches:
 
     def epoch(self, epoch: int, skip: int = 0) -> list[list[int]]:
         self.sampler.set_epoch(epoch)
+        if hasattr(self.dataset, "set_epoch"):  # FrameDataset: per-epoch augmentation draw
+            self.dataset.set_epoch(epoch)
         batches = list(BatchSampler(list(iter(self.sampler)), self.per_rank, drop_last=True))
         return batches[skip:]
 
@@ -312,12 +320,16 @@ def train(
     collate_fn=None,
     model_config=None,
     resume: str | Path | None = None,
+    data_info: dict | None = None,
+    extra: dict | None = None,
 ) -> TrainResult:
     """Train ``model`` (anything with ``training_loss(batch, route=None) -> dict``) on ``dataset``.
 
     ``model_config`` (a dataclass) is stored in the checkpoints' JSON so that ``ehope eval``
     can rebuild the model. ``resume`` is a checkpoint written by an earlier call with the
     same ``TrainConfig`` (its ``resume_keys``); the run then continues exactly.
+    ``data_info`` (e.g. dataroot, split, sweeps) and ``extra`` (e.g. the memory's config)
+    are stored with the checkpoints.
     """
     collate_fn = collate_fn or _default_collate()
     info, device = setup_distributed(cfg.device)
@@ -372,7 +384,7 @@ def train(
         return bool(flag.item())
 
     def save_resumable() -> Path:
-        rng = capture_rng()
+        rng = capture_rng(model)
         rank_rng = [rng]
         if info.enabled:
             rank_rng = [None] * info.world_size
@@ -381,7 +393,7 @@ def train(
             return checkpoint_paths(out / "last")[0]
         path = save_weights(
             out / "last", model, model_config, step=step, epoch=epoch, metrics={"loss": last_loss},
-            extra={"train_config": cfg.to_dict(), "world_size": info.world_size},
+            extra={**(extra or {}), "train_config": cfg.to_dict(), "world_size": info.world_size, "data": data_info or {}},
         )
         save_training_state(path, TrainingState(
             step=step, epoch=epoch, batch_in_epoch=consumed,
@@ -410,7 +422,7 @@ def train(
                 epoch_batches = batches.epoch(epoch)
             index = epoch_batches.pop(0)
             batch = _to_device(collate_fn([dataset[i] for i in index]), device)
-            router = set_router_progress(model, step / max(1, cfg.steps - 1))
+            router = set_router_progress(model, step, cfg.steps, cfg.router_warmup)
 
             with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
                 losses = loss_module(batch)
@@ -460,7 +472,7 @@ def train(
         if info.is_main:
             checkpoint = save_weights(
                 out / "final", model, model_config, step=step, epoch=epoch, metrics={"loss": last_loss},
-                extra={"train_config": cfg.to_dict(), "world_size": info.world_size,
+                extra={**(extra or {}), "train_config": cfg.to_dict(), "world_size": info.world_size, "data": data_info or {},
                        "wall_s": time.perf_counter() - t_start},
             )
         else:
@@ -493,7 +505,7 @@ def _resume(path, model, optimizer, scheduler, scaler, cfg: TrainConfig, info: D
     if state.scaler is not None and scaler.is_enabled():
         scaler.load_state_dict(state.scaler)
     rngs = state.rank_rng or [state.rng]
-    restore_rng(rngs[info.rank] if info.rank < len(rngs) else state.rng)
+    restore_rng(rngs[info.rank] if info.rank < len(rngs) else state.rng, model)
     return state.step, state.epoch, state.batch_in_epoch
 
 
@@ -515,6 +527,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--schedule", choices=("onecycle", "cosine"), default=d.schedule, help="learning-rate schedule (default: %(default)s)")
     p.add_argument("--warmup-frac", type=float, default=d.warmup_frac, help="share of steps warming up the learning rate (default: %(default)s)")
     p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="max gradient norm, 0 = off (default: %(default)s)")
+    p.add_argument("--router-warmup", type=float, default=d.router_warmup, help="share of steps with soft routing while the router's beta anneals, then straight-through hard (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default: %(default)s)")
     p.add_argument("--device", default=d.device, help="torch device, e.g. cpu or cuda (default: %(default)s)")
     p.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA (it is never used on CPU)")
@@ -525,27 +538,69 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stop-after", type=int, default=None, help="stop resumably after this many steps (the schedule still spans --steps)")
     p.add_argument("--resume", default=None, help="resume from a checkpoint (out/last.safetensors); 'auto' = OUT/last if present")
     p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the split (smoke runs)")
+    p.add_argument("--sweeps", type=int, default=1, help="LiDAR sweeps stacked per frame (time-lag column; default: %(default)s)")
+    p.add_argument("--augment", action="store_true", help="global augmentation: random left/right flip and yaw rotation within ±22.5°")
+    p.add_argument("--no-memory", action="store_true", help="build the model without the Titans episodic memory (ablation e)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="train into a non-empty --out folder (overwrites its checkpoints)")
 
 
-def build_model(config_path: str | Path):
-    """``EnhancedHOPE`` and its config from a YAML file."""
+def build_model(config_path: str | Path, memory: bool = True):
+    """``(EnhancedHOPE, EHopeConfig, memory config dict | None)`` from a YAML file.
+
+    With ``memory`` an ``EpisodicMemory`` sized to the agent tokens is attached
+    (``model.memory``); its config is stored with the checkpoint so ``ehope eval`` can
+    rebuild the same model.
+    """
     from ehope.model import EnhancedHOPE, load_config
 
     config = load_config(config_path)
-    return EnhancedHOPE(config), config
+    model = EnhancedHOPE(config)
+    memory_config = None
+    if memory:
+        memory_config = attach_memory(model, {"dim": config.agents.dim})
+    return model, config, memory_config
 
 
-def build_dataset(dataroot, version: str, split: str, model_config=None, max_frames: int | None = None):
-    from ehope.data import FrameDataset, NuScenesFrames
+def attach_memory(model: nn.Module, memory_config: dict) -> dict:
+    """Attach ``EpisodicMemory(MemoryConfig(**memory_config))`` to ``model``; returns the full config."""
+    from ehope.model.memory import EpisodicMemory, MemoryConfig
 
-    sweeps = int(getattr(model_config, "sweeps", 1) or 1)
+    try:
+        cfg = MemoryConfig(**memory_config)
+    except TypeError as err:
+        raise ConfigError(f"memory config {memory_config}: {err}") from None
+    model.memory = EpisodicMemory(cfg)
+    return dataclasses.asdict(cfg)
+
+
+def build_dataset(dataroot, version: str, split: str, sweeps: int = 1, max_frames: int | None = None,
+                  augment: bool = False, seed: int = 0):
+    """``FrameDataset`` over a split (optionally its first ``max_frames`` frames)."""
+    from ehope.data import AugmentConfig, FrameDataset, NuScenesFrames
+
     frames = NuScenesFrames(dataroot, version=version, split=split, sweeps=sweeps, with_annotations=True)
-    dataset = FrameDataset(frames)
+    if len(frames) == 0:
+        raise ConfigError(f"split {split!r} of {dataroot} has no frames")
     if max_frames is not None:
-        dataset = torch.utils.data.Subset(dataset, list(range(min(max_frames, len(dataset)))))
-    return dataset
+        frames = _Prefix(frames, max_frames)
+    aug = AugmentConfig(flip_y=True, rotation=math.pi / 8) if augment else None
+    return FrameDataset(frames, augment=aug, seed=seed)
+
+
+class _Prefix:
+    """The first ``n`` items of a sequence (keeps ``FrameDataset.set_epoch`` reachable)."""
+
+    def __init__(self, seq, n: int):
+        self.seq, self.n = seq, min(n, len(seq))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.seq[i]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -558,14 +613,18 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         out=str(out), steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         schedule=args.schedule, warmup_frac=args.warmup_frac, grad_clip=args.grad_clip, seed=args.seed,
+        router_warmup=args.router_warmup,
         device=args.device, amp=not args.no_amp, num_workers=args.num_workers, threads=args.threads,
         log_every=args.log_every, checkpoint_every=args.checkpoint_every, stop_after=args.stop_after,
         progress=not args.no_progress,
     )
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
-    model, model_config = build_model(args.config)
-    dataset = build_dataset(args.dataroot, args.version, args.split, model_config, args.max_frames)
-    result = train(model, dataset, cfg, model_config=model_config, resume=resume)
+    model, model_config, memory_config = build_model(args.config, memory=not args.no_memory)
+    dataset = build_dataset(args.dataroot, args.version, args.split, args.sweeps, args.max_frames, args.augment, args.seed)
+    data_info = {"dataroot": str(args.dataroot), "version": args.version, "split": args.split, "sweeps": args.sweeps,
+                 "frames": len(dataset), "augment": bool(args.augment), "config_path": str(args.config)}
+    result = train(model, dataset, cfg, model_config=model_config, resume=resume, data_info=data_info,
+                   extra={"memory": memory_config, "command": " ".join(sys.argv)})
     if int(os.environ.get("RANK", "0")) == 0:
         state = "finished" if result.finished else "stopped (resumable)"
         print(

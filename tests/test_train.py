@@ -45,16 +45,16 @@ def toy_collate(items):
 
 
 class ToyRouter(nn.Module):
-    """Records the training progress the loop hands it, like LIDRouter's schedule."""
+    """Has LIDRouter's schedule interface: ``beta`` and ``anneal(step, total_steps)``."""
 
     def __init__(self):
         super().__init__()
         self.centers = nn.Parameter(torch.tensor([1.0, 2.0, 3.0]))
-        self.progress = -1.0
+        self.beta = 0.5
 
-    def set_progress(self, progress: float) -> dict:
-        self.progress = progress
-        return {"hard": float(progress > 0.5)}
+    def anneal(self, step: int, total_steps: int) -> float:
+        self.beta = 0.5 + 9.5 * min(step / total_steps, 1.0)
+        return self.beta
 
 
 class ToyModel(nn.Module):
@@ -64,6 +64,7 @@ class ToyModel(nn.Module):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(dim, 16), nn.Tanh(), nn.Linear(16, 1))
         self.router = ToyRouter()
+        self.soft_routing = False
         self.dropout = nn.Dropout(0.2)  # randomness that the resume must restore
 
     def training_loss(self, batch: ToyBatch, route=None) -> dict:
@@ -146,7 +147,12 @@ def test_resume_after_interruption_equals_uninterrupted_run(tmp_path):
     # The log has each step once, the redone ones not duplicated.
     steps = [json.loads(ln)["step"] for ln in (tmp_path / "cut" / "log.jsonl").read_text().splitlines()]
     assert steps == list(range(1, 11))
-    assert resumed.router.progress == pytest.approx(9 / 9)
+    # Router warm-up (30% of 10 steps): soft with β rising for steps 0-2, then hard at β_end.
+    log = [json.loads(ln) for ln in (tmp_path / "full" / "log.jsonl").read_text().splitlines()]
+    assert [e["router/soft"] for e in log] == [1.0, 1.0, 1.0] + [0.0] * 7
+    betas = [e["router/beta"] for e in log]
+    assert betas[0] < betas[1] < betas[2] < betas[3] == betas[-1] == pytest.approx(10.0)
+    assert resumed.soft_routing is False and resumed.router.beta == pytest.approx(10.0)
 
 
 def test_resume_refuses_changed_schedule(tmp_path):

@@ -1,0 +1,143 @@
+"""The training loop on the real EnhancedHOPE (small grid): resume is exact, DDP ranks agree,
+the router warm-up runs soft then hard, and checkpoints rebuild the model for evaluation."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from ehope.checkpoint import load_state_dict
+from ehope.data import FrameDataset, collate_frames
+from ehope.model import EnhancedHOPE, load_config
+from ehope.structures import Boxes, Frame
+from ehope.train import TrainConfig, attach_memory, train
+
+
+def small_config(mode: str = "lid"):
+    """ehope_tiny on a ±25.6 m grid with thin layers: the same code paths, a fraction of the cost."""
+    cfg = load_config("configs/ehope_tiny.yaml")
+    cfg.pillars.point_range = [-25.6, -25.6, -5.0, 25.6, 25.6, 3.0]
+    cfg.pillars.channels = 16
+    cfg.backbone.channels = [16, 16, 32]
+    cfg.backbone.neck_channels = 16
+    cfg.head.channels = 16
+    cfg.agents.num_agents = 32
+    cfg.agents.dim = 32
+    cfg.agents.hidden = 32
+    cfg.routing.mode = mode
+    return cfg.validate("small_config")
+
+
+def synthetic_frame(i: int, rng: np.random.Generator) -> Frame:
+    """Cars as point blobs on a ground plane; enough structure for every loss term."""
+    n = 3
+    centers = np.c_[rng.uniform(-20, 20, n), rng.uniform(-20, 20, n), np.full(n, 0.8)]
+    size = np.tile([1.9, 4.5, 1.6], (n, 1))
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    parts = []
+    for k in range(n):
+        local = rng.uniform(-0.5, 0.5, (150, 3)) * size[k][[1, 0, 2]]
+        c, s = np.cos(yaw[k]), np.sin(yaw[k])
+        parts.append(local @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) + centers[k])
+    parts.append(np.c_[rng.uniform(-25, 25, (1500, 2)), np.full(1500, -0.9)])
+    xyz = np.concatenate(parts)
+    points = np.c_[xyz, rng.uniform(0, 100, len(xyz)), np.zeros(len(xyz))].astype(np.float32)
+    boxes = Boxes(centers, size, yaw, np.zeros(n, np.int64), num_points=np.full(n, 150))
+    return Frame(points, i * 100_000, np.eye(4), np.eye(4), sample_token=f"tok{i}", scene_token="scene",
+                 scene_name="scene", frame_index=i, boxes=boxes)
+
+
+FRAMES = [synthetic_frame(i, np.random.default_rng(i)) for i in range(8)]
+
+
+def _model(mode="lid", seed=0, memory=False):
+    torch.manual_seed(seed)
+    model = EnhancedHOPE(small_config(mode))
+    if memory:
+        attach_memory(model, {"dim": model.config.agents.dim, "heads": 4})
+    return model
+
+
+def _cfg(out, **kw):
+    base = dict(out=str(out), steps=6, batch_size=2, lr=2e-3, log_every=1, progress=False, tensorboard=False,
+                router_warmup=0.5, checkpoint_every=100)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.mark.parametrize("mode", ["lid", "random"])
+def test_detector_resume_is_exact(tmp_path, mode):
+    torch.set_num_threads(1)
+    data = FrameDataset(FRAMES)
+    full = _model(mode)
+    res_full = train(full, data, _cfg(tmp_path / "full"), collate_fn=collate_frames, model_config=full.config)
+    assert res_full.finished
+    part = _model(mode)
+    res = train(part, data, _cfg(tmp_path / "cut", stop_after=2), collate_fn=collate_frames, model_config=part.config)
+    assert res.step == 2 and not res.finished
+    resumed = _model(mode, seed=7)  # other initial weights and generator draws: all must be restored
+    torch.randint(3, (5,), generator=resumed._generator)
+    train(resumed, data, _cfg(tmp_path / "cut"), collate_fn=collate_frames, model_config=resumed.config,
+          resume=res.checkpoint)
+    for k, v in full.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), f"resumed detector differs on {k}"
+    if mode == "lid":
+        soft = [h["router/soft"] for h in res_full.history]
+        assert soft == [1.0, 1.0, 1.0, 0.0, 0.0, 0.0]
+        assert not torch.equal(full.router.centers, _model(mode).router.centers), "router centres did not learn"
+    losses = [h["loss"] for h in res_full.history]
+    assert all(np.isfinite(losses))
+
+
+def test_detector_checkpoint_rebuilds_model(tmp_path):
+    from ehope.evaluate import load_model
+
+    model = _model(memory=True)
+    res = train(model, FrameDataset(FRAMES), _cfg(tmp_path, steps=2), collate_fn=collate_frames,
+                model_config=model.config, extra={"memory": {"dim": 32, "heads": 4}})
+    loaded, config, meta = load_model(res.checkpoint)
+    assert config == model.config and meta.step == 2 and loaded.memory is not None
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
+    model.eval()
+    a, b = model.predict([FRAMES[0]])[0], loaded.predict([FRAMES[0]])[0]
+    assert a.route == b.route and np.allclose(a.boxes.center, b.boxes.center)
+    static, _, _ = load_model(res.checkpoint, routing="static_deep")
+    assert static.predict([FRAMES[1]])[0].route == 2
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, out, result_dir):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    model = _model("lid")
+    train(model, FrameDataset(FRAMES), _cfg(out, steps=3, batch_size=2, router_warmup=0.4), collate_fn=collate_frames)
+    torch.save(model.state_dict(), os.path.join(result_dir, f"rank{rank}.pt"))
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
+
+
+def test_detector_ddp_ranks_stay_identical(tmp_path):
+    """Soft and hard steps under DDP (ranks may pick different routes): weights stay in sync."""
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path / "ddp"), str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    start = _model("lid").state_dict()
+    assert any(not torch.equal(r0[k], start[k]) for k in r0)
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), f"ranks disagree on {k}"
+    weights, meta = load_state_dict(tmp_path / "ddp" / "final.safetensors")  # written by rank 0 only
+    assert meta.step == 3
+    for k, v in weights.items():
+        assert torch.equal(v, r0[k]), f"checkpoint differs from the ranks on {k}"
