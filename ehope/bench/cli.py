@@ -9,6 +9,7 @@ import importlib
 
 # (name, module, one-line purpose) — one line per working benchmark.
 BENCHMARKS: list[tuple[str, str, str]] = [
+    ("lid", "ehope.bench.lid", "LID monitor ms per frame (xyz, pillar_rp, stem) vs scikit-dimension TwoNN"),
 ]
 
 

@@ -1,0 +1,261 @@
+"""``ehope lid DATAROOT``: does LID find scene complexity? Measured, per frame and per family.
+
+This module is *evaluation*, not perception: it is the one place in ``ehope.lid`` that
+reads the simulator's side table (for each frame's scene family) and ground-truth boxes
+(for the agent-count baseline). ``LIDMonitor`` itself never sees either.
+
+For every frame of a split it computes d̂ in each feature space (``xyz``, ``xyzt``,
+``pillar_rp``), with and without range-stratified density normalisation, next to simpler
+routing signals: the point count, the occupied-pillar count, the number of ground-truth
+agents (an oracle a car does not have) and a random number. It then reports how well each
+signal separates simple frames (highway) from complex ones (intersection, construction,
+adverse weather) as an AUROC with a bootstrap 95 % interval, plus the Spearman correlation
+of each signal with the point count (a density normaliser should lower it), and draws the
+paper's Figure 4: mean d̂ per scene family with the thresholds τ1, τ2.
+
+Outputs in ``--out``: ``frames.csv`` (one row per frame), ``separation.csv`` and
+``separation.md`` (the table), ``families.png`` (the figure).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import rankdata, spearmanr
+
+from ehope.errors import DataError
+from ehope.io import atomic_write_bytes, atomic_write_text, check_writable
+from ehope.lid.calibrate import add_lid_options, key_sweep, load_calibration, open_frames, thresholds_from_shares, parse_shares
+from ehope.lid.features import occupied_pillars
+from ehope.lid.monitor import LIDConfig, LIDMonitor
+
+SPACES = ("xyz", "xyzt", "pillar_rp")
+NORMS = ("none", "range_strata")
+SIMPLE_FAMILIES = ("highway",)
+COMPLEX_FAMILIES = ("intersection", "construction", "weather")
+FAMILY_ORDER = ("highway", "urban", "intersection", "construction", "weather", "occlusion")
+
+
+def column(space: str, norm: str) -> str:
+    return f"d_{space}" + ("_dn" if norm == "range_strata" else "")
+
+
+def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties counting one half (Mann–Whitney U)."""
+    pos, neg = np.asarray(pos, float), np.asarray(neg, float)
+    if len(pos) == 0 or len(neg) == 0:
+        return math.nan
+    ranks = rankdata(np.concatenate([pos, neg]))
+    return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def auroc_ci(pos: np.ndarray, neg: np.ndarray, n_boot: int = 200, seed: int = 0) -> tuple[float, float]:
+    """Bootstrap 95 % interval of the AUROC (positives and negatives resampled separately)."""
+    if len(pos) == 0 or len(neg) == 0:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    boots = [auroc(pos[rng.integers(0, len(pos), len(pos))], neg[rng.integers(0, len(neg), len(neg))])
+             for _ in range(n_boot)]
+    lo, hi = np.quantile(boots, [0.025, 0.975])
+    return float(lo), float(hi)
+
+
+@dataclass
+class Separation:
+    """One row of the separation table."""
+
+    signal: str
+    kind: str  # "lid" or "baseline"
+    auroc: float
+    ci_low: float
+    ci_high: float
+    rho_points: float  # Spearman correlation with the point count (density dependence)
+    n_invalid: int
+
+
+def measure_frames(frames, families: dict[str, str], progress: bool = True, seed: int = 0) -> list[dict]:
+    """One record per frame: family, baselines and d̂ in every space × density setting."""
+    from tqdm import tqdm
+
+    monitors = {(s, n): LIDMonitor(LIDConfig(feature_space=s, density_norm=n)) for s in SPACES for n in NORMS}
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in tqdm(range(len(frames)), desc="ehope lid", disable=not progress, unit="frame"):
+        frame = frames[i]
+        key = key_sweep(frame.points)
+        row = {
+            "sample_token": frame.sample_token, "scene_name": frame.scene_name, "frame_index": frame.frame_index,
+            "family": families.get(frame.sample_token, "unknown"),
+            "n_points": len(key), "occupied_pillars": occupied_pillars(key),
+            "n_agents": len(frame.boxes) if frame.boxes is not None else -1,
+            "random": float(rng.uniform()),
+        }
+        for (space, norm), mon in monitors.items():
+            est = mon.estimate(frame.points if space == "xyzt" else key)
+            row[column(space, norm)] = est.d_hat
+        rows.append(row)
+    return rows
+
+
+def separation_table(rows: list[dict], simple=SIMPLE_FAMILIES, complex_=COMPLEX_FAMILIES) -> list[Separation]:
+    fam = np.array([r["family"] for r in rows])
+    is_pos, is_neg = np.isin(fam, complex_), np.isin(fam, simple)
+    points = np.array([r["n_points"] for r in rows], float)
+    signals = [(column(s, n), "lid") for s in SPACES for n in NORMS]
+    signals += [("n_points", "baseline"), ("occupied_pillars", "baseline"), ("n_agents", "baseline"),
+                ("random", "baseline")]
+    table = []
+    for name, kind in signals:
+        x = np.array([r[name] for r in rows], float)
+        invalid = ~np.isfinite(x)
+        # The router sends an invalid estimate to the deep path: score it as most complex.
+        x = np.where(invalid, np.inf, x)
+        pos, neg = x[is_pos], x[is_neg]
+        lo, hi = auroc_ci(pos, neg)
+        finite = np.isfinite(x)
+        rho = float(spearmanr(x[finite], points[finite]).statistic) if finite.sum() > 2 else math.nan
+        table.append(Separation(name, kind, auroc(pos, neg), lo, hi, rho, int(invalid.sum())))
+    return table
+
+
+def table_markdown(table: list[Separation], n_simple: int, n_complex: int) -> str:
+    lines = [
+        f"| signal | AUROC complex vs simple | 95 % CI | Spearman ρ with point count | invalid frames |",
+        "|---|---|---|---|---|",
+    ]
+    for t in table:
+        lines.append(f"| `{t.signal}` | {t.auroc:.3f} | {t.ci_low:.3f}–{t.ci_high:.3f} | {t.rho_points:+.2f} | {t.n_invalid} |")
+    lines.append("")
+    lines.append(f"Simple = {', '.join(SIMPLE_FAMILIES)} ({n_simple} frames); complex = "
+                 f"{', '.join(COMPLEX_FAMILIES)} ({n_complex} frames). `_dn`: range-stratified density "
+                 f"normalisation. AUROC 0.5 = no separation, < 0.5 = inverted.")
+    return "\n".join(lines) + "\n"
+
+
+def best_lid(table: list[Separation]) -> Separation:
+    return max((t for t in table if t.kind == "lid"), key=lambda t: (t.auroc if math.isfinite(t.auroc) else -1))
+
+
+def draw_families(rows: list[dict], thresholds: dict[str, tuple[float, float]], norm: str, out: Path | None = None,
+                  title: str = ""):
+    """Figure 4 of the paper: mean d̂ per scene family, per feature space, with τ1, τ2 dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    present = [f for f in FAMILY_ORDER if any(r["family"] == f for r in rows)]
+    present += sorted({r["family"] for r in rows} - set(present))
+    fig, axes = plt.subplots(1, len(SPACES), figsize=(4.2 * len(SPACES), 3.8), squeeze=False)
+    colours = {"highway": "#4c9be8", "urban": "#7fbf7f", "intersection": "#f2a541", "construction": "#e8704c",
+               "weather": "#9a7fd1", "occlusion": "#999999"}
+    for ax, space in zip(axes[0], SPACES):
+        col = column(space, norm)
+        means, errs = [], []
+        for f in present:
+            x = np.array([r[col] for r in rows if r["family"] == f], float)
+            x = x[np.isfinite(x)]
+            means.append(x.mean() if len(x) else np.nan)
+            errs.append(x.std() if len(x) else 0.0)
+        ax.bar(range(len(present)), means, yerr=errs, capsize=3, color=[colours.get(f, "#bbbbbb") for f in present])
+        tau1, tau2 = thresholds[space]
+        ax.axhline(tau1, ls="--", color="k", lw=1)
+        ax.axhline(tau2, ls="--", color="k", lw=1)
+        ax.text(len(present) - 0.5, tau1, " τ1", va="bottom", ha="right", fontsize=8)
+        ax.text(len(present) - 0.5, tau2, " τ2", va="bottom", ha="right", fontsize=8)
+        ax.set_xticks(range(len(present)), present, rotation=30, ha="right")
+        ax.set_title(f"{space}" + (" (density-normalised)" if norm == "range_strata" else ""))
+        ax.set_ylabel("mean LID d̂ (± std)")
+        finite = [m for m in means if np.isfinite(m)]
+        if finite:
+            ax.set_ylim(min(0.0, min(finite) - 0.5), max(max(finite) + max(errs) * 1.2, tau2) * 1.1)
+    fig.suptitle(title or "Mean LID by scene family (thresholds at the calibrated shares)")
+    fig.tight_layout()
+    if out is not None:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=120)
+        atomic_write_bytes(out, buf.getvalue())
+    plt.close(fig)
+    return fig
+
+
+def frames_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0].keys()), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_lid_options(parser)
+    parser.add_argument("--out", default="runs/lid", help="output folder (default: runs/lid)")
+    parser.add_argument("--calibration", default=None,
+                        help="LID calibration file (ehope calibrate) whose τ1, τ2 are drawn for its feature space; "
+                             "other spaces get thresholds at --target-shares on this split")
+    parser.add_argument("--target-shares", default="0.4,0.35,0.25",
+                        help="shallow,medium,deep shares that place the drawn thresholds (default: 0.4,0.35,0.25)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default: 0)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ehope.data.side_table import load_side_table
+
+    out = check_writable(args.out, args.force)
+    shares = parse_shares(args.target_shares)
+    frames = open_frames(args)
+    try:
+        families = load_side_table(args.dataroot).sample_families()
+    except (DataError, FileNotFoundError) as err:
+        raise DataError(f"ehope lid needs the simulator's side table for scene families: {err}") from None
+    rows = measure_frames(frames, families, progress=not args.no_progress, seed=args.seed)
+    n_simple = sum(r["family"] in SIMPLE_FAMILIES for r in rows)
+    n_complex = sum(r["family"] in COMPLEX_FAMILIES for r in rows)
+    if n_simple == 0 or n_complex == 0:
+        print(f"warning: {n_simple} simple and {n_complex} complex frames; AUROC is undefined without both")
+    table = separation_table(rows)
+    norm = args.density_norm or LIDConfig().density_norm
+    thresholds = {}
+    cal = load_calibration(args.calibration) if args.calibration else None
+    for space in SPACES:
+        if cal is not None and cal.lid.feature_space == space and cal.lid.density_norm == norm:
+            thresholds[space] = (cal.tau1, cal.tau2)
+        else:
+            d = np.array([r[column(space, norm)] for r in rows], float)
+            try:
+                thresholds[space] = thresholds_from_shares(d, shares)[:2]
+            except DataError:
+                thresholds[space] = (math.nan, math.nan)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "frames.csv", frames_csv(rows))
+    md = table_markdown(table, n_simple, n_complex)
+    atomic_write_text(out / "separation.md", md)
+    sep_csv = io.StringIO()
+    w = csv.writer(sep_csv, lineterminator="\n")
+    w.writerow(["signal", "kind", "auroc", "ci_low", "ci_high", "rho_points", "n_invalid"])
+    for t in table:
+        w.writerow([t.signal, t.kind, f"{t.auroc:.4f}", f"{t.ci_low:.4f}", f"{t.ci_high:.4f}", f"{t.rho_points:.4f}", t.n_invalid])
+    atomic_write_text(out / "separation.csv", sep_csv.getvalue())
+    draw_families(rows, thresholds, norm, out / "families.png")
+    print(md)
+    fam_means = {}
+    for f in FAMILY_ORDER:
+        for space in SPACES:
+            x = np.array([r[column(space, norm)] for r in rows if r["family"] == f], float)
+            if len(x):
+                fam_means.setdefault(f, {})[space] = float(np.nanmean(x)) if np.isfinite(x).any() else math.nan
+    print("mean d̂ per family (" + ", ".join(SPACES) + f"; density_norm={norm}):")
+    for f, m in fam_means.items():
+        print(f"  {f:13s} " + "  ".join(f"{m.get(s, math.nan):6.2f}" for s in SPACES))
+    best = best_lid(table)
+    baselines = [t for t in table if t.kind == "baseline" and t.signal != "random"]
+    top_base = max(baselines, key=lambda t: t.auroc if math.isfinite(t.auroc) else -1)
+    print(f"best LID signal: {best.signal} (AUROC {best.auroc:.3f}); best simpler signal: {top_base.signal} "
+          f"(AUROC {top_base.auroc:.3f})" + (" — LID loses to a simpler signal" if top_base.auroc > best.auroc else ""))
+    print(f"wrote {out}/frames.csv, separation.csv, separation.md, families.png")
+    return 0

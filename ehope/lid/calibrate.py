@@ -1,0 +1,240 @@
+"""``ehope calibrate DATAROOT``: set the routing thresholds τ1 < τ2 and centres c_j from data.
+
+d̂ is computed for every frame of a split (points only, as the car sees them); τ1 and τ2
+are the quantiles of the valid d̂ that give each path its target share of frames (default
+40 % shallow, 35 % medium, 25 % deep), and the initial centres are placed so that hard
+Eq. 1 routing switches exactly at τ1 and τ2 (``LIDRouter.set_thresholds``). The result,
+with the monitor's settings, is written to a YAML or JSON file (by extension) that
+``load_calibration`` / ``router_from_calibration`` read back.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ehope.errors import ConfigError, DataError
+from ehope.io import atomic_write_text, check_writable
+from ehope.lid.monitor import DENSITY_NORMS, FEATURE_SPACES, LIDConfig, LIDMonitor
+from ehope.lid.router import LIDRouter, RouterConfig
+
+
+@dataclass
+class LIDCalibration:
+    """What ``ehope calibrate`` writes: monitor settings, router init, and where they came from."""
+
+    lid: LIDConfig
+    router: RouterConfig
+    tau1: float
+    tau2: float
+    target_shares: tuple[float, float, float]
+    achieved_shares: tuple[float, float, float]  # over all frames; invalid ones count as deep
+    n_frames: int
+    n_invalid: int
+    source: dict = field(default_factory=dict)  # dataroot, version, split, sweeps
+
+    def to_dict(self) -> dict:
+        return {
+            "lid": self.lid.to_dict(),
+            "router": {"centers": list(self.router.centers), "beta": self.router.beta,
+                       "beta_start": self.router.beta_start, "beta_end": self.router.beta_end,
+                       "anneal": self.router.anneal},
+            "thresholds": {"tau1": self.tau1, "tau2": self.tau2},
+            "calibration": {"target_shares": list(self.target_shares),
+                            "achieved_shares": list(self.achieved_shares),
+                            "n_frames": self.n_frames, "n_invalid": self.n_invalid, **self.source},
+        }
+
+
+def parse_shares(text: str) -> tuple[float, float, float]:
+    try:
+        shares = tuple(float(s) for s in str(text).split(","))
+    except ValueError:
+        raise ConfigError(f"--target-shares: expected three numbers like 0.4,0.35,0.25, got {text!r}") from None
+    if len(shares) != 3 or min(shares) <= 0 or not math.isclose(sum(shares), 1.0, abs_tol=1e-6):
+        raise ConfigError(f"--target-shares: need three positive shares summing to 1, got {text!r}")
+    return shares  # type: ignore[return-value]
+
+
+def thresholds_from_shares(d_hat: np.ndarray, shares=(0.4, 0.35, 0.25)) -> tuple[float, float, tuple[float, float, float]]:
+    """(τ1, τ2, centres) that split the valid d̂ into the target shares.
+
+    The medium centre is the median d̂ of the medium band (kept strictly inside (τ1, τ2)),
+    the outer centres mirror it about τ1 and τ2 so the argmax boundaries are τ1 and τ2.
+    """
+    d = np.sort(np.asarray(d_hat, dtype=np.float64))
+    d = d[np.isfinite(d)]
+    if len(d) < 3:
+        raise DataError(f"calibration needs at least 3 frames with a valid LID estimate, got {len(d)}")
+    tau1 = float(np.quantile(d, shares[0]))
+    tau2 = float(np.quantile(d, shares[0] + shares[1]))
+    spread = max(float(d[-1] - d[0]), 1e-6)
+    if tau2 - tau1 < 1e-6 * spread:  # many equal d̂: keep the order strict
+        tau2 = tau1 + 1e-3 * spread
+    band = d[(d >= tau1) & (d < tau2)]
+    c2 = float(np.median(band)) if len(band) else (tau1 + tau2) / 2
+    margin = 0.05 * (tau2 - tau1)
+    c2 = min(max(c2, tau1 + margin), tau2 - margin)
+    return tau1, tau2, (2 * tau1 - c2, c2, 2 * tau2 - c2)
+
+
+def route_shares(d_hat: np.ndarray, valid: np.ndarray, tau1: float, tau2: float) -> tuple[float, float, float]:
+    d = np.asarray(d_hat, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool) & np.isfinite(d)
+    index = np.where(ok, (d >= tau1).astype(int) + (d >= tau2).astype(int), 2)
+    counts = np.bincount(index, minlength=3)
+    return tuple(float(c) / max(len(d), 1) for c in counts)  # type: ignore[return-value]
+
+
+def key_sweep(points: np.ndarray) -> np.ndarray:
+    """The points of the newest sweep (time lag 0) of a stacked cloud."""
+    if points.ndim == 2 and points.shape[1] >= 5:
+        return points[points[:, 4] <= 0]
+    return points
+
+
+def estimate_frames(frames, monitor: LIDMonitor, progress: bool = True, desc: str = "LID") -> tuple[np.ndarray, np.ndarray]:
+    """(d̂, valid) for every frame of a ``NuScenesFrames``-like sequence.
+
+    ``xyzt`` sees every stacked sweep; the other spaces the newest sweep only, so their
+    d̂ does not depend on how many sweeps the loader stacked.
+    """
+    from tqdm import tqdm
+
+    d_hat, valid = np.full(len(frames), np.nan), np.zeros(len(frames), bool)
+    for i in tqdm(range(len(frames)), desc=desc, disable=not progress, unit="frame"):
+        pts = frames[i].points
+        est = monitor.estimate(pts if monitor.config.feature_space == "xyzt" else key_sweep(pts))
+        d_hat[i], valid[i] = est.d_hat, est.valid
+    return d_hat, valid
+
+
+def calibrate(frames, config: LIDConfig, shares=(0.4, 0.35, 0.25), progress: bool = True,
+              source: dict | None = None) -> LIDCalibration:
+    d_hat, valid = estimate_frames(frames, LIDMonitor(config), progress, desc="calibrate")
+    tau1, tau2, centers = thresholds_from_shares(d_hat[valid], shares)
+    return LIDCalibration(
+        lid=config, router=RouterConfig(centers=centers), tau1=tau1, tau2=tau2,
+        target_shares=tuple(shares), achieved_shares=route_shares(d_hat, valid, tau1, tau2),
+        n_frames=len(frames), n_invalid=int((~valid).sum()), source=dict(source or {}),
+    )
+
+
+def save_calibration(cal: LIDCalibration, path: str | Path, force: bool = False) -> Path:
+    path = check_writable(path, force)
+    d = cal.to_dict()
+    text = json.dumps(d, indent=2) + "\n" if path.suffix == ".json" else yaml.safe_dump(d, sort_keys=False)
+    return atomic_write_text(path, text)
+
+
+def load_calibration(path: str | Path) -> LIDCalibration:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"LID calibration file not found: {path}")
+    try:
+        d = json.loads(path.read_text()) if path.suffix == ".json" else yaml.safe_load(path.read_text())
+        lid = LIDConfig.from_dict(d["lid"])
+        router = RouterConfig(**d["router"])
+        cal = d.get("calibration", {})
+        extra = {k: v for k, v in cal.items() if k not in ("target_shares", "achieved_shares", "n_frames", "n_invalid")}
+        return LIDCalibration(
+            lid=lid, router=router, tau1=float(d["thresholds"]["tau1"]), tau2=float(d["thresholds"]["tau2"]),
+            target_shares=tuple(cal.get("target_shares", (math.nan,) * 3)),
+            achieved_shares=tuple(cal.get("achieved_shares", (math.nan,) * 3)),
+            n_frames=int(cal.get("n_frames", 0)), n_invalid=int(cal.get("n_invalid", 0)), source=extra,
+        )
+    except (KeyError, TypeError, ValueError, yaml.YAMLError) as err:
+        if isinstance(err, ConfigError):
+            raise ConfigError(f"{path}: {err}") from None
+        raise ConfigError(f"{path} is not an LID calibration file ({type(err).__name__}: {err})") from None
+
+
+def router_from_calibration(path: str | Path) -> tuple[LIDMonitor, LIDRouter]:
+    """The monitor and router a calibration file describes (centres at the calibrated values)."""
+    cal = load_calibration(path)
+    return LIDMonitor(cal.lid), LIDRouter(cal.router)
+
+
+# --- CLI ------------------------------------------------------------------------------
+def add_lid_options(parser: argparse.ArgumentParser) -> None:
+    """Options shared by ``ehope calibrate`` and ``ehope lid``."""
+    parser.add_argument("dataroot", help="nuScenes-schema dataroot (real nuScenes or `ehope simulate` output)")
+    parser.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default: v1.0-ehope)")
+    parser.add_argument("--split", default=None, help="split name (splits.json or a devkit split); default: all scenes")
+    parser.add_argument("--sweeps", type=int, default=3, help="LiDAR sweeps stacked per frame; xyzt uses them all, "
+                        "the other spaces only the newest (default: 3)")
+    parser.add_argument("--max-frames", type=int, default=None, help="use only the first N frames (quick runs)")
+    parser.add_argument("--density-norm", choices=DENSITY_NORMS, default=None,
+                        help="density normalisation (default: the LIDConfig default)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
+
+
+def open_frames(args: argparse.Namespace):
+    from ehope.data import NuScenesFrames
+
+    if not Path(args.dataroot).is_dir():
+        raise DataError(f"dataroot not found: {args.dataroot}")
+    frames = NuScenesFrames(args.dataroot, args.version, args.split, sweeps=args.sweeps)
+    if len(frames) == 0:
+        raise DataError(f"{args.dataroot}: split {args.split!r} has no frames")
+    if args.max_frames is not None:
+        frames = _Head(frames, args.max_frames)
+    return frames
+
+
+class _Head:
+    """The first n frames of a sequence (keeps ``NuScenesFrames`` lazy)."""
+
+    def __init__(self, frames, n: int):
+        self.frames, self.n = frames, max(0, min(int(n), len(frames)))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.frames[i]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_lid_options(parser)
+    parser.add_argument("--feature-space", choices=[s for s in FEATURE_SPACES if s != "stem"], default=None,
+                        help="feature space of the monitor (default: the LIDConfig default)")
+    parser.add_argument("--target-shares", default="0.4,0.35,0.25",
+                        help="share of frames for shallow,medium,deep (default: 0.4,0.35,0.25)")
+    parser.add_argument("--out", default="lid_calibration.yaml",
+                        help="calibration file to write, .yaml or .json (default: lid_calibration.yaml)")
+
+
+def lid_config_from_args(args: argparse.Namespace, feature_space: str | None = None) -> LIDConfig:
+    overrides = {}
+    if feature_space or getattr(args, "feature_space", None):
+        overrides["feature_space"] = feature_space or args.feature_space
+    if args.density_norm:
+        overrides["density_norm"] = args.density_norm
+    return LIDConfig(**overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    shares = parse_shares(args.target_shares)
+    check_writable(args.out, args.force)  # fail before the long part, not after
+    frames = open_frames(args)
+    config = lid_config_from_args(args)
+    source = {"dataroot": str(args.dataroot), "version": args.version, "split": args.split, "sweeps": args.sweeps}
+    cal = calibrate(frames, config, shares, progress=not args.no_progress, source=source)
+    path = save_calibration(cal, args.out, args.force)
+    print(f"LID calibration ({config.feature_space}, density_norm={config.density_norm}) over {cal.n_frames} frames "
+          f"({cal.n_invalid} invalid → deep)")
+    print(f"  tau1 = {cal.tau1:.3f}, tau2 = {cal.tau2:.3f}, centres = "
+          + ", ".join(f"{c:.3f}" for c in cal.router.centers))
+    print("  shares shallow/medium/deep: target " + "/".join(f"{s:.2f}" for s in shares)
+          + ", achieved " + "/".join(f"{s:.2f}" for s in cal.achieved_shares))
+    print(f"  written to {path}")
+    return 0
