@@ -1,0 +1,443 @@
+"""``ehope eval``: run a trained model over a split and measure everything in one place.
+
+    checkpoint (+ config) ─► EnhancedHOPE ─► per scene, frame by frame: predict ─► trackers
+        ─► devkit DetectionEval (mAP, NDS, TP errors, per-class AP, LT-mAP)
+        ─► Occ-Track / Occ-Recall per tracker (simulator occlusion ground truth)
+        ─► routes: share of frames, GFLOPs per frame (analytic), latency median, per scene family
+
+Frames run one at a time, in scene order, with the model's memory and the trackers reset
+at each scene start: that is how a car would run it, and what latency means (DESIGN.md §7:
+median per-frame wall time after warm-up, with the device and thread count stated).
+Everything lands in ``OUT/metrics.json`` (atomic) plus the devkit's files in
+``OUT/detection/``; a table is printed.
+
+Ground truth beyond the schema (scene family, occlusion intervals) comes from the
+simulator's side table, which ``eval`` may read (DESIGN.md §8); on a dataroot without one
+(real nuScenes) those parts are reported as absent, not guessed.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ehope.checkpoint import CheckpointMeta, checkpoint_paths, load_weights, read_meta
+from ehope.errors import CheckpointError, ConfigError, DataError
+from ehope.io import atomic_write_json, check_writable
+from ehope.structures import Boxes
+
+ROUTE_NAMES = ("shallow", "medium", "deep")
+TRACKERS = ("hope", "greedy", "kalman")
+
+
+# ---------------------------------------------------------------------------------------
+# Loading a model
+
+
+def load_model(checkpoint: str | Path, config: str | Path | None = None, device: str = "cpu", routing: str | None = None):
+    """``(model, config, meta)`` from ``NAME.safetensors`` (+ its JSON, or a YAML config).
+
+    ``config`` (a YAML path) overrides the config stored in the checkpoint's JSON, e.g.
+    to evaluate the same weights with another routing mode; ``routing`` overrides only
+    ``routing.mode`` (``lid``, ``static_deep``, ``random``).
+    """
+    from ehope.model import EnhancedHOPE, load_config
+    from ehope.model.config import config_from_dict
+
+    weights, json_path, _ = checkpoint_paths(checkpoint)
+    if not weights.is_file():
+        raise CheckpointError(f"checkpoint weights not found: {weights}")
+    meta = read_meta(weights) if json_path.is_file() else None
+    if config is not None:
+        model_config = load_config(config)
+    elif meta is not None and meta.config:
+        model_config = config_from_dict(meta.config, str(json_path))
+    else:
+        raise ConfigError(f"checkpoint {weights} has no config in {json_path}; pass --config")
+    if routing is not None:
+        model_config = dataclasses.replace(model_config, routing=dataclasses.replace(model_config.routing, mode=routing))
+        model_config.validate("--routing")
+    model = EnhancedHOPE(model_config)
+    memory_config = meta.extra.get("memory") if meta is not None else None
+    if memory_config:
+        from ehope.train import attach_memory
+
+        attach_memory(model, memory_config)
+    # Weights trained with LID routing hold the router's centres; a static/random model has none.
+    load_weights(weights, model, ignore_prefixes=("router.",) if model.router is None else ())
+    model.to(torch.device(device)).eval()
+    return model, model_config, meta
+
+
+def data_sweeps(meta: CheckpointMeta | None, default: int = 1) -> int:
+    """Sweeps per frame the model was trained with (stored by ``ehope train``)."""
+    if meta is None:
+        return default
+    return int(meta.extra.get("data", {}).get("sweeps", default))
+
+
+# ---------------------------------------------------------------------------------------
+# Running a model over a split
+
+
+@dataclass
+class FrameRecord:
+    sample_token: str
+    scene_name: str
+    frame_index: int
+    route: int
+    d_hat: float
+    latency_s: float  # model.predict wall time for this frame
+    num_detections: int
+    warm: bool  # counted in latency medians (after the warm-up frames)
+    gflops: float  # analytic GFLOPs of this frame on its route
+    gflops_deep: float  # the same frame on the deep path (what static deep would spend)
+
+
+@dataclass
+class InferenceRun:
+    detections: dict[str, Boxes]  # sample token → ego-frame boxes
+    records: list[FrameRecord]
+    tracks: dict[str, dict]  # tracker name → sample token → TrackedFrame
+    tracker_time_s: dict[str, list[float]]
+
+
+def make_trackers(names, device: str = "cpu") -> dict:
+    """Trackers by name (``hope``, ``greedy``, ``kalman``; see ``ehope.track``)."""
+    from ehope.track import make_tracker
+
+    return {name: make_tracker(name, device=device) for name in names}
+
+
+def reset_model_episode(model) -> None:
+    """Start a new episode (scene): clear the memory's buffers and test-time weights."""
+    reset = getattr(model, "reset", None)
+    if callable(reset):
+        reset()
+    elif getattr(model, "memory", None) is not None:
+        model.memory.reset()
+
+
+@torch.no_grad()
+def run_inference(model, frames, route: int | None = None, trackers: dict | None = None, warmup: int = 3,
+                  progress: bool = True, max_frames: int | None = None) -> InferenceRun:
+    """Run ``model`` frame by frame over ``frames`` (a ``NuScenesFrames``), scene by scene."""
+    trackers = trackers or {}
+    order = [i for name in frames.scene_names() for i in frames.frames_of_scene(name)]
+    if max_frames is not None:
+        order = order[:max_frames]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(order), desc="eval", unit="frame", dynamic_ncols=True)
+    detections, records = {}, []
+    tracks = {name: {} for name in trackers}
+    tracker_time = {name: [] for name in trackers}
+    scene = None
+    for n, i in enumerate(order):
+        frame = frames[i]
+        if frame.scene_name != scene:
+            scene = frame.scene_name
+            reset_model_episode(model)
+            for t in trackers.values():
+                t.reset()
+        t0 = time.perf_counter()
+        det = model.predict([frame], route=route)[0]
+        latency = time.perf_counter() - t0
+        detections[frame.sample_token] = det.boxes
+        gflops, gflops_deep = frame_gflops(model, frame, int(det.route))
+        records.append(FrameRecord(
+            frame.sample_token, frame.scene_name, frame.frame_index, int(det.route), float(det.d_hat), latency,
+            len(det.boxes), n >= warmup, gflops, gflops_deep,
+        ))
+        for name, tracker in trackers.items():
+            t1 = time.perf_counter()
+            tracks[name][frame.sample_token] = tracker.update(
+                det.boxes, frame.ego_to_global, frame.timestamp * 1e-6, points=frame.points
+            )
+            tracker_time[name].append(time.perf_counter() - t1)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(route=ROUTE_NAMES[int(det.route)], ms=f"{latency * 1e3:.0f}")
+    if bar is not None:
+        bar.close()
+    return InferenceRun(detections, records, tracks, tracker_time)
+
+
+# ---------------------------------------------------------------------------------------
+# Compute accounting
+
+
+def frame_gflops(model, frame, route: int) -> tuple[float, float]:
+    """Analytic GFLOPs of ``frame`` on ``route`` and on the deep path (``ehope.model.flops``).
+
+    Counted from the frame's own point and pillar numbers (outside the timed region).
+    """
+    from ehope.model.flops import count_flops
+
+    points = torch.as_tensor(np.asarray(frame.points, np.float32), device=model.device)
+    pillars = model.pillars.encode([points])
+    n_pts, n_pil = pillars.num_points, len(pillars.counts)
+    cost = count_flops(model.config, route, n_pts, n_pil, interaction=model.interaction).gflops
+    deep = cost if route == 2 else count_flops(model.config, 2, n_pts, n_pil, interaction=model.interaction).gflops
+    return float(cost), float(deep)
+
+
+def _median_ms(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values) * 1e3) if values else None
+
+
+def route_summary(records: list[FrameRecord]) -> dict:
+    """Per route: frames, share, mean GFLOPs per frame, latency median, mean d̂."""
+    total = len(records)
+    out = {}
+    for r, name in enumerate(ROUTE_NAMES):
+        rows = [x for x in records if x.route == r]
+        d = [x.d_hat for x in rows if math.isfinite(x.d_hat)]
+        out[name] = {
+            "frames": len(rows),
+            "share": len(rows) / total if total else 0.0,
+            "gflops_per_frame": float(np.mean([x.gflops for x in rows])) if rows else None,
+            "latency_ms_median": _median_ms([x.latency_s for x in rows if x.warm]),
+            "d_hat_mean": float(np.mean(d)) if d else None,
+        }
+    return out
+
+
+def family_summary(records: list[FrameRecord], family_of: dict[str, str]) -> dict:
+    """Per scene family (side table): route shares, GFLOPs per frame (and vs deep), latency median."""
+    out = {}
+    for fam in sorted(set(family_of.values())):
+        rows = [x for x in records if family_of.get(x.sample_token) == fam]
+        if not rows:
+            continue
+        counts = [sum(x.route == r for x in rows) for r in range(3)]
+        d = [x.d_hat for x in rows if math.isfinite(x.d_hat)]
+        out[fam] = {
+            "frames": len(rows),
+            "route_share": {ROUTE_NAMES[r]: counts[r] / len(rows) for r in range(3)},
+            "gflops_per_frame_mean": float(np.mean([x.gflops for x in rows])),
+            "gflops_saving_vs_deep": 1.0 - float(np.sum([x.gflops for x in rows]) / np.sum([x.gflops_deep for x in rows])),
+            "latency_ms_median": _median_ms([x.latency_s for x in rows if x.warm]),
+            "d_hat_mean": float(np.mean(d)) if d else None,
+        }
+    return out
+
+
+def sample_families(dataroot) -> dict[str, str]:
+    """sample token → scene family from the simulator's side table ({} when there is none)."""
+    from ehope.data.side_table import load_side_table
+
+    try:
+        table = load_side_table(dataroot)
+    except DataError:  # real nuScenes or a user's data: no families to report
+        return {}
+    return {tok: scene.family for scene in table.scenes for tok in scene.sample_tokens}
+
+
+# ---------------------------------------------------------------------------------------
+# The whole evaluation
+
+
+@dataclass
+class EvalOptions:
+    checkpoint: str
+    dataroot: str
+    out: str
+    config: str | None = None
+    version: str = "v1.0-ehope"
+    split: str = "longtail"
+    device: str = "cpu"
+    threads: int | None = None
+    route: int | None = None  # force one route for every frame (None: the model's routing)
+    routing: str | None = None  # override routing.mode: lid | static_deep | random
+    trackers: tuple[str, ...] = TRACKERS
+    warmup: int = 3
+    max_frames: int | None = None
+    sweeps: int | None = None  # None: what the checkpoint was trained with
+    force: bool = False
+    progress: bool = True
+
+
+def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dict:
+    """Run and score; returns the metrics dict that is also written to ``OUT/metrics.json``."""
+    from ehope.data import NuScenesFrames
+    from ehope.eval.detection import evaluate_detections
+
+    out = check_writable(opts.out, opts.force)
+    if opts.threads:
+        torch.set_num_threads(opts.threads)
+    if model is None:
+        model, model_config, meta = load_model(opts.checkpoint, opts.config, opts.device, opts.routing)
+    sweeps = opts.sweeps or data_sweeps(meta)
+    frames = NuScenesFrames(opts.dataroot, version=opts.version, split=opts.split, sweeps=sweeps, with_annotations=True)
+    if len(frames) == 0:
+        raise DataError(f"split {opts.split!r} of {opts.dataroot} has no frames")
+    trackers = make_trackers(opts.trackers, opts.device)
+    run = run_inference(model, frames, opts.route, trackers, opts.warmup, opts.progress, opts.max_frames)
+
+    detections = run.detections
+    if opts.max_frames is not None:
+        # The devkit scores whole splits; frames not run get empty predictions (and count as misses).
+        detections = {tok: detections.get(tok, Boxes.empty()) for tok in frames.sample_tokens()}
+    out.mkdir(parents=True, exist_ok=True)
+    report = evaluate_detections(opts.dataroot, opts.version, opts.split, detections, out / "detection", force=True,
+                                 nusc=getattr(frames, "nusc", None))
+
+    occlusion = {}
+    from ehope.eval.occlusion import occlusion_metrics
+
+    family_of = sample_families(opts.dataroot)
+    if family_of:  # occlusion ground truth exists only with a side table
+        for name, tracks in run.tracks.items():
+            try:
+                occlusion[name] = _to_jsonable(occlusion_metrics(opts.dataroot, tracks, version=opts.version,
+                                                                 scenes=frames.scene_names()))
+            except (FileNotFoundError, DataError) as err:
+                occlusion[name] = {"error": str(err)}
+
+    routes = route_summary(run.records)
+    families = family_summary(run.records, family_of)
+    metrics = {
+        "checkpoint": str(opts.checkpoint),
+        "config_name": getattr(model_config, "name", ""),
+        "routing_mode": model_config.routing.mode if opts.route is None else f"forced route {opts.route}",
+        "interaction": model_config.interaction.kind,
+        "memory": getattr(model, "memory", None) is not None,
+        "dataroot": str(opts.dataroot),
+        "split": opts.split,
+        "frames": len(run.records),
+        "sweeps": sweeps,
+        "device": str(opts.device),
+        "threads": torch.get_num_threads(),
+        "cpu": platform.processor() or platform.machine(),
+        "torch": torch.__version__,
+        "trained_step": meta.step if meta is not None else None,
+        "detection": report.to_dict(),
+        "map": report.map,
+        "nds": report.nds,
+        "lt_map": _nan_none(report.lt_map),
+        "occlusion": occlusion,
+        "routes": routes,
+        "gflops_per_frame_mean": float(np.mean([x.gflops for x in run.records])),
+        "gflops_saving_vs_deep": 1.0 - float(sum(x.gflops for x in run.records) / sum(x.gflops_deep for x in run.records)),
+        "latency_ms_median": _median_ms([x.latency_s for x in run.records if x.warm]),
+        "tracker_ms_median": {k: _median_ms(v) for k, v in run.tracker_time_s.items()},
+        "families": families,
+        "per_frame": [dataclasses.asdict(r) for r in run.records],
+    }
+    atomic_write_json(out / "metrics.json", _to_jsonable(metrics), indent=2)
+    return metrics
+
+
+def _nan_none(v):
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+def _to_jsonable(obj):
+    if hasattr(obj, "to_dict"):
+        return _to_jsonable(obj.to_dict())
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _to_jsonable(dataclasses.asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): _to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _to_jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, np.integer, np.bool_)):
+        return _to_jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _f(v, digits=3, scale=1.0) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "n/a"
+    return f"{v * scale:.{digits}f}"
+
+
+def format_metrics(m: dict) -> str:
+    """The printed table: headline, routes, scene families, occlusion per tracker."""
+    det = m["detection"]
+    lines = [
+        f"{m['config_name']} ({m['interaction']}, routing {m['routing_mode']}, memory {'on' if m['memory'] else 'off'}) "
+        f"on {m['split']}: {m['frames']} frames; {m['device']}, {m['threads']} thread(s)",
+        f"mAP {_f(m['map'], 1, 100)}  NDS {_f(m['nds'], 1, 100)}  LT-mAP {_f(m['lt_map'], 1, 100)}  "
+        f"(present classes: mAP {_f(det.get('map_present'), 1, 100)}, NDS {_f(det.get('nds_present'), 1, 100)})",
+        f"GFLOPs/frame (mean) {_f(m['gflops_per_frame_mean'], 2)}  latency median {_f(m['latency_ms_median'], 1)} ms",
+        "",
+        f"{'route':<9}{'share':>8}{'frames':>8}{'GFLOPs':>9}{'ms (med)':>10}{'mean d̂':>9}",
+    ]
+    for name, r in m["routes"].items():
+        lines.append(f"{name:<9}{_f(r['share'], 1, 100):>7}%{r['frames']:>8}{_f(r['gflops_per_frame'], 2):>9}"
+                     f"{_f(r['latency_ms_median'], 1):>10}{_f(r['d_hat_mean'], 2):>9}")
+    if m["families"]:
+        lines += ["", f"{'family':<16}{'frames':>7}{'shallow':>9}{'medium':>8}{'deep':>7}{'GFLOPs':>9}{'ms (med)':>10}{'mean d̂':>9}"]
+        for fam, r in m["families"].items():
+            s = r["route_share"]
+            lines.append(f"{fam:<16}{r['frames']:>7}{_f(s['shallow'], 0, 100):>8}%{_f(s['medium'], 0, 100):>7}%"
+                         f"{_f(s['deep'], 0, 100):>6}%{_f(r['gflops_per_frame_mean'], 2):>9}"
+                         f"{_f(r['latency_ms_median'], 1):>10}{_f(r['d_hat_mean'], 2):>9}")
+    if m["occlusion"]:
+        lines += ["", f"{'tracker':<9}{'events':>8}{'Occ-Track':>11}{'Occ-Recall':>12}{'ms (med)':>10}"]
+        for name, o in m["occlusion"].items():
+            if "error" in o:
+                lines.append(f"{name:<9}  {o['error']}")
+                continue
+            lines.append(f"{name:<9}{o.get('events', 'n/a')!s:>8}"
+                         f"{_f(o.get('occ_track'), 1, 100):>10}%{_f(o.get('occ_recall'), 1, 100):>11}%"
+                         f"{_f(m['tracker_ms_median'].get(name), 2):>10}")
+    lines += [f"note: {n}" for n in det.get("notes", [])]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="model weights NAME.safetensors (its NAME.json holds the config)")
+    p.add_argument("--config", default=None, help="model config YAML (default: the one stored with the checkpoint)")
+    p.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot to evaluate on")
+    p.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default: %(default)s)")
+    p.add_argument("--split", default="longtail", help="split to evaluate (default: %(default)s)")
+    p.add_argument("--out", required=True, help="output folder (metrics.json, detection/)")
+    p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads, stated with the latency (default: torch's choice)")
+    p.add_argument("--route", type=int, choices=(0, 1, 2), default=None, help="force one route for every frame (0 shallow, 1 medium, 2 deep)")
+    p.add_argument("--routing", choices=("lid", "static_deep", "random"), default=None, help="override the config's routing mode")
+    p.add_argument("--trackers", default=",".join(TRACKERS), help="comma-separated trackers for Occ-Track (default: %(default)s)")
+    p.add_argument("--warmup", type=int, default=3, help="frames excluded from latency medians (default: %(default)s)")
+    p.add_argument("--max-frames", type=int, default=None, help="run only the first N frames (others count as empty predictions)")
+    p.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps per frame (default: as trained)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+
+
+def options_from_args(args) -> EvalOptions:
+    trackers = tuple(t for t in args.trackers.split(",") if t) if args.trackers else ()
+    return EvalOptions(
+        checkpoint=args.checkpoint, config=args.config, dataroot=args.dataroot, version=args.version, split=args.split,
+        out=args.out, device=args.device, threads=args.threads, route=args.route, routing=args.routing,
+        trackers=trackers, warmup=args.warmup, max_frames=args.max_frames, sweeps=args.sweeps, force=args.force,
+        progress=not args.no_progress,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    metrics = evaluate(options_from_args(args))
+    print(format_metrics(metrics))
+    print(f"\nwrote {Path(args.out) / 'metrics.json'}")
+    return 0
