@@ -19,6 +19,9 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("flops", "ehope.model.flops", "analytic GFLOPs per frame, per route and per stage, of a model config"),
     ("viz", "ehope.viz", "bird's-eye-view PNG of a frame (points, boxes by class, ids) or GIF of a scene"),
     ("summary", "ehope.summary", "table of a dataroot: frames, points, objects per class, occlusion events"),
+    ("train", "ehope.train", "train a model (one process or torchrun DDP; exact --resume)"),
+    ("eval", "ehope.evaluate", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
+    ("detect", "ehope.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),
     ("lid", "ehope.lid.analysis", "LID d̂ per frame and scene family, Figure-4 plot, AUROC separation table"),
     ("calibrate", "ehope.lid.calibrate", "set the LID routing thresholds tau1 < tau2 and centres from a split"),
 ]
