@@ -5,7 +5,7 @@ box code and class scores there, projected to ``dim`` channels; its position is 
 decoded centre in metres (what the GHN's spatial hyperedges and the memory's ego-motion
 compensation need). After the interaction module, ``AgentBoxHead`` refines each agent's
 box: it predicts a correction to the head's code and to its class logits. Its last layer
-starts at zero, so before training the refined boxes equal the head's boxes and the
+starts near zero, so before training the refined boxes equal the head's boxes and the
 no-interaction variant starts as plain CenterPoint.
 """
 from __future__ import annotations
@@ -76,7 +76,9 @@ class AgentBoxHead(nn.Module):
         d, h, k = config.agents.dim, config.agents.hidden, config.head.num_classes
         self.mlp = nn.Sequential(nn.Linear(2 * d, h), nn.ReLU(inplace=True), nn.Linear(h, h), nn.ReLU(inplace=True))
         self.delta = nn.Linear(h, CODE_SIZE + k)
-        nn.init.zeros_(self.delta.weight)
+        # Near zero rather than zero: the refined box starts at the head's box, yet gradients
+        # reach the interaction module and the tokens from the first step.
+        nn.init.normal_(self.delta.weight, std=1e-3)
         nn.init.zeros_(self.delta.bias)
 
     def forward(self, refined: torch.Tensor, agents: Agents) -> AgentOutput:

@@ -269,26 +269,31 @@ class EnhancedHOPE(nn.Module):
     def _apply_memory(self, frames: list[Frame], fwd: ForwardOutput) -> None:
         """Refine each frame's agent tokens with the episodic memory, in frame order (paper §3.4).
 
-        The memory is reset when the scene changes. ``noise`` is a point-cloud-only proxy for
-        sensor noise: the share of returns alone in their pillar (rain, fog and snow add
-        scattered single returns).
+        The memory is reset whenever the scene changes. ``noise`` (Eq. 4's reliability input)
+        comes from the points alone (``ehope.model.memory.sensor_noise``: the share of
+        isolated returns, which rain, fog and snow raise). Agents are in descending score
+        order, which the memory's per-frame token cap relies on.
         """
+        from ehope.model.memory import sensor_noise
+
         refined = fwd.refined.clone()
-        pillars = fwd.pillars
         for i, frame in enumerate(frames):
             if frame.scene_token != self._memory_scene:
                 self.memory.reset()
                 self._memory_scene = frame.scene_token
-            rows = pillars.batch == i
-            total = pillars.counts[rows].sum().clamp(min=1)
-            noise = float(pillars.counts[rows & (pillars.counts == 1)].sum() / total)
             mask = fwd.agents.mask[i]
             readout = self.memory(
                 tokens=refined[i][mask], positions=fwd.agents.positions[i][mask],
                 ego_to_global=torch.as_tensor(frame.ego_to_global, dtype=torch.float32, device=self.device),
-                timestamp=frame.timestamp * 1e-6, noise=noise)
+                timestamp=frame.timestamp * 1e-6, noise=float(sensor_noise(frame.points)))
             refined[i, mask] = readout.tokens.to(refined.dtype)
         fwd.refined = refined
+
+    def reset_memory(self) -> None:
+        """Forget the episode (call between independent sequences of the same scene)."""
+        self._memory_scene = None
+        if self.memory is not None:
+            self.memory.reset()
 
     @torch.no_grad()
     def predict(self, frames: list[Frame], route: int | None = None) -> list[Detections]:

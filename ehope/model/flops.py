@@ -152,9 +152,9 @@ def interaction_flops(module, num_agents: int, route: int) -> StageFlops:
     if module is None or not hasattr(module, "flops"):
         return StageFlops()
     counts = dict(module.flops(num_agents, route))
-    total = int(counts.pop("total", sum(int(v) for v in counts.values())))
-    dense = int(counts.get("matmul", counts.get("dense", 0)))
-    return StageFlops(dense=min(dense, total), other=total - min(dense, total))
+    total = int(counts.get("total", sum(int(v) for v in counts.values())))
+    # The module's count covers work FlopCounterMode partly misses (QR, fused attention), so all of it is "other".
+    return StageFlops(dense=0, other=total)
 
 
 def count_flops(config: EHopeConfig, route: int, num_points: int, num_pillars: int, num_agents: int | None = None,

@@ -1,0 +1,235 @@
+"""Unit tests of the detector's parts: config, pillars, backbone routing, targets, losses, decoding."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ehope.errors import ConfigError
+from ehope.model.backbone import BEVBackbone
+from ehope.model.config import (AgentConfig, BackboneConfig, EHopeConfig, HeadConfig, InteractionConfig, PillarConfig,
+                                RoutingConfig, config_from_dict, load_config)
+from ehope.model.decode import boxes_from_tensors, circle_nms, decode_codes, find_peaks
+from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
+from ehope.model.pillars import PillarEncoder
+from ehope.model.targets import build_targets, draw_gaussian, encode_boxes, gaussian_radius
+from ehope.structures import Boxes
+
+
+def small_config(**kw) -> EHopeConfig:
+    return EHopeConfig(
+        name="test",
+        pillars=PillarConfig(point_range=[-12.8, -12.8, -3.0, 12.8, 12.8, 3.0], pillar_size=[0.4, 0.4], channels=16),
+        backbone=BackboneConfig(channels=[16, 32, 32], strides=[2, 2, 1], blocks=[[1, 1, 0], [1, 1, 1], [2, 2, 1]],
+                                neck_channels=16, out_stride=2),
+        head=HeadConfig(channels=16, max_objects=16),
+        agents=AgentConfig(num_agents=16, dim=32, hidden=32),
+        interaction=InteractionConfig(kind="none"),
+        routing=RoutingConfig(mode="static_deep"),
+        **kw,
+    ).validate()
+
+
+# ---------------------------------------------------------------- config
+def test_shipped_configs_load():
+    tiny = load_config("configs/ehope_tiny.yaml")
+    assert tiny.pillars.grid_size == (128, 128)
+    assert tiny.head_grid == (64, 64) and tiny.head_cell == (1.6, 1.6)
+    big = load_config("configs/ehope_nuscenes.yaml")
+    assert big.pillars.grid_size == (512, 512) and big.pillars.pillar_size == [0.2, 0.2]
+    assert config_from_dict(tiny.to_dict()) == tiny  # checkpoints store to_dict()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("pillars: {chanels: 8}", "unknown key"),
+    ("bogus: 1", "unknown key"),
+    ("pillars: {channels: -4}", "channels"),
+    ("pillars: {channels: 4.5}", "expected an integer"),
+    ("pillars: {pillar_size: [0.7, 0.7]}", "does not divide"),
+    ("backbone: {blocks: [[2, 1, 1], [1, 1, 1], [3, 3, 3]]}", "non-decreasing"),
+    ("backbone: {blocks: [[1, 1, 1], [2, 2, 2]]}", "3 routes"),
+    ("interaction: {kind: gnn}", "kind must be one of"),
+    ("routing: {mode: always}", "mode must be one of"),
+    ("decode: {nms_radius: [1, 2]}", "nms_radius"),
+    ("head: {velocity: 1}", "true/false"),
+    ("- a list", "mapping"),
+])
+def test_config_errors_name_the_key(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+
+
+def test_config_missing_and_invalid_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+    (tmp_path / "x.yaml").write_text("pillars: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(tmp_path / "x.yaml")
+
+
+# ---------------------------------------------------------------- pillars
+def test_pillar_features_and_scatter():
+    cfg = small_config()
+    enc = PillarEncoder(cfg.pillars)
+    seen = {}
+    enc.linear.register_forward_hook(lambda m, i, o: seen.update(x=i[0].detach()))
+    # Two points in pillar (ix, iy) = (35, 32), one in (0, 0), one out of range (dropped).
+    pts = torch.tensor([[1.3, 0.1, 0.0, 255.0, 0.0],
+                        [1.5, 0.3, 1.0, 0.0, 0.5],
+                        [-12.7, -12.7, 0.0, 0.0, 0.0],
+                        [20.0, 0.0, 0.0, 0.0, 0.0]])
+    bev, pillars = enc([pts])
+    x = seen["x"]
+    assert x.shape == (3, 10) and pillars.num_points == 3
+    # offsets to the pillar mean and to the pillar centre (cell centre x = -12.8 + 35.5 * 0.4 = 1.4)
+    assert torch.allclose(x[0, 5:8], torch.tensor([-0.1, -0.1, -0.5]), atol=1e-5)
+    assert torch.allclose(x[0, 8:10], torch.tensor([1.3 - 1.4, 0.1 - 0.2]), atol=1e-5)
+    assert torch.isclose(x[0, 3], torch.tensor(1.0)) and torch.isclose(x[1, 4], torch.tensor(0.5))
+    assert bev.shape == (1, 16, 64, 64)
+    nonzero = bev.abs().sum(1)[0].nonzero().tolist()
+    assert sorted(nonzero) == [[0, 0], [32, 35]]  # (row = iy, col = ix)
+    assert torch.equal(bev[0, :, 32, 35], pillars.features[pillars.cell.tolist().index([35, 32])])
+    assert enc.embed(pts).shape == (2, 16)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000))
+def test_pillars_invariant_to_point_order(seed):
+    rng = np.random.default_rng(seed)
+    pts = torch.from_numpy(np.concatenate([rng.uniform(-13, 13, (200, 3)), rng.uniform(0, 255, (200, 2))], 1).astype(np.float32))
+    enc = PillarEncoder(small_config().pillars)
+    perm = torch.from_numpy(rng.permutation(200))
+    with torch.no_grad():
+        assert torch.allclose(enc([pts])[0], enc([pts[perm]])[0], atol=1e-5)
+
+
+# ---------------------------------------------------------------- backbone routing
+def test_backbone_runs_only_its_path_and_paths_share_weights():
+    cfg = small_config()
+    bb = BEVBackbone(16, cfg.backbone)
+    calls = []
+    for s, stage in enumerate(bb.stages):
+        for i, block in enumerate(stage.blocks):
+            block.register_forward_hook(lambda m, inp, out, key=(s, i): calls.append(key))
+    x = torch.randn(2, 16, 64, 64)
+    outs = []
+    for route in range(3):
+        calls.clear()
+        outs.append(bb(x, route))
+        expected = [(s, i) for s, n in enumerate(cfg.backbone.blocks[route]) for i in range(n)]
+        assert calls == expected
+    assert outs[0].shape == outs[2].shape == (2, bb.out_channels, 32, 32)
+    assert not torch.allclose(outs[0], outs[2])
+    # A one-hot mixture is exactly that route's path.
+    for route in range(3):
+        gate = torch.nn.functional.one_hot(torch.tensor([route, route]), 3).float()
+        assert torch.allclose(bb.forward_mixed(x, gate), outs[route], atol=1e-5)
+
+
+# ---------------------------------------------------------------- targets
+def test_gaussian_radius_hand_computed():
+    # 4 x 2 cells, overlap 0.1: the smallest of the three CornerNet roots.
+    h, w, o = 4.0, 2.0, 0.1
+    r1 = (6 + math.sqrt(36 - 4 * 8 * 0.9 / 1.1)) / 2
+    r2 = (12 + math.sqrt(144 - 16 * 0.9 * 8)) / 2
+    r3 = (-1.2 + math.sqrt(1.44 + 4 * 0.4 * 0.9 * 8)) / 2
+    assert gaussian_radius(h, w, o) == pytest.approx(min(r1, r2, r3))
+    assert gaussian_radius(h, w, o) == pytest.approx(r3)
+
+
+def test_draw_gaussian_peak_and_symmetry():
+    hm = torch.zeros(9, 9)
+    draw_gaussian(hm, 4, 4, 2)
+    assert hm[4, 4] == 1.0 and hm.max() == 1.0
+    assert torch.allclose(hm, hm.flip(0)) and torch.allclose(hm, hm.T)
+    assert hm[4, 7] == 0 and hm[4, 6] > 0  # radius 2
+    draw_gaussian(hm, 0, 0, 2)  # clipped at the border, max-merged
+    assert hm[0, 0] == 1.0 and hm[4, 4] == 1.0
+
+
+def test_build_targets_places_centres_and_codes():
+    cfg = small_config()  # head: 32 x 32 cells of 0.8 m from -12.8
+    boxes = Boxes(center=[[1.0, -2.0, -1.0], [50.0, 0.0, 0.0]], size=[[2.0, 4.0, 1.5]] * 2, yaw=[0.5, 0.0],
+                  label=[2, 0], velocity=[[1.0, -1.0], [0, 0]])
+    t = build_targets([boxes], cfg)
+    ix, iy = int((1.0 + 12.8) / 0.8), int((-2.0 + 12.8) / 0.8)  # 17, 13
+    assert t.heatmap[0, 2, iy, ix] == 1.0 and t.heatmap[0, 2].eq(1).sum() == 1
+    assert t.heatmap[0, 0].sum() == 0  # the box outside the grid is dropped
+    assert t.mask[0].sum() == 1 and t.index[0, 0] == iy * 32 + ix and t.label[0, 0] == 2
+    expected = [(1.0 + 12.8) / 0.8 - ix, (-2.0 + 12.8) / 0.8 - iy, -1.0, math.log(2), math.log(4), math.log(1.5),
+                math.sin(0.5), math.cos(0.5), 1.0, -1.0]
+    assert torch.allclose(t.code[0, 0], torch.tensor(expected), atol=1e-5)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.floats(-12.7, 12.7), st.floats(-12.7, 12.7), st.floats(-2, 2), st.floats(0.3, 15), st.floats(0.3, 15),
+       st.floats(0.3, 5), st.floats(-3.14, 3.14))
+def test_encode_decode_roundtrip(x, y, z, w, l, h, yaw):
+    cfg = small_config()
+    boxes = Boxes(center=[[x, y, z]], size=[[w, l, h]], yaw=[yaw], label=[0], velocity=[[0.5, -0.25]])
+    cells, codes, inside = encode_boxes(boxes, cfg)
+    assert inside.all()
+    flat = torch.tensor([[cells[0, 1] * cfg.head_grid[0] + cells[0, 0]]])
+    dec = decode_codes(torch.from_numpy(codes).float()[None], flat, cfg)[0, 0].double()
+    assert torch.allclose(dec[:6], torch.tensor([x, y, z, w, l, h], dtype=torch.float64), atol=1e-4, rtol=1e-4)
+    assert abs(math.remainder(float(dec[6]) - yaw, 2 * math.pi)) < 1e-4
+    assert torch.allclose(dec[7:], torch.tensor([0.5, -0.25], dtype=torch.float64))
+
+
+# ---------------------------------------------------------------- losses
+def test_focal_loss_hand_computed():
+    logits = torch.tensor([[[[0.0, 2.0]]]])  # p = 0.5 at a positive, sigmoid(2) at a negative with target 0.5
+    target = torch.tensor([[[[1.0, 0.5]]]])
+    p = torch.sigmoid(torch.tensor(2.0))
+    expected = -(math.log(0.5) * 0.25) - (torch.log(1 - p) * p**2 * 0.5**4)
+    assert torch.isclose(focal_heatmap_loss(logits, target), expected)
+    # No positives: normalised by 1, and a confident correct map costs ~0.
+    assert focal_heatmap_loss(torch.full((1, 1, 4, 4), -20.0), torch.zeros(1, 1, 4, 4)) < 1e-12
+
+
+def test_masked_l1_and_gather():
+    pred = torch.tensor([[[1.0, 2.0], [5.0, 5.0]]])
+    target = torch.tensor([[[0.0, 0.0], [0.0, 0.0]]])
+    mask = torch.tensor([[True, False]])
+    assert masked_l1_loss(pred, target, mask, torch.tensor([1.0, 0.5])) == pytest.approx(2.0)
+    fmap = torch.arange(2 * 3 * 4, dtype=torch.float32).reshape(1, 2, 3, 4)
+    assert gather_cells(fmap, torch.tensor([[5, 0]])).tolist() == [[[5.0, 17.0], [0.0, 12.0]]]
+
+
+# ---------------------------------------------------------------- decoding
+def test_circle_nms_hand_case():
+    centers = torch.tensor([[0.0, 0.0], [0.5, 0.0], [3.0, 0.0], [3.2, 0.1], [10.0, 0.0]])
+    scores = torch.tensor([0.9, 0.95, 0.3, 0.8, 0.1])
+    assert circle_nms(centers, scores, 1.0).tolist() == [1, 3, 4]
+    assert circle_nms(centers, scores, 0.0).tolist() == [1, 0, 3, 2, 4]
+    assert circle_nms(centers, scores, 100.0).tolist() == [1]
+
+
+def test_find_peaks_recovers_planted_peaks():
+    logits = torch.full((1, 10, 16, 16), -10.0)
+    for cls, (iy, ix), s in [(0, (3, 4), 5.0), (5, (10, 12), 3.0), (9, (3, 5), 1.0)]:
+        logits[0, cls, iy, ix] = s
+    peaks = find_peaks(logits, 3)
+    assert peaks.cells[0, :2].tolist() == [3 * 16 + 4, 10 * 16 + 12]  # (3, 5) is next to a stronger peak
+    assert peaks.label[0, :2].tolist() == [0, 5]
+    assert peaks.score[0, 2] < 0.01  # the third slot is filler, below any threshold
+
+
+def test_boxes_from_tensors_nms_per_class_and_threshold():
+    cfg = small_config()
+    box = torch.zeros(4, 9)
+    box[:, 0] = torch.tensor([0.0, 0.2, 0.1, 5.0])
+    box[:, 3:6] = 1.0
+    score = torch.tensor([0.9, 0.8, 0.7, 0.05])
+    label = torch.tensor([0, 0, 5, 0])
+    boxes, idx = boxes_from_tensors(box, score, label, cfg)
+    # box 1 is suppressed by box 0 (same class, 0.2 m), box 2 is another class, box 3 is below threshold
+    assert idx.tolist() == [0, 2] and boxes.label.tolist() == [0, 5]
+    assert boxes.score.tolist() == pytest.approx([0.9, 0.7])
