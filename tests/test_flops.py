@@ -1,0 +1,105 @@
+"""Analytic FLOPs: hand-computed values and torch's FlopCounterMode on the conv/linear parts."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from ehope.cli import main
+from ehope.model.config import (AgentConfig, BackboneConfig, EHopeConfig, HeadConfig, InteractionConfig, PillarConfig,
+                                RoutingConfig)
+from ehope.model.detector import EnhancedHOPE
+from ehope.model.flops import count_flops, model_flops
+from ehope.structures import Frame
+
+
+def micro_config() -> EHopeConfig:
+    # 8 x 8 pillars of 1 m; stages: 8 ch stride 2 (4x4), 16 ch stride 2 (2x2); head at stride 2 (4x4).
+    return EHopeConfig(
+        pillars=PillarConfig(point_range=[-4, -4, -2, 4, 4, 2], pillar_size=[1.0, 1.0], channels=8),
+        backbone=BackboneConfig(channels=[8, 16], strides=[2, 2], blocks=[[0, 1], [1, 1], [1, 2]],
+                                neck_channels=8, out_stride=2),
+        head=HeadConfig(channels=8, max_objects=4),
+        agents=AgentConfig(num_agents=4, dim=8, hidden=16),
+        interaction=InteractionConfig(kind="none"),
+        routing=RoutingConfig(mode="static_deep"),
+    ).validate()
+
+
+def counted(fn) -> int:
+    with FlopCounterMode(display=False) as mode:
+        fn()
+    return mode.get_total_flops()
+
+
+def test_hand_computed_micro_config():
+    cfg = micro_config()
+    r = count_flops(cfg, route=2, num_points=100, num_pillars=20, num_agents=4)
+    s = r.stages
+    assert s["pillars.pfn"].dense == 2 * 100 * 10 * 8
+    # stage 1 (4x4, 8 ch): strided conv 8->8 + 1 block; stage 2 (2x2, 16 ch): conv 8->16 + 2 blocks
+    assert s["backbone.stage1"].dense == 2 * 8 * 8 * 9 * 16 * 2
+    assert s["backbone.stage2"].dense == 2 * 8 * 16 * 9 * 4 + 2 * 2 * 16 * 16 * 9 * 4
+    # neck: stage 1 is at the head stride (1x1 conv 8->8 on 4x4); stage 2 is upsampled x2 (per input cell)
+    assert s["backbone.neck"].dense == 2 * 8 * 8 * 16 + 2 * 16 * 8 * 4 * 4
+    # head on 4x4 from 16 channels: shared 3x3 16->8, two 3x3 8->8 branches, 1x1 to 10 classes and 10 codes
+    assert s["head"].dense == 2 * 16 * 8 * 9 * 16 + 2 * (2 * 8 * 8 * 9 * 16) + 2 * 8 * 10 * 16 + 2 * 8 * 10 * 16
+    assert s["agents"].dense == 2 * 4 * (16 + 10 + 10) * 8 + 2 * 4 * 8 * 8
+    assert s["box_head"].dense == 2 * 4 * 16 * 16 + 2 * 4 * 16 * 16 + 2 * 4 * 16 * 20
+    assert s["pillars.scatter"].other == 20 * 8 and s["interaction"].total == 0
+    assert s["decode"].other == 4 * 10 * 5 + 4 * 16
+    shallow = count_flops(cfg, 0, 100, 20, 4)
+    assert shallow.stages["backbone.stage1"].dense == 2 * 8 * 8 * 9 * 16
+    assert shallow.total < count_flops(cfg, 1, 100, 20, 4).total < r.total
+
+
+@pytest.mark.parametrize("route", [0, 1, 2])
+def test_dense_counts_match_flop_counter(route):
+    torch.manual_seed(0)
+    cfg = micro_config()
+    cfg.backbone.blocks = [[1, 1], [2, 2], [3, 3]]
+    model = EnhancedHOPE(cfg)
+    rng = np.random.default_rng(route)
+    pts = torch.from_numpy(np.concatenate([rng.uniform(-3.9, 3.9, (300, 3)), rng.uniform(0, 1, (300, 2))], 1)).float()
+    with torch.no_grad():
+        pillars = model.pillars.encode([pts])
+        report = count_flops(cfg, route, pillars.num_points, len(pillars.counts), cfg.agents.num_agents)
+        s = report.stages
+        assert counted(lambda: model.pillars.encode([pts])) == s["pillars.pfn"].dense
+        bev = model.pillars.scatter(pillars, 1)
+        backbone = sum(v.dense for k, v in s.items() if k.startswith("backbone"))
+        assert counted(lambda: model.backbone(bev, route)) == backbone
+        feat = model.backbone(bev, route)
+        assert counted(lambda: model.head(feat)) == s["head"].dense
+        head = model.head(feat)
+        assert counted(lambda: model.agent_encoder(feat, head)) == s["agents"].dense
+        agents = model.agent_encoder(feat, head)
+        assert counted(lambda: model.box_head(agents.features, agents)) == s["box_head"].dense
+
+
+def test_interaction_counts_come_from_the_module():
+    cfg = micro_config()
+    cfg.interaction.kind = "ghn"
+    cfg.interaction.options = {"n": 32}
+    model = EnhancedHOPE(cfg)
+    for route in range(3):
+        r = count_flops(cfg, route, 100, 20, 4, interaction=model.interaction)
+        assert r.stages["interaction"].total == model.interaction.flops(4, route)["total"] > 0
+
+
+def test_model_flops_uses_the_frames_own_counts():
+    cfg = micro_config()
+    model = EnhancedHOPE(cfg)
+    pts = np.array([[0.5, 0.5, 0, 0, 0], [0.6, 0.5, 0, 0, 0], [2.5, 2.5, 0, 0, 0], [9, 9, 0, 0, 0]], np.float32)
+    frame = Frame(points=pts, timestamp=0, ego_to_global=np.eye(4), lidar_to_ego=np.eye(4))
+    r = model_flops(model, frame)
+    assert (r.num_points, r.num_pillars, r.route) == (3, 2, 2)
+
+
+def test_flops_command_prints_every_route(capsys):
+    assert main(["flops", "--config", "configs/ehope_tiny.yaml", "--agents", "64", "--interaction", "none"]) == 0
+    out = capsys.readouterr().out
+    assert "shallow" in out and "medium" in out and "deep" in out and "total GFLOPs" in out
+    assert "L = 64 agents" in out
+    assert main(["flops", "--config", "configs/ehope_tiny.yaml", "--agents", "0"]) == 2
