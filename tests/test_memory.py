@@ -245,3 +245,14 @@ def test_isolated_share_rises_with_spurious_returns():
     assert isolated_share(noisy) > isolated_share(clean) + 0.05
     assert sensor_noise(noisy) > sensor_noise(clean)
     assert isolated_share(np.zeros((1, 5))) == 0.0
+
+
+def test_closed_form_gradient_equals_autograd():
+    torch.manual_seed(3)
+    m = NeuralMemory(12, 12, 20, project=False)
+    keys, values, strength = unit(6, 12, 1)[None].repeat(2, 1, 1), torch.randn(2, 6, 12), torch.rand(2, 6) * 2
+    ours = NeuralMemory._grads(m.state, keys, values, strength)
+    for c in range(2):
+        ref = torch.func.grad(NeuralMemory._loss)(m.state, keys[c], values[c], strength[c])
+        for k in ref:
+            assert torch.allclose(ours[k][c], ref[k], atol=1e-5)

@@ -10,6 +10,7 @@ import importlib
 # (name, module, one-line purpose) — one line per working benchmark.
 BENCHMARKS: list[tuple[str, str, str]] = [
     ("lid", "ehope.bench.lid", "LID monitor ms per frame (xyz, pillar_rp, stem) vs scikit-dimension TwoNN"),
+    ("memory", "ehope.bench.memory", "episodic memory + tracker ms per frame at L = 64 / 384; RSS over a 10,000-frame stream"),
 ]
 
 

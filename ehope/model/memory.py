@@ -36,7 +36,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.func import functional_call, grad, vmap
 
 from ehope.errors import ConfigError
 
@@ -276,6 +275,26 @@ class NeuralMemory(nn.Module):
         err = (NeuralMemory.apply(weights, keys) - values).pow(2).sum(-1)
         return 0.5 * (strength * err).sum() / strength.sum().clamp(min=1.0)
 
+    @staticmethod
+    def _grads(weights: dict[str, Tensor], keys: Tensor, values: Tensor, strength: Tensor) -> dict[str, Tensor]:
+        """Closed-form gradient of :meth:`_loss` for a chunk: keys/values (c, n, d), strength (c, n).
+
+        Same result as ``torch.func.grad(_loss)`` per frame (tested), without autograd's
+        per-call overhead; still differentiable for outer training.
+        """
+        w1, w2 = weights["w1"], weights["w2"]
+        scale = 1.0 / math.sqrt(w1.shape[0])
+        pre = keys @ w1.T  # (c, n, H)
+        sig = torch.sigmoid(pre)
+        act = pre * sig * scale
+        err = act @ w2.T - values  # (c, n, D)
+        weight = strength / strength.sum(-1, keepdim=True).clamp(min=1.0)  # (c, n)
+        d_out = weight[..., None] * err
+        g_w2 = d_out.transpose(1, 2) @ act  # (c, D, H)
+        d_pre = (d_out @ w2) * scale * (sig * (1 + pre * (1 - sig)))  # silu'(x) = σ(x)(1 + x(1 − σ(x)))
+        g_w1 = d_pre.transpose(1, 2) @ keys  # (c, H, d)
+        return {"w1": g_w1, "w2": g_w2}
+
     def write(self, keys: Tensor, values: Tensor, strength: Tensor | None = None) -> None:
         """One frame's write: keys (n, d) normalised, values (n, d), strength (n,) in [0, 1]."""
         if strength is None:
@@ -291,7 +310,7 @@ class NeuralMemory(nn.Module):
         the frame-by-frame update.
         """
         c = keys.shape[0]
-        grads = vmap(grad(self._loss), in_dims=(None, 0, 0, 0))(self.state, keys, values, strength)
+        grads = self._grads(self.state, keys, values, strength)
         eta, alpha, theta = self.momentum_coef, self.decay, self.lr
         steps = torch.arange(c, device=keys.device)
         # S_t = η S_{t-1} − θ u_t  →  S_t = η^t S_0 − θ Σ_{s≤t} η^{t−s} u_s     (t = 1..c)

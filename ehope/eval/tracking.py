@@ -1,0 +1,248 @@
+"""Running the trackers over a dataroot, their detections, AMOTA/AMOTP, and ``ehope track``.
+
+Detections come from a file (a devkit detection result JSON, global frame) or, until the
+trained detector exists, from *noisy ground truth* (:func:`noisy_gt_detections`): the
+annotated boxes of objects the LiDAR actually sees (``num_points > 0``), with centre /
+size / yaw / velocity noise, random drop-outs and false positives. That is a stand-in for
+a detector and is reported as such.
+
+AMOTA / AMOTP come from the devkit's ``TrackingEval`` (tracking_nips_2019 config), which
+needs the optional packages ``motmetrics`` and ``pandas`` (``pip install -e .[test]``);
+without them :func:`evaluate_tracking` raises a clear error and the CLI skips it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ehope.errors import DataError
+from ehope.structures import CLASS_INDEX, DETECTION_CLASSES, Boxes
+
+TRACKING_CLASSES = ("bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck")
+
+
+@dataclass
+class NoisyGTConfig:
+    pos_std: float = 0.2  # metres
+    size_std: float = 0.05  # relative
+    yaw_std: float = 0.05  # radians
+    vel_std: float = 0.3  # m/s
+    drop: float = 0.1  # probability a visible object is missed in a frame
+    false_positives: float = 1.0  # mean false boxes per frame (Poisson)
+    fp_range: float = 40.0  # metres around the ego
+    seed: int = 0
+
+
+def noisy_gt_detections(gt: Boxes, rng: np.random.Generator, config: NoisyGTConfig | None = None) -> Boxes:
+    """Detections from ground truth: visible objects only, noise, drop-outs, false positives."""
+    cfg = config or NoisyGTConfig()
+    visible = gt.subset(gt.num_points > 0) if len(gt) else gt
+    keep = rng.random(len(visible)) >= cfg.drop
+    det = visible.subset(keep)
+    n = len(det)
+    center = det.center + rng.normal(0, cfg.pos_std, (n, 3)) * [1, 1, 0.3]
+    size = det.size * np.exp(rng.normal(0, cfg.size_std, (n, 3)))
+    yaw = det.yaw + rng.normal(0, cfg.yaw_std, n)
+    vel = det.velocity + rng.normal(0, cfg.vel_std, (n, 2))
+    score = rng.uniform(0.5, 1.0, n)
+    k = rng.poisson(cfg.false_positives)
+    if k:
+        fp_label = rng.choice([CLASS_INDEX["car"], CLASS_INDEX["pedestrian"], CLASS_INDEX["barrier"]], k)
+        fp_size = np.array([[1.9, 4.5, 1.6], [0.7, 0.7, 1.75], [2.2, 0.5, 1.0]])[
+            np.searchsorted([CLASS_INDEX["car"], CLASS_INDEX["pedestrian"], CLASS_INDEX["barrier"]], fp_label)]
+        fp_xy = rng.uniform(-cfg.fp_range, cfg.fp_range, (k, 2))
+        center = np.concatenate([center, np.c_[fp_xy, fp_size[:, 2] / 2]])
+        size = np.concatenate([size, fp_size])
+        yaw = np.concatenate([yaw, rng.uniform(-np.pi, np.pi, k)])
+        vel = np.concatenate([vel, np.zeros((k, 2))])
+        score = np.concatenate([score, rng.uniform(0.3, 0.6, k)])
+        label = np.concatenate([det.label, fp_label])
+    else:
+        label = det.label
+    return Boxes(center, size, yaw, label, vel, score)
+
+
+def load_detection_file(path, nusc) -> dict[str, Boxes]:
+    """A devkit detection result JSON (global frame) → sample token → ego-frame Boxes."""
+    from ehope.geometry import invert_transform, make_transform, quaternion_to_yaw
+    from ehope.io import read_json
+
+    data = read_json(path, "detection result file")
+    if not isinstance(data, dict) or "results" not in data:
+        raise DataError(f"{path}: not a devkit result file (no 'results' key)")
+    out = {}
+    for token, rows in data["results"].items():
+        try:
+            sample = nusc.get("sample", token)
+        except KeyError:
+            raise DataError(f"{path}: sample token {token} is not in the dataset") from None
+        sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        to_ego = invert_transform(make_transform(pose["translation"], quaternion=pose["rotation"]))
+        if not rows:
+            out[token] = Boxes.empty()
+            continue
+        try:
+            glob = Boxes([r["translation"] for r in rows], [r["size"] for r in rows],
+                         quaternion_to_yaw(np.array([r["rotation"] for r in rows])),
+                         [CLASS_INDEX[r["detection_name"]] for r in rows],
+                         [r.get("velocity", [0.0, 0.0])[:2] for r in rows], [r["detection_score"] for r in rows])
+        except (KeyError, TypeError) as err:
+            raise DataError(f"{path}: malformed box for sample {token}: {err}") from None
+        glob.velocity = np.nan_to_num(glob.velocity)
+        out[token] = glob.transformed(to_ego)
+    return out
+
+
+def run_tracking(frames, tracker_kind: str, detections: str | dict = "noisy-gt", noise: NoisyGTConfig | None = None,
+                 scenes: list[str] | None = None, use_points: bool = True, device="cpu", progress: bool = True):
+    """Track every scene of ``frames`` (an ``NuScenesFrames``); sample token → TrackedFrame.
+
+    ``detections`` is ``"noisy-gt"`` or a dict sample token → ego-frame Boxes.
+    """
+    from tqdm import tqdm
+
+    from ehope.track import make_tracker
+
+    tracker = make_tracker(tracker_kind, device=device)
+    names = frames.scene_names() if scenes is None else scenes
+    total = sum(len(frames.frames_of_scene(n)) for n in names)
+    out = {}
+    bar = tqdm(total=total, desc=f"track {tracker_kind}", disable=not progress, leave=False)
+    for si, name in enumerate(names):
+        tracker.reset()
+        rng = np.random.default_rng([(noise or NoisyGTConfig()).seed, si])  # same noise for every tracker
+        for i in frames.frames_of_scene(name):
+            f = frames[i]
+            if detections == "noisy-gt":
+                if f.boxes is None:
+                    raise DataError("noisy-gt detections need annotations (with_annotations=True)")
+                det = noisy_gt_detections(f.boxes, rng, noise)
+            else:
+                det = detections.get(f.sample_token, Boxes.empty())
+            pts = f.points[f.points[:, 4] == 0] if use_points else None  # key sweep only
+            out[f.sample_token] = tracker.update(det, f.ego_to_global, f.timestamp / 1e6, pts)
+            bar.update()
+    bar.close()
+    return out
+
+
+def ego_pose(nusc, sample_token: str) -> np.ndarray:
+    """ego_to_global (4x4) of a sample's LiDAR key frame, from the devkit tables."""
+    from ehope.geometry import make_transform
+
+    sd = nusc.get("sample_data", nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
+    pose = nusc.get("ego_pose", sd["ego_pose_token"])
+    return make_transform(pose["translation"], quaternion=pose["rotation"])
+
+
+def tracking_results_json(nusc, sample_tokens: list[str], tracks: dict) -> dict:
+    """Tracker output as a devkit tracking result file (global frame, tracking classes only).
+
+    Every sample of ``sample_tokens`` gets an entry (the devkit wants all of them).
+    """
+    from ehope.geometry import yaw_to_quaternion
+
+    results = {}
+    for token in sample_tokens:
+        tf = tracks.get(token)
+        rows = []
+        if tf is not None and len(tf.boxes):
+            glob = tf.boxes.transformed(ego_pose(nusc, token))
+            for k in range(len(glob)):
+                name = DETECTION_CLASSES[int(glob.label[k])]
+                if name not in TRACKING_CLASSES:
+                    continue
+                rows.append({"sample_token": token, "translation": glob.center[k].tolist(),
+                             "size": glob.size[k].tolist(), "rotation": yaw_to_quaternion(glob.yaw[k]).tolist(),
+                             "velocity": glob.velocity[k].tolist(), "tracking_id": str(int(glob.track_id[k])),
+                             "tracking_name": name, "tracking_score": float(glob.score[k])})
+        results[token] = rows
+    return {"meta": {"use_camera": False, "use_lidar": True, "use_radar": False, "use_map": False,
+                     "use_external": False}, "results": results}
+
+
+def evaluate_tracking(dataroot, version: str, split: str, result_path, out_dir, verbose: bool = False) -> dict:
+    """AMOTA / AMOTP with the devkit's TrackingEval. Raises DataError if motmetrics is missing."""
+    try:
+        import motmetrics  # noqa: F401
+        import pandas  # noqa: F401
+    except ImportError:
+        raise DataError("AMOTA/AMOTP need the optional packages motmetrics and pandas "
+                        "(pip install motmetrics pandas, or pip install -e .[test])") from None
+    from nuscenes.eval.common.config import config_factory
+    from nuscenes.eval.tracking.evaluate import TrackingEval
+
+    cfg = config_factory("tracking_nips_2019")
+    ev = TrackingEval(cfg, str(result_path), split, str(out_dir), version, str(dataroot), verbose=verbose)
+    metrics, _ = ev.evaluate()
+    summary = metrics.serialize()
+    return {"amota": float(summary["amota"]), "amotp": float(summary["amotp"]), "mota": float(summary["mota"]),
+            "ids": int(summary["ids"]), "recall": float(summary["recall"])}
+
+
+# -- CLI: ehope track -------------------------------------------------------------------------
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dataroot", help="nuScenes-schema dataroot (e.g. written by 'ehope simulate')")
+    parser.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default v1.0-ehope)")
+    parser.add_argument("--split", default="longtail", help="split to track (default longtail)")
+    parser.add_argument("--detections", default="noisy-gt",
+                        help="'noisy-gt' (visible GT boxes + noise, drop-outs, false positives) or a devkit detection result JSON")
+    parser.add_argument("--tracker", default="hope", choices=["hope", "greedy", "kalman", "all"],
+                        help="which tracker (default hope; 'all' runs the three)")
+    parser.add_argument("--scenes", nargs="*", default=None, help="only these scene names")
+    parser.add_argument("--no-points", action="store_true",
+                        help="do not give the trackers the point cloud (no free-space test, no sign finder, no noise estimate)")
+    parser.add_argument("--amota", action="store_true", help="also compute AMOTA/AMOTP with the devkit (needs motmetrics)")
+    parser.add_argument("--out", default="runs/track", help="output folder for track JSON and metrics (default runs/track)")
+    parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the noisy-gt detections")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ehope.data import NuScenesFrames
+    from ehope.eval.occlusion import occlusion_metrics
+    from ehope.io import atomic_write_json, check_writable
+
+    out = Path(args.out)
+    kinds = ["hope", "greedy", "kalman"] if args.tracker == "all" else [args.tracker]
+    for name in [f"tracks_{k}.json" for k in kinds] + ["track_metrics.json"]:
+        check_writable(out / name, args.force)
+    frames = NuScenesFrames(args.dataroot, version=args.version, split=args.split, with_annotations=True)
+    scenes = args.scenes
+    if scenes:
+        unknown = sorted(set(scenes) - set(frames.scene_names()))
+        if unknown:
+            raise DataError(f"--scenes: not in split {args.split}: {', '.join(unknown)}")
+    if args.detections == "noisy-gt":
+        dets = "noisy-gt"
+        print("detections: noisy ground truth (visible boxes + noise, drop-outs, false positives), not a detector")
+    else:
+        dets = load_detection_file(args.detections, frames.nusc)
+        print(f"detections: {args.detections} ({len(dets)} samples)")
+    summary = {}
+    for kind in kinds:
+        tracks = run_tracking(frames, kind, dets, NoisyGTConfig(seed=args.seed), scenes, use_points=not args.no_points)
+        atomic_write_json(out / f"tracks_{kind}.json", {tok: tf.to_dict() for tok, tf in tracks.items()})
+        report = occlusion_metrics(args.dataroot, tracks, args.version, scenes)
+        summary[kind] = {"occlusion": report.to_dict()}
+        print(f"{kind:7s} {report.summary()}")
+        if args.amota:
+            try:
+                res_path = out / f"tracking_results_{kind}.json"
+                atomic_write_json(res_path, tracking_results_json(frames.nusc, frames.sample_tokens(), tracks))
+                amota = evaluate_tracking(args.dataroot, args.version, args.split, res_path, out / f"devkit_{kind}")
+                summary[kind]["devkit"] = amota
+                print(f"{'':7s} AMOTA {amota['amota']:.3f}  AMOTP {amota['amotp']:.3f}  IDS {amota['ids']}")
+            except DataError as err:
+                print(f"{'':7s} AMOTA skipped: {err}", file=sys.stderr)
+    atomic_write_json(out / "track_metrics.json", summary, indent=2)
+    print(f"wrote {out}/tracks_*.json and {out}/track_metrics.json")
+    return 0
