@@ -41,10 +41,11 @@ from torch import nn
 from ehope.errors import ConfigError
 from ehope.model.interaction import check_inputs
 from ehope.model.layers.grassmann import (
-    cholesky_qr,
+    cholesky_qr2_rows,
     cholesky_qr_flops,
+    cholesky_qr_rows,
     householder_qr_flops,
-    qr_retraction,
+    qr_rows,
 )
 from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors
 
@@ -117,68 +118,80 @@ def _finish(tally: dict[str, int]) -> dict[str, int]:
 
 
 class GrassmannRound(nn.Module):
-    """One round of Eq. 2–3 with its own A_t (shared by every route that runs round t)."""
+    """One round of Eq. 2–3 with its own A_t (shared by every route that runs round t).
+
+    Bases are stored as rows, ``ut[i] = U_iᵀ`` (k, n), so that the members of a hyperedge
+    stacked side by side, W_e = [W_j] ∈ R^{n×|e|k}, are a free view (E, |e|k, n) of
+    contiguous memory and every product is one batched matmul without copies.
+    """
 
     def __init__(self, n: int):
         super().__init__()
         # Start near the identity: φ(U) ≈ UUᵀ, M_e ≈ the members' mean projector.
         self.A = nn.Parameter(torch.eye(n) + torch.randn(n, n) / (8.0 * math.sqrt(n)))
 
-    def hyperedge_messages(self, u: torch.Tensor, w: torch.Tensor, edges: Hyperedges, tally: dict[str, int]) -> torch.Tensor:
-        """Σ_{e∋i} M_e U_i for every agent (each agent is in one hyperedge per round)."""
-        n_agents, n, k = u.shape
-        pieces, rows = [], []
-        for m, members in edges.buckets():
-            count = members.shape[0]
-            # (E_m, n, m·k): the members' bases side by side.
-            w_e = w[members].permute(0, 2, 1, 3).reshape(count, n, m * k)
-            u_e = u[members].permute(0, 2, 1, 3).reshape(count, n, m * k)
+    @staticmethod
+    def hyperedge_messages(ut, wt, buckets: list[tuple[int, int]], tally: dict[str, int]) -> torch.Tensor:
+        """(M_e U_i)ᵀ for every agent; rows sorted so that ``buckets`` [(m, E_m)] are
+        contiguous blocks of E_m hyperedges of m members (``Hyperedges.size_sorted``)."""
+        _, k, n = ut.shape
+        pieces, row = [], 0
+        for m, count in buckets:
+            w_e = wt[row : row + m * count].reshape(count, m * k, n)  # W_eᵀ
+            u_e = ut[row : row + m * count].reshape(count, m * k, n)  # U_eᵀ
+            row += m * count
             flops, form = message_flops(n, k, m, count)
             if form == "factored":
-                y_e = w_e @ (w_e.transpose(1, 2) @ u_e)
+                # Y_e = W_e (W_eᵀ U_e) / m; the 1/m goes on the small (mk × mk) Gram.
+                gram = (w_e @ u_e.transpose(1, 2)) / m
+                y_e = gram.transpose(1, 2) @ w_e
+                _add(tally, "scale", count * (m * k) ** 2)
             else:
-                y_e = (w_e @ w_e.transpose(1, 2)) @ u_e
+                # Y_e = (W_e W_eᵀ / m) U_e with the n × n projector mean M_e formed once.
+                proj = (w_e.transpose(1, 2) @ w_e) / m
+                y_e = u_e @ proj
+                _add(tally, "scale", count * n * n)
             _add(tally, "message", flops)
-            pieces.append(y_e.reshape(count, n, m, k).permute(0, 2, 1, 3).reshape(count * m, n, k) / m)
-            _add(tally, "scale", count * m * n * k)
-            rows.append(members.reshape(-1))
-        inverse = torch.empty(n_agents, dtype=torch.long, device=u.device)
-        inverse[torch.cat(rows)] = torch.arange(n_agents, device=u.device)
-        return torch.cat(pieces)[inverse]
+            pieces.append(y_e.reshape(count * m, k, n))
+        return torch.cat(pieces) if len(pieces) > 1 else pieces[0]
 
-    def pairwise_messages(self, u: torch.Tensor, w: torch.Tensor, neighbors: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
+    @staticmethod
+    def pairwise_messages(ut, wt, neighbors: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
         """Mean over {i} ∪ N(i) of φ(U_j)U_i = W_j(W_jᵀU_i): one message per edge (ablation d)."""
-        n_agents, n, k = u.shape
-        table = torch.cat([torch.arange(n_agents, device=u.device).unsqueeze(1), neighbors], dim=1)
+        n_agents, k, n = ut.shape
+        table = torch.cat([torch.arange(n_agents, device=ut.device).unsqueeze(1), neighbors], dim=1)
         valid = table >= 0
         width = table.shape[1]
-        w_nb = (w[table.clamp_min(0)] * valid[:, :, None, None].to(w.dtype)).permute(0, 2, 1, 3).reshape(n_agents, n, width * k)
-        y = w_nb @ (w_nb.transpose(1, 2) @ u)
+        w_nb = wt[table.clamp_min(0)].reshape(n_agents, width * k, n)
+        weight = (valid.to(ut.dtype) / valid.sum(dim=1, keepdim=True).to(ut.dtype)).repeat_interleave(k, dim=1)
+        gram = (w_nb @ ut.transpose(1, 2)) * weight.unsqueeze(-1)  # padded slots weigh 0
         _add(tally, "message", 4 * n * width * k * k * n_agents)
-        _add(tally, "scale", n * k * n_agents)
-        return y / valid.sum(dim=1).to(u.dtype)[:, None, None]
+        _add(tally, "scale", width * k * k * n_agents)
+        return gram.transpose(1, 2) @ w_nb
 
-    def forward(self, u, graph, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
-        n_agents, n, k = u.shape
-        w = self.A @ u  # φ's factor W_j = A_t U_j
+    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
+        """``graph``: [(m, E_m)] buckets of the row order (hyperedges) or a neighbour table."""
+        n_agents, k, n = ut.shape
+        wt = ut @ self.A.t()  # W_jᵀ = U_jᵀ A_tᵀ: one (N·k × n) @ (n × n) GEMM
         _add(tally, "phi", 2 * n * n * k * n_agents)
-        if isinstance(graph, Hyperedges):
-            y = self.hyperedge_messages(u, w, graph, tally)
+        if isinstance(graph, torch.Tensor):
+            yt = self.pairwise_messages(ut, wt, graph, tally)
         else:
-            y = self.pairwise_messages(u, w, graph, tally)
-        psi = y - u @ (u.transpose(1, 2) @ y)  # tangent projection (I − UUᵀ)·M_e·U
+            yt = self.hyperedge_messages(ut, wt, graph, tally)
+        # Ψ = (I − UUᵀ)Y, in rows Ψᵀ = Yᵀ − (YᵀU)Uᵀ; then Ū = U + ηΨ (fused ops, one pass each).
+        psi = torch.baddbmm(yt, yt @ ut.transpose(1, 2), ut, alpha=-1.0)
+        u_bar = torch.addcmul(ut, psi, eta)
         _add(tally, "tangent", (4 * n * k * k + n * k) * n_agents)
-        u_bar = u + eta * psi
         _add(tally, "update", 2 * n * k * n_agents)
         if retraction == "cholesky":
             _add(tally, "retraction", cholesky_qr_flops(n, k) * n_agents)
-            return cholesky_qr(u_bar)
+            return cholesky_qr_rows(u_bar)
         _add(tally, "retraction", householder_qr_flops(n, k) * n_agents)
-        return qr_retraction(u_bar)
+        return qr_rows(u_bar)
 
 
 class _AgentEmbedding(nn.Module):
-    """Features (N, C) → raw bases (N, n, k): the first k of k_max shared columns."""
+    """Features (N, C) → raw bases as rows (N, k, n): the first k of k_max shared columns."""
 
     def __init__(self, dim: int, n: int, max_k: int):
         super().__init__()
@@ -188,9 +201,9 @@ class _AgentEmbedding(nn.Module):
 
     def forward(self, x: torch.Tensor, k: int, tally: dict[str, int]) -> torch.Tensor:
         _, n, dim = self.weight.shape
-        z = x @ self.weight[:k].reshape(k * n, dim).t() + self.bias[:k].reshape(k * n)
+        z = torch.addmm(self.bias[:k].reshape(k * n), x, self.weight[:k].reshape(k * n, dim).t())
         _add(tally, "embed", (2 * dim * n * k + n * k) * x.shape[0])
-        return z.reshape(-1, k, n).transpose(1, 2)
+        return z.reshape(-1, k, n)
 
 
 class _Flattened:
@@ -203,11 +216,18 @@ class _Flattened:
         self.x = features.reshape(b * l, c)[self.index]
         self.pos = positions.reshape(b * l, 2)[self.index].to(features.dtype)
         self.frame = torch.div(self.index, l, rounding_mode="floor")
+        if not bool(torch.isfinite(self.pos).all()):
+            raise ValueError("positions of real (mask=True) agents must be finite metres")
 
     def scatter_residual(self, features, delta):
         b, l, c = self.shape
         full = torch.zeros(b * l, c, dtype=delta.dtype, device=delta.device).index_copy(0, self.index, delta)
         return features + full.reshape(b, l, c)
+
+
+def init_flops(n: int, k: int, retraction: str) -> int:
+    """First orthonormalisation: Householder QR, or CholeskyQR2 (two Cholesky-QR passes)."""
+    return householder_qr_flops(n, k) if retraction == "qr" else 2 * cholesky_qr_flops(n, k)
 
 
 class GrassmannHypergraphNet(nn.Module):
@@ -224,23 +244,12 @@ class GrassmannHypergraphNet(nn.Module):
         self.readout = nn.ModuleList(nn.Linear(c.probes, c.dim, bias=False) for _ in c.routes)
         self.last_stats: InteractionStats | None = None
 
-    def _graph(self, u, agents: _Flattened, t: int, k: int, neighbors):
-        c = self.config
-        if c.edges == "pairwise":
-            return neighbors
-        side = c.eps_s / math.sqrt(2.0)
-        offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
-        with torch.no_grad():
-            return build_hyperedges(agents.pos, agents.frame, c.eps_s, c.h_max, offset=offset,
-                                    bases=u.detach(), min_overlap=c.overlap_ratio * k / c.n,
-                                    passes=c.grassmann_passes)
-
-    def _probe_energy(self, u: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
-        """r_p = ‖Uᵀq_p‖²: how much of probe p lies in the agent's subspace."""
+    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
+        """r_p = ‖U_iᵀq_p‖²: how much of probe p lies in the agent's subspace."""
         p, n = self.probes.shape
-        k = u.shape[-1]
-        _add(tally, "readout", (2 * p * n * k + 2 * p * k) * u.shape[0])
-        return (self.probes @ u).square().sum(dim=-1)
+        k = ut.shape[1]
+        _add(tally, "readout", (2 * p * n * k + 2 * p * k) * ut.shape[0])
+        return (ut @ self.probes.t()).square().sum(dim=1)
 
     def forward(self, features: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, route: int) -> torch.Tensor:
         c = self.config
@@ -255,27 +264,40 @@ class GrassmannHypergraphNet(nn.Module):
         if n_agents == 0:
             self.last_stats = stats
             return features
-        u = qr_retraction(self.embed(agents.x, k, tally))
-        _add(tally, "qr_init", householder_qr_flops(c.n, k) * n_agents)
-        u0 = u
+        z = self.embed(agents.x, k, tally)
+        ut = qr_rows(z) if c.retraction == "qr" else cholesky_qr2_rows(z)
+        _add(tally, "qr_init", init_flops(c.n, k, c.retraction) * n_agents)
+        r0 = self._probe_energy(ut, tally)
+        eta = self.log_eta[route].exp()
+        # ``current[row]`` is the agent held in ``ut[row]``: each round reorders the rows so
+        # that its hyperedges are contiguous, and the read-out undoes the order once.
+        current = torch.arange(n_agents, device=features.device)
         neighbors = None
         if c.edges == "pairwise":
             neighbors = radius_neighbors(agents.pos, agents.frame, c.eps_s, c.h_max - 1)
             # Compute only as many neighbour slots as the densest agent needs.
             neighbors = neighbors[:, : int((neighbors >= 0).sum(dim=1).max())]
-        eta = self.log_eta[route].exp()
+        side = c.eps_s / math.sqrt(2.0)
         for t in range(rounds):
-            graph = self._graph(u, agents, t, k, neighbors)
-            if isinstance(graph, Hyperedges):
-                _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * graph.checked)
-                stats.sizes.append(graph.size_histogram())
+            if neighbors is not None:
+                graph = neighbors
+                stats.sizes.append({int(neighbors.shape[1]) + 1: n_agents})
             else:
-                stats.sizes.append({int(graph.shape[1]) + 1: n_agents})
-            u = self.rounds[t](u, graph, eta[t], c.retraction, tally)
+                offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
+                with torch.no_grad():
+                    edges = build_hyperedges(agents.pos[current], agents.frame[current], c.eps_s, c.h_max,
+                                             offset=offset, bases=ut.detach(),
+                                             min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes)
+                _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
+                stats.sizes.append(edges.size_histogram())
+                perm, graph = edges.size_sorted()
+                ut, current = ut[perm], current[perm]
+            ut = self.rounds[t](ut, graph, eta[t], c.retraction, tally)
+        r_final = self._probe_energy(ut, tally)
+        r_final = torch.empty_like(r_final).index_copy(0, current, r_final)
         # × n/k: probe energies of a k-subspace are ≈ k/n of the probe's norm; rescaling
         # gives every route an O(1) read-out at initialisation.
-        diff = (self._probe_energy(u, tally) - self._probe_energy(u0, tally)) * (c.n / k)
-        delta = self.readout[route](diff)
+        delta = self.readout[route]((r_final - r0) * (c.n / k))
         _add(tally, "readout", (2 * c.probes + 2 * c.probes * c.dim + c.dim) * n_agents)
         stats.flops = _finish(tally)
         self.last_stats = stats
@@ -285,11 +307,11 @@ class GrassmannHypergraphNet(nn.Module):
         """Analytic FLOPs of one forward on ``num_agents`` real agents.
 
         Assumes every hyperedge has ``members`` members (default ``h_max``, the worst case
-        under bounded density; the last one takes the remainder) and every non-anchor passes
-        the Grassmann test at the first anchor. For the pairwise variant, every agent has
-        h_max − 1 neighbours. Matmuls count 2 FLOPs per multiply-add; QR, Cholesky and the
-        triangular solve use the textbook counts in layers/grassmann.py; index/gather ops
-        move data and count 0.
+        under bounded density; one last hyperedge takes the remainder) and every non-anchor
+        passes the Grassmann test at the first anchor. For the pairwise variant, every agent
+        has h_max − 1 neighbours. Matmuls count 2 FLOPs per multiply-add; QR, Cholesky and
+        the triangular solve use the textbook counts in layers/grassmann.py; elementwise ops
+        1 per element; index/gather/sort ops move data and count 0.
         """
         c = self.config
         if not 0 <= route < len(c.routes):
@@ -303,7 +325,7 @@ class GrassmannHypergraphNet(nn.Module):
         if big_n == 0:
             return _finish(tally)
         _add(tally, "embed", (2 * c.dim * n * k + n * k) * big_n)
-        _add(tally, "qr_init", householder_qr_flops(n, k) * big_n)
+        _add(tally, "qr_init", init_flops(n, k, c.retraction) * big_n)
         full, rest = divmod(big_n, m)
         hist = {m: full} if full else {}
         if rest:
@@ -315,11 +337,12 @@ class GrassmannHypergraphNet(nn.Module):
             if c.edges == "hyper":
                 _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))
                 for size, count in hist.items():
-                    _add(tally, "message", message_flops(n, k, size, count)[0])
-                _add(tally, "scale", n * k * big_n)
+                    flops, form = message_flops(n, k, size, count)
+                    _add(tally, "message", flops)
+                    _add(tally, "scale", count * ((size * k) ** 2 if form == "factored" else n * n))
             else:
                 _add(tally, "message", 4 * n * c.h_max * k * k * big_n)
-                _add(tally, "scale", n * k * big_n)
+                _add(tally, "scale", c.h_max * k * k * big_n)
             _add(tally, "tangent", (4 * n * k * k + n * k) * big_n)
             _add(tally, "update", 2 * n * k * big_n)
             _add(tally, "retraction", retraction * big_n)
@@ -376,9 +399,9 @@ class EuclideanHypergraphNet(nn.Module):
             with torch.no_grad():
                 edges = build_hyperedges(agents.pos, agents.frame, c.eps_s, c.h_max, offset=offset)
             stats.sizes.append(edges.size_histogram())
-            w = self.A[t] @ x
+            w = x @ self.A[t].t()  # rows: (A_t X_j)ᵀ
             _add(tally, "phi", 2 * n * n * k * n_agents)
-            mean = torch.zeros(edges.num_edges, n, k, dtype=x.dtype, device=x.device).index_add(0, edges.edge_of, w)
+            mean = torch.zeros(edges.num_edges, k, n, dtype=x.dtype, device=x.device).index_add(0, edges.edge_of, w)
             mean = mean / edges.sizes.to(x.dtype)[:, None, None]
             _add(tally, "mean", n * k * (n_agents + edges.num_edges))
             x = self._normalise(x + eta[t] * (mean[edges.edge_of] - x), tally)

@@ -29,14 +29,31 @@ def qr_retraction(x: torch.Tensor) -> torch.Tensor:
 def cholesky_qr(x: torch.Tensor) -> torch.Tensor:
     """Q factor of x = QR with diag(R) > 0 via R = chol(xᵀx). Safe when xᵀx is well conditioned.
 
-    Falls back to Householder QR for the (rare) batch where the Cholesky factorisation fails,
-    so the result is always an orthonormal basis of span(x).
+    Falls back to Householder QR when the Cholesky factorisation fails anywhere in the
+    batch, so the result is always an orthonormal basis of span(x).
     """
-    gram = x.transpose(-2, -1) @ x
-    r, info = torch.linalg.cholesky_ex(gram, upper=True)
+    return cholesky_qr_rows(x.transpose(-2, -1)).transpose(-2, -1)
+
+
+def qr_rows(xt: torch.Tensor) -> torch.Tensor:
+    """``qr_retraction`` for bases stored as rows: xt = xᵀ (..., k, n) → Qᵀ."""
+    return qr_retraction(xt.transpose(-2, -1)).transpose(-2, -1)
+
+
+def cholesky_qr_rows(xt: torch.Tensor) -> torch.Tensor:
+    """``cholesky_qr`` for bases stored as rows: xt = xᵀ (..., k, n) → Qᵀ = L⁻¹xᵀ, where
+    xᵀx = LLᵀ (L = Rᵀ lower, positive diagonal)."""
+    gram = xt @ xt.transpose(-2, -1)
+    lower, info = torch.linalg.cholesky_ex(gram)
     if bool((info != 0).any()):
-        return qr_retraction(x)
-    return torch.linalg.solve_triangular(r, x, upper=True, left=False)
+        return qr_rows(xt)
+    return torch.linalg.solve_triangular(lower, xt, upper=False, left=True)
+
+
+def cholesky_qr2_rows(xt: torch.Tensor) -> torch.Tensor:
+    """Two Cholesky-QR passes (CholeskyQR2, Fukaya et al. 2014): orthonormal to working
+    precision for condition numbers up to ~1/√ε, the same Q as QR with diag(R) > 0."""
+    return cholesky_qr_rows(cholesky_qr_rows(xt))
 
 
 def orthonormality_error(u: torch.Tensor) -> torch.Tensor:

@@ -2,8 +2,9 @@
 
 A hyperedge is a group of agents that are (a) spatially close: all members lie in one cell
 of a square grid of side ε_s/√2, so any two members are at most ε_s apart; (b) close on the
-Grassmannian: every member's subspace overlaps the hyperedge's anchor (the member nearest
-the cell corner) by at least ``min_overlap`` (overlap = ‖U_aᵀU_i‖²_F/k = 1 − d_p²); and
+Grassmannian: every member's subspace overlaps a common anchor (the agent of its cell
+nearest the cell corner) by at least ``min_overlap`` (overlap = ‖U_aᵀU_i‖²_F/k = 1 − d_p²),
+hence any two members are within 2·√(1 − min_overlap) in projection distance; and
 (c) bounded: at most ``h_max`` members (larger groups are cut into chunks, nearest the
 corner first). Agents that fail the Grassmann test against ``passes`` successive anchors of
 their cell become singleton hyperedges.
@@ -56,6 +57,19 @@ class Hyperedges:
             out.append((int(m), self.order[slots]))
         return out
 
+    def size_sorted(self) -> tuple[torch.Tensor, list[tuple[int, int]]]:
+        """A permutation of the agents that lists hyperedges by size, members contiguous,
+        and [(m, E_m)] per size in that order: after ``x[perm]`` the hyperedges of size m
+        are one contiguous block that reshapes (as a view) to (E_m, m, ...)."""
+        device = self.order.device
+        edge_order = torch.argsort(self.sizes, stable=True)
+        sizes = self.sizes[edge_order]
+        new_starts = torch.cumsum(sizes, dim=0) - sizes
+        within = torch.arange(self.order.numel(), device=device) - torch.repeat_interleave(new_starts, sizes)
+        perm = self.order[torch.repeat_interleave(self.starts[edge_order], sizes) + within]
+        values, counts = torch.unique_consecutive(sizes, return_counts=True)
+        return perm, [(int(m), int(c)) for m, c in zip(values.tolist(), counts.tolist())]
+
     def size_histogram(self) -> dict[int, int]:
         sizes, counts = torch.unique(self.sizes, return_counts=True)
         return {int(m): int(c) for m, c in zip(sizes.tolist(), counts.tolist())}
@@ -88,8 +102,9 @@ def build_hyperedges(
 ) -> Hyperedges:
     """Hyperedges of the agents with ``positions (N, 2)`` in frames ``batch (N,)``.
 
-    ``offset`` shifts the grid (metres, both axes). With ``bases (N, n, k)`` and
-    ``min_overlap`` the Grassmann criterion is applied; without, grouping is spatial only.
+    ``offset`` shifts the grid (metres, both axes). With ``bases (N, k, n)`` (each
+    agent's basis stored as rows, U_iᵀ) and ``min_overlap`` the Grassmann criterion is
+    applied; without, grouping is spatial only.
     """
     device = positions.device
     n_agents = positions.shape[0]
@@ -102,8 +117,17 @@ def build_hyperedges(
     # Order inside a cell: distance to the cell's corner (a function of position only, so
     # the grouping does not depend on the order agents are listed in).
     key = (shifted - cell_xy * side).norm(dim=1)
-    cells = torch.stack([batch.to(torch.long), cell_xy[:, 0].long(), cell_xy[:, 1].long()], dim=1)
-    group = torch.unique(cells, dim=0, return_inverse=True)[1]
+    cx = cell_xy[:, 0].long()
+    cy = cell_xy[:, 1].long()
+    cx, cy = cx - cx.min(), cy - cy.min()
+    span_x, span_y = int(cx.max()) + 1, int(cy.max()) + 1
+    frames = int(batch.max()) + 1
+    if span_x * span_y * frames >= 2 ** 62:
+        raise ValueError(f"agent positions span {span_x} × {span_y} grid cells of {side:.2f} m; "
+                         "positions must be finite metres in the ego frame")
+    # One integer per (frame, cell): a sort-based hash, so the cost is that of a sort.
+    cell_key = (batch.long() * span_x + cx) * span_y + cy
+    group = torch.unique(cell_key, return_inverse=True)[1]
     num_groups = int(group.max()) + 1
 
     checked = 0
@@ -123,7 +147,8 @@ def build_hyperedges(
             if rest.numel() == 0:
                 break
             checked += int(rest.numel())
-            join = subspace_overlap(bases[anchor[~is_anchor]], bases[rest]) >= min_overlap
+            overlap = subspace_overlap(bases[anchor[~is_anchor]].transpose(1, 2), bases[rest].transpose(1, 2))
+            join = overlap >= min_overlap
             settled[rest[join]] = True
             # Those who fail form a new group per cell and get a fresh anchor next pass.
             group[rest[~join]] += num_groups

@@ -1,0 +1,285 @@
+"""Properties of the Grassmannian hypergraph network and its hyperedges (paper §3.2–3.3)."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ehope.model.ghn import GHNConfig, GrassmannHypergraphNet
+from ehope.model.interaction import make_interaction
+from ehope.model.layers.grassmann import (
+    cholesky_qr,
+    cholesky_qr2_rows,
+    orthonormality_error,
+    projection_distance,
+    qr_retraction,
+    subspace_overlap,
+)
+from ehope.model.layers.hyperedges import build_hyperedges, radius_neighbors
+
+DIM = 16
+SMALL_ROUTES = ((2, 2), (4, 4), (6, 8))
+
+
+def small_ghn(**options) -> GrassmannHypergraphNet:
+    torch.manual_seed(0)
+    return make_interaction("ghn", DIM, **{"n": 16, "probes": 8, "eps_s": 6.0, "routes": SMALL_ROUTES, **options})
+
+
+def scene(b=2, l=40, side=25.0, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    features = torch.randn(b, l, DIM, generator=g)
+    positions = torch.rand(b, l, 2, generator=g) * side
+    mask = torch.ones(b, l, dtype=torch.bool)
+    return features, positions, mask
+
+
+def uniform_positions(count: int, density: float, seed: int = 0) -> torch.Tensor:
+    side = math.sqrt(count / density)
+    return torch.rand(count, 2, generator=torch.Generator().manual_seed(seed), dtype=torch.float64).float() * side
+
+
+# --- retraction ---------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n,k", [(16, 2), (64, 32), (64, 8)])
+def test_cholesky_qr_is_householder_qr_with_sign_fix(n, k):
+    torch.manual_seed(0)
+    u = qr_retraction(torch.randn(50, n, k))
+    y = torch.randn(50, n, k)
+    psi = y - u @ (u.transpose(1, 2) @ y)  # a tangent vector at U
+    u_bar = u + 0.7 * psi
+    q_chol, q_house = cholesky_qr(u_bar), qr_retraction(u_bar)
+    assert orthonormality_error(q_chol) < 1e-5
+    assert torch.allclose(q_chol, q_house, atol=2e-5)  # the same basis, not only the same span
+    assert projection_distance(q_chol, u_bar @ torch.linalg.inv(torch.linalg.qr(u_bar).R)).max() < 1e-3
+    # CholeskyQR2 (first orthonormalisation) on a raw, moderately conditioned matrix.
+    raw = torch.randn(50, n, k)
+    q2 = cholesky_qr2_rows(raw.transpose(1, 2)).transpose(1, 2)
+    assert orthonormality_error(q2) < 1e-5
+    assert torch.allclose(q2, qr_retraction(raw), atol=1e-4)
+
+
+def test_cholesky_qr_falls_back_for_rank_deficient_input():
+    x = torch.zeros(3, 8, 2)
+    x[:, 0, 0] = 1.0  # second column zero: Cholesky fails, Householder still gives a basis
+    q = cholesky_qr(x)
+    assert orthonormality_error(q) < 1e-5
+
+
+@pytest.mark.parametrize("retraction", ["cholesky", "qr"])
+@pytest.mark.parametrize("edges", ["hyper", "pairwise"])
+def test_bases_orthonormal_after_every_round(retraction, edges):
+    net = small_ghn(retraction=retraction, edges=edges)
+    errors = []
+    for layer in net.rounds:
+        layer.register_forward_hook(lambda mod, inp, out: errors.append(float(orthonormality_error(out.detach().transpose(1, 2)))))
+    features, positions, mask = scene()
+    for route in range(3):
+        net(features, positions, mask, route)
+    assert len(errors) == 2 + 4 + 6
+    assert max(errors) < 1e-5
+
+
+def test_default_width_orthonormal_deep_route():
+    """n = 64, k = 32 (the paper's deep path) stays on the manifold over 6 rounds."""
+    torch.manual_seed(0)
+    net = make_interaction("ghn", 32)
+    errors = []
+    for layer in net.rounds:
+        layer.register_forward_hook(lambda mod, inp, out: errors.append(float(orthonormality_error(out.detach().transpose(1, 2)))))
+    g = torch.Generator().manual_seed(0)
+    net(torch.randn(1, 64, 32, generator=g), torch.rand(1, 64, 2, generator=g) * 30, torch.ones(1, 64, dtype=torch.bool), 2)
+    assert len(errors) == 6 and max(errors) < 1e-5
+
+
+# --- hyperedges -----------------------------------------------------------------------------
+
+@settings(max_examples=25, deadline=None)
+@given(count=st.integers(1, 400), density=st.floats(0.01, 0.5), h_max=st.integers(1, 10),
+       offset=st.floats(0.0, 3.0), seed=st.integers(0, 10_000))
+def test_hyperedges_partition_bounded_and_local(count, density, h_max, offset, seed):
+    eps = 5.0
+    pos = uniform_positions(count, density, seed)
+    frame = torch.randint(0, 3, (count,), generator=torch.Generator().manual_seed(seed))
+    bases = qr_retraction(torch.randn(count, 8, 3, generator=torch.Generator().manual_seed(seed))).transpose(1, 2)
+    edges = build_hyperedges(pos, frame, eps, h_max, offset=offset, bases=bases, min_overlap=0.3)
+    # A partition: every agent exactly once.
+    assert torch.equal(torch.sort(edges.order).values, torch.arange(count))
+    assert int(edges.sizes.sum()) == count and edges.num_edges <= count
+    assert int(edges.sizes.max()) <= h_max and int(edges.sizes.min()) >= 1
+    for e in range(edges.num_edges):
+        members = edges.order[edges.starts[e] : edges.starts[e] + edges.sizes[e]]
+        assert torch.all(edges.edge_of[members] == e)
+        assert torch.unique(frame[members]).numel() == 1  # never across frames
+        assert torch.cdist(pos[members], pos[members]).max() <= eps + 1e-4  # spatial radius
+        # Grassmann criterion: all members are within δ = √(1 − 0.3) of a common anchor, so
+        # (projection distance is a metric) within 2δ of each other.
+        u = bases[members].transpose(1, 2)
+        assert projection_distance(u[:, None], u[None]).max() <= 2 * math.sqrt(0.7) + 1e-5
+
+
+def test_hyperedge_count_linear_at_constant_density():
+    """Edges per agent stay in a constant band as L grows 64× at constant density (O(L))."""
+    ratios = []
+    for count in (256, 2048, 16384):
+        pos = uniform_positions(count, 0.05, seed=count)
+        edges = build_hyperedges(pos, torch.zeros(count, dtype=torch.long), 8.0, 8)
+        ratios.append(edges.num_edges / count)
+        assert int(edges.sizes.max()) <= 8
+    assert max(ratios) - min(ratios) < 0.05, ratios
+    assert 0.2 < min(ratios) < 1.0
+
+
+def test_size_sorted_groups_members_contiguously():
+    pos = uniform_positions(300, 0.1, seed=3)
+    edges = build_hyperedges(pos, torch.zeros(300, dtype=torch.long), 6.0, 5)
+    perm, buckets = edges.size_sorted()
+    assert torch.equal(torch.sort(perm).values, torch.arange(300))
+    row = 0
+    for m, count in buckets:
+        block = edges.edge_of[perm[row : row + m * count]].reshape(count, m)
+        assert torch.all(block == block[:, :1])  # each row of the block is one hyperedge
+        assert torch.all(edges.sizes[block[:, 0]] == m)
+        row += m * count
+    assert row == 300
+
+
+def test_radius_neighbors_bounded_within_radius_and_frame():
+    pos = uniform_positions(500, 0.2, seed=5)
+    frame = torch.arange(500) % 2
+    nb = radius_neighbors(pos, frame, 4.0, 6)
+    assert nb.shape == (500, 6)
+    i, j = (nb >= 0).nonzero(as_tuple=True)
+    other = nb[i, j]
+    assert torch.all(other != i) and torch.all(frame[other] == frame[i])
+    assert (pos[other] - pos[i]).norm(dim=1).max() <= 4.0 + 1e-5
+
+
+# --- network properties ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["ghn", "pairwise", "euclidean", "transformer"])
+def test_permutation_equivariance(kind):
+    torch.manual_seed(0)
+    net = make_interaction(kind, DIM, **({} if kind == "transformer" else {"n": 16, "probes": 8, "eps_s": 6.0, "routes": SMALL_ROUTES}))
+    features, positions, mask = scene()
+    mask[1, 30:] = False
+    perm = torch.randperm(features.shape[1])
+    for route in range(3):
+        out = net(features, positions, mask, route)
+        out_perm = net(features[:, perm], positions[:, perm], mask[:, perm], route)
+        assert torch.allclose(out[:, perm], out_perm, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["ghn", "pairwise", "euclidean", "transformer"])
+def test_padding_agents_do_not_affect_real_ones(kind):
+    torch.manual_seed(0)
+    net = make_interaction(kind, DIM, **({} if kind == "transformer" else {"n": 16, "probes": 8, "eps_s": 6.0, "routes": SMALL_ROUTES}))
+    features, positions, mask = scene()
+    mask[:, 25:] = False
+    other_f, other_p = features.clone(), positions.clone()
+    other_f[:, 25:] = 100.0 * torch.randn_like(other_f[:, 25:])
+    other_p[:, 25:] = positions[:, :15]  # padding placed right on top of real agents
+    for route in range(3):
+        out = net(features, positions, mask, route)
+        out2 = net(other_f, other_p, mask, route)
+        assert torch.allclose(out[mask], out2[mask], atol=1e-5)
+        assert torch.equal(out2[~mask], other_f[~mask])  # padding comes back unchanged
+
+
+def test_each_route_runs_only_its_path():
+    net = small_ghn()
+    calls = {"rounds": [], "readout": [], "k": []}
+
+    def record(t):
+        def hook(mod, inp, out):
+            calls["rounds"].append(t)
+            calls["k"].append(inp[0].shape[1])
+        return hook
+
+    for t, layer in enumerate(net.rounds):
+        layer.register_forward_hook(record(t))
+    for r, head in enumerate(net.readout):
+        head.register_forward_hook(lambda mod, inp, out, r=r: calls["readout"].append(r))
+    features, positions, mask = scene()
+    for route, (rounds, k) in enumerate(net.config.routes):
+        for v in calls.values():
+            v.clear()
+        net.zero_grad(set_to_none=True)
+        net(features, positions, mask, route).square().sum().backward()
+        assert calls["rounds"] == list(range(rounds))
+        assert calls["k"] == [k] * rounds
+        assert calls["readout"] == [route]
+        # Unused rounds and read-outs get no gradient: they did not run.
+        for t, layer in enumerate(net.rounds):
+            assert (layer.A.grad is not None) == (t < rounds)
+        for r, head in enumerate(net.readout):
+            assert (head.weight.grad is not None) == (r == route)
+        # Only the first k input columns are used.
+        grad = net.embed.weight.grad
+        assert grad[:k].abs().sum() > 0 and (k == grad.shape[0] or grad[k:].abs().sum() == 0)
+        assert net.last_stats.route == route and len(net.last_stats.sizes) == rounds
+
+
+@pytest.mark.parametrize("kind", ["ghn", "pairwise", "euclidean", "transformer"])
+def test_gradient_reaches_every_parameter(kind):
+    torch.manual_seed(0)
+    net = make_interaction(kind, DIM, **({} if kind == "transformer" else {"n": 16, "probes": 8, "eps_s": 6.0, "routes": SMALL_ROUTES}))
+    features, positions, mask = scene(l=30, side=12.0)
+    features.requires_grad_(True)
+    target = torch.randn_like(features)
+    loss = sum((net(features, positions, mask, r) - target).square().mean() for r in range(3))
+    loss.backward()
+    for name, param in net.named_parameters():
+        assert param.grad is not None, name
+        assert torch.isfinite(param.grad).all() and param.grad.abs().sum() > 0, name
+    assert features.grad.abs().sum() > 0
+
+
+def test_overfits_a_small_interaction_task():
+    """The GHN can learn something that needs neighbours: each agent's target is the mean
+    feature of the agents within 3 m (loss must fall clearly below the no-interaction loss)."""
+    torch.manual_seed(0)
+    net = small_ghn(eps_s=4.0)
+    features, positions, mask = scene(b=1, l=24, side=10.0)
+    dist = torch.cdist(positions[0], positions[0])
+    near = (dist < 3.0).float()
+    target = (near @ features[0] / near.sum(1, keepdim=True)).unsqueeze(0)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-2)
+    first = None
+    for _ in range(60):
+        loss = (net(features, positions, mask, 2) - target).square().mean()
+        first = float(loss.detach()) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss) < 0.7 * first
+
+
+def test_all_masked_and_bad_inputs():
+    net = small_ghn()
+    features, positions, mask = scene()
+    assert torch.equal(net(features, positions, torch.zeros_like(mask), 1), features)
+    with pytest.raises(ValueError, match="positions"):
+        net(features, positions[..., :1], mask, 0)
+    with pytest.raises(ValueError, match="mask"):
+        net(features, positions, mask.float(), 0)
+    bad = positions.clone()
+    bad[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="finite"):
+        net(features, bad, mask, 0)
+    with pytest.raises(ValueError, match="width"):
+        net(features[..., :4], positions, mask, 0)
+
+
+def test_config_validation():
+    from ehope.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="routes"):
+        GHNConfig(routes=((2, 100),))
+    with pytest.raises(ConfigError, match="retraction"):
+        GHNConfig(retraction="svd")
+    with pytest.raises(ConfigError, match="eps_s"):
+        GHNConfig(eps_s=0.0)
