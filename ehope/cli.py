@@ -22,6 +22,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("train", "ehope.train", "train a model (one process or torchrun DDP; exact --resume)"),
     ("eval", "ehope.evaluate", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
     ("detect", "ehope.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),
+    ("reproduce", "ehope.reproduce", "train and evaluate the rows of the paper's Tables 1-3 on the embedded world"),
     ("lid", "ehope.lid.analysis", "LID d̂ per frame and scene family, Figure-4 plot, AUROC separation table"),
     ("calibrate", "ehope.lid.calibrate", "set the LID routing thresholds tau1 < tau2 and centres from a split"),
     ("track", "ehope.eval.tracking", "track a split (HOPE / greedy / Kalman), write track JSON, print Occ-Track and Occ-Recall"),

@@ -1,0 +1,368 @@
+"""``ehope reproduce``: the rows of the paper's Tables 1-3, trained and evaluated on the embedded world.
+
+Each row is one model variant trained by ``ehope.train`` on the training suite
+(``synth_train``) and evaluated by ``ehope.evaluate`` on ``synth_val`` (stands in for
+nuScenes val: Tables 1 and 3) and on the long-tail suite (stands in for CARLA-LongTail:
+Table 2 and the Occ-Track columns). The paper's rows map to our variants as follows:
+
+=================  ======================  ===========  ==================  =========
+row                interaction             routing      episodic memory     tracker
+=================  ======================  ===========  ==================  =========
+centerpoint        none (CenterPoint)      static deep  no                  greedy
+transfusion        transformer (TransF.)   static deep  no                  greedy
+static             GHN                     static deep  yes                 hope
+adaptive  (a)      GHN                     LID (Eq. 1)  yes                 hope
+no_lid    (b)      = ``static``: the same model without LID routing (not retrained)
+euclidean (c)      Euclidean features      LID          yes                 hope
+pairwise  (d)      pairwise edges          LID          yes                 hope
+no_memory (e)      GHN                     LID          no                  kalman
+random    (f)      GHN                     random       yes                 hope
+=================  ======================  ===========  ==================  =========
+
+Row (e) removes the Titans memory from both the detector and the tracker and uses the
+long-max-age Kalman tracker so the comparison is about memory, not track lifetime.
+SparseDrive and PointPillars have no counterpart here (not implemented).
+
+Outputs: ``OUT/ROW/train/`` (checkpoints, log), ``OUT/ROW/eval_val/`` and
+``OUT/ROW/eval_longtail/`` (``metrics.json``), and the markdown tables
+``RESULTS/table1.md``, ``table2.md``, ``table3.md``, ``claims.md`` with the commands
+that made them and the wall time per row. ``--quick`` is a smoke run on a tiny world
+(minutes); its tables go to ``OUT/results`` and say so.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from ehope.errors import ConfigError
+from ehope.io import atomic_write_json, atomic_write_text, check_writable
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str
+    label: str  # as the paper's tables name it
+    interaction: str
+    routing: str
+    memory: bool
+    tracker: str
+    same_as: str | None = None  # evaluated from another row's runs (identical model)
+
+
+ROWS: tuple[Row, ...] = (
+    Row("centerpoint", "No interaction (CenterPoint-style)", "none", "static_deep", False, "greedy"),
+    Row("transfusion", "Transformer interaction (TransFusion-style)", "transformer", "static_deep", False, "greedy"),
+    Row("static", "Ours (static, ℓ=6)", "ghn", "static_deep", True, "hope"),
+    Row("adaptive", "Ours† (adaptive) = (a) full model", "ghn", "lid", True, "hope"),
+    Row("no_lid", "(b) w/o LID routing", "ghn", "static_deep", True, "hope", same_as="static"),
+    Row("euclidean", "(c) w/o Grassmann", "euclidean", "lid", True, "hope"),
+    Row("pairwise", "(d) w/o hyperedges", "pairwise", "lid", True, "hope"),
+    Row("no_memory", "(e) w/o Titans memory", "ghn", "lid", False, "kalman"),
+    Row("random", "(f) Random routing", "ghn", "random", True, "hope"),
+)
+ROW_BY_NAME = {r.name: r for r in ROWS}
+TABLE1 = ("centerpoint", "transfusion", "static", "adaptive")
+TABLE2 = ("centerpoint", "transfusion", "static", "adaptive")
+TABLE3 = ("adaptive", "no_lid", "euclidean", "pairwise", "no_memory", "random")
+
+
+@dataclass
+class Schedule:
+    """Training and data sizes. The default trains one row in ≤ 90 min on 2 CPU cores."""
+
+    steps: int = 4000
+    batch_size: int = 4
+    lr: float = 2e-3
+    threads: int = 2
+    train_scenes: int | None = None  # None: the simulator's default suite sizes
+    train_frames: int | None = None
+    longtail_scenes: int | None = None
+    longtail_frames: int | None = None
+    beams: int | None = None
+    azimuth_steps: int | None = None
+    val_max_frames: int | None = None
+    longtail_max_frames: int | None = None
+
+
+QUICK = Schedule(steps=4, batch_size=2, lr=1e-3, threads=1, train_scenes=3, train_frames=6, longtail_scenes=1,
+                 longtail_frames=8, beams=8, azimuth_steps=256)
+
+
+def row_config(base_config: str | Path, row: Row, quick: bool = False):
+    """The model config of a row: the base YAML with the row's interaction and routing."""
+    from ehope.model import load_config
+
+    cfg = load_config(base_config)
+    cfg = dataclasses.replace(
+        cfg, name=f"{cfg.name}-{row.name}",
+        interaction=dataclasses.replace(cfg.interaction, kind=row.interaction),
+        routing=dataclasses.replace(cfg.routing, mode=row.routing),
+    )
+    if quick:  # a smaller grid and thinner layers: the same code paths in seconds
+        cfg.pillars.point_range = [-25.6, -25.6, -5.0, 25.6, 25.6, 3.0]
+        cfg.pillars.channels = 16
+        cfg.backbone.channels = [16, 16, 32]
+        cfg.backbone.neck_channels = 16
+        cfg.head.channels = 16
+        cfg.agents.num_agents = 32
+        cfg.agents.dim = 32
+        cfg.agents.hidden = 32
+    return cfg.validate(f"row {row.name}")
+
+
+def ensure_world(root: Path, suite: str, sched: Schedule, seed: int) -> Path:
+    """The dataroot at ``root``, generated by the simulator if absent."""
+    if (root / "v1.0-ehope").is_dir():
+        return root
+    from ehope.sim import LidarConfig, generate_dataset
+
+    lidar = None
+    if sched.beams or sched.azimuth_steps:
+        lidar = LidarConfig(beams=sched.beams or 32, azimuth_steps=sched.azimuth_steps or 1000)
+    scenes = sched.train_scenes if suite == "train" else sched.longtail_scenes
+    frames = sched.train_frames if suite == "train" else sched.longtail_frames
+    return generate_dataset(root, suite, scenes=scenes, frames=frames, seed=seed, lidar=lidar, progress=False)
+
+
+def run_row(row: Row, args, sched: Schedule, train_root: Path, longtail_root: Path, out: Path) -> dict:
+    """Train one row (unless it reuses another) and evaluate it on synth_val and longtail."""
+    from ehope.evaluate import EvalOptions, evaluate
+    from ehope.model import EnhancedHOPE
+    from ehope.train import TrainConfig, attach_memory, build_dataset, train
+
+    row_dir = out / row.name
+    t0 = time.perf_counter()
+    config = row_config(args.config, row, args.quick)
+    torch.manual_seed(args.seed)
+    model = EnhancedHOPE(config)
+    memory_config = attach_memory(model, {"dim": config.agents.dim}) if row.memory else None
+    dataset = build_dataset(train_root, "v1.0-ehope", "synth_train", seed=args.seed)
+    cfg = TrainConfig(out=str(row_dir / "train"), steps=sched.steps, batch_size=sched.batch_size, lr=sched.lr,
+                      seed=args.seed, threads=sched.threads, progress=not args.no_progress, log_every=10,
+                      checkpoint_every=max(50, sched.steps // 10), device=args.device)
+    resume = None
+    last = row_dir / "train" / "last.state.pt"
+    if last.exists() and not (row_dir / "train" / "final.safetensors").exists():
+        resume = row_dir / "train" / "last.safetensors"  # an interrupted reproduce run picks up here
+    result = train(model, dataset, cfg, model_config=config, resume=resume,
+                   data_info={"dataroot": str(train_root), "split": "synth_train", "sweeps": 1},
+                   extra={"memory": memory_config, "row": row.name})
+    train_s = time.perf_counter() - t0
+    model.eval()
+    metrics = {"row": row.name, "train_wall_s": train_s, "train_frames_per_s": result.frames_per_s,
+               "train_steps": result.step, "final_loss": result.last_loss}
+    for split, root, key, max_frames in (("synth_val", train_root, "val", sched.val_max_frames),
+                                         ("longtail", longtail_root, "longtail", sched.longtail_max_frames)):
+        opts = EvalOptions(checkpoint=str(result.checkpoint), dataroot=str(root), out=str(row_dir / f"eval_{key}"),
+                           split=split, device=args.device, threads=sched.threads, trackers=(row.tracker,),
+                           max_frames=max_frames, force=True, progress=not args.no_progress)
+        t1 = time.perf_counter()
+        metrics[key] = evaluate(opts, model=model, model_config=config,
+                                meta=_meta(result.checkpoint))
+        metrics[f"{key}_eval_wall_s"] = time.perf_counter() - t1
+    atomic_write_json(row_dir / "row.json", _slim(metrics), indent=2)
+    return metrics
+
+
+def _meta(path):
+    from ehope.checkpoint import read_meta
+
+    return read_meta(path)
+
+
+def _slim(m: dict) -> dict:
+    """Row summary without the per-frame lists."""
+    out = {}
+    for k, v in m.items():
+        if isinstance(v, dict):
+            v = {kk: vv for kk, vv in v.items() if kk not in ("per_frame", "detection")}
+        out[k] = v
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# Tables
+
+
+def _pct(v) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{100 * v:.1f}"
+
+
+def _num(v, digits=2) -> str:
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def _occ(m: dict, tracker: str):
+    o = m.get("occlusion", {}).get(tracker, {})
+    return o.get("occ_track"), o.get("events")
+
+
+def make_tables(results: dict[str, dict], command: str, quick: bool, machine: str) -> dict[str, str]:
+    """Markdown for table1.md, table2.md, table3.md and claims.md from per-row results."""
+    head = [f"Command: `{command}`", "", f"Measured on {machine}. CPU latency is the median per-frame "
+            "`model.predict` wall time after 3 warm-up frames, one frame at a time; the CPU was shared "
+            "with other jobs, so latencies are noisy.", ""]
+    if quick:
+        head.insert(0, "**Quick smoke run (`--quick`): a tiny world and 4 training steps. These numbers "
+                       "only show the pipeline runs; they say nothing about the method.**\n")
+
+    def wall(name):
+        r = results[name]
+        return f"{r['train_wall_s'] / 60:.1f}"
+
+    def resolve(name):
+        row = ROW_BY_NAME[name]
+        return results.get(row.same_as or name)
+
+    t1 = head + ["Table 1 analogue: `synth_val` of the embedded world (paper: nuScenes val).", "",
+                 "| Method | mAP↑ | NDS↑ | GFLOPs↓ | CPU latency ms↓ | train min |", "|---|---|---|---|---|---|"]
+    for name in TABLE1:
+        r = resolve(name)
+        if r is None:
+            continue
+        v = r["val"]
+        t1.append(f"| {ROW_BY_NAME[name].label} | {_pct(v['map'])} | {_pct(v['nds'])} | "
+                  f"{_num(v['gflops_per_frame_mean'])} | {_num(v['latency_ms_median'], 1)} | {wall(ROW_BY_NAME[name].same_as or name)} |")
+    t2 = head + ["Table 2 analogue: the long-tail suite (paper: CARLA-LongTail). Occ-Track over "
+                 "occlusion events > 5 s, each row with its own tracker.", "",
+                 "| Method | mAP↑ | LT-mAP↑ | Occ-Track↑ | events | tracker |", "|---|---|---|---|---|---|"]
+    for name in TABLE2:
+        r = resolve(name)
+        if r is None:
+            continue
+        lt = r["longtail"]
+        occ, events = _occ(lt, ROW_BY_NAME[name].tracker)
+        t2.append(f"| {ROW_BY_NAME[name].label} | {_pct(lt['map'])} | {_pct(lt['lt_map'])} | {_pct(occ)} | "
+                  f"{events if events is not None else 'n/a'} | {ROW_BY_NAME[name].tracker} |")
+    t3 = head + ["Table 3 analogue: ablations; mAP and GFLOPs on `synth_val`, Occ-Track on the long-tail suite.", "",
+                 "| Variant | mAP | GFLOPs | Occ-Trk | CPU latency ms | train min |", "|---|---|---|---|---|---|"]
+    for name in TABLE3:
+        r = resolve(name)
+        if r is None:
+            continue
+        occ, _ = _occ(r["longtail"], ROW_BY_NAME[name].tracker)
+        note = f" (= {ROW_BY_NAME[name].same_as})" if ROW_BY_NAME[name].same_as else ""
+        t3.append(f"| {ROW_BY_NAME[name].label}{note} | {_pct(r['val']['map'])} | {_num(r['val']['gflops_per_frame_mean'])} | "
+                  f"{_pct(occ)} | {_num(r['val']['latency_ms_median'], 1)} | {wall(ROW_BY_NAME[name].same_as or name)} |")
+    claims = head + ["Claims of the paper, checked on the embedded world (reported either way).", ""]
+    claims += _claims(results)
+    return {"table1.md": "\n".join(t1) + "\n", "table2.md": "\n".join(t2) + "\n",
+            "table3.md": "\n".join(t3) + "\n", "claims.md": "\n".join(claims) + "\n"}
+
+
+def _family(m: dict, fam: str) -> dict | None:
+    return m.get("families", {}).get(fam)
+
+
+def _claims(results: dict[str, dict]) -> list[str]:
+    lines = []
+    a, s = results.get("adaptive"), results.get("static")
+    if a and s:
+        for key, split in (("val", "synth_val"), ("longtail", "longtail")):
+            fa, fs = _family(a[key], "highway"), _family(s[key], "highway")
+            if fa and fs and fs["gflops_per_frame_mean"]:
+                cut = 1 - fa["gflops_per_frame_mean"] / fs["gflops_per_frame_mean"]
+                lat = (1 - fa["latency_ms_median"] / fs["latency_ms_median"]) if fa["latency_ms_median"] and fs["latency_ms_median"] else None
+                lines.append(f"- Highway frames of `{split}` ({fa['frames']} frames): adaptive spends "
+                             f"{_num(fa['gflops_per_frame_mean'])} vs static deep {_num(fs['gflops_per_frame_mean'])} GFLOPs "
+                             f"(cut {_pct(cut)}%, claim ≥ 38%: {'met' if cut >= 0.38 else 'NOT met'}); latency "
+                             f"{_num(fa['latency_ms_median'], 1)} vs {_num(fs['latency_ms_median'], 1)} ms (cut {_pct(lat)}%, "
+                             f"claim ≥ 30%: {'met' if lat is not None and lat >= 0.30 else 'NOT met'}); shallow share "
+                             f"{_pct(fa['route_share']['shallow'])}% (paper: 61% of highway frames).")
+            elif fa is None:
+                lines.append(f"- `{split}`: no highway frames with a side table, highway claim not checked.")
+        dm = 100 * (a["val"]["map"] - s["val"]["map"])
+        lines.append(f"- mAP adaptive − static on `synth_val`: {dm:+.1f} points (claim: within 0.5): "
+                     f"{'met' if abs(dm) <= 0.5 or dm > 0 else 'NOT met'}.")
+        dl = 100 * (a["longtail"]["map"] - s["longtail"]["map"])
+        lines.append(f"- mAP adaptive − static on the long-tail suite: {dl:+.1f} points (claim: adaptive ≥ static): "
+                     f"{'met' if dl >= 0 else 'NOT met'}.")
+    mem = results.get("adaptive")
+    base = [results[n] for n in ("centerpoint", "transfusion", "no_memory") if n in results]
+    if mem and base:
+        occ_mem, ev = _occ(mem["longtail"], "hope")
+        others = ", ".join(f"{n} {_pct(_occ(results[n]['longtail'], ROW_BY_NAME[n].tracker)[0])}%"
+                           for n in ("centerpoint", "transfusion", "no_memory") if n in results)
+        lines.append(f"- Occ-Track with memory (adaptive, hope tracker): {_pct(occ_mem)}% over {ev} events; "
+                     f"memoryless rows: {others} (claim: memory far above memoryless).")
+    return lines or ["- not enough rows run to check the claims (need adaptive and static)."]
+
+
+# ---------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    names = ", ".join(r.name for r in ROWS)
+    p.add_argument("--rows", default="all", help=f"comma-separated rows or 'all' ({names})")
+    p.add_argument("--config", default="configs/ehope_tiny.yaml", help="base model config (default: %(default)s)")
+    p.add_argument("--train-root", default="data/train", help="training-suite dataroot; generated if absent (default: %(default)s)")
+    p.add_argument("--longtail-root", default="data/longtail", help="long-tail-suite dataroot; generated if absent (default: %(default)s)")
+    p.add_argument("--out", default="runs/reproduce", help="folder for per-row checkpoints and metrics (default: %(default)s)")
+    p.add_argument("--results", default=None, help="folder for the markdown tables (default: results/, or OUT/results with --quick)")
+    p.add_argument("--steps", type=int, default=None, help=f"training steps per row (default: {Schedule().steps})")
+    p.add_argument("--batch-size", type=int, default=None, help=f"frames per step (default: {Schedule().batch_size})")
+    p.add_argument("--threads", type=int, default=None, help=f"torch CPU threads (default: {Schedule().threads})")
+    p.add_argument("--val-max-frames", type=int, default=None, help="evaluate only the first N synth_val frames")
+    p.add_argument("--longtail-max-frames", type=int, default=None, help="evaluate only the first N long-tail frames")
+    p.add_argument("--seed", type=int, default=0, help="seed for data generation and training (default: %(default)s)")
+    p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
+    p.add_argument("--quick", action="store_true", help="smoke run: tiny world, tiny model, 4 steps per row")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--force", action="store_true", help="overwrite existing tables")
+
+
+def parse_rows(spec: str) -> list[Row]:
+    if spec == "all":
+        return list(ROWS)
+    rows = []
+    for name in (s.strip() for s in spec.split(",") if s.strip()):
+        if name not in ROW_BY_NAME:
+            raise ConfigError(f"--rows: unknown row {name!r}; choose from {', '.join(ROW_BY_NAME)}")
+        rows.append(ROW_BY_NAME[name])
+    if not rows:
+        raise ConfigError("--rows: no rows given")
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    import platform
+
+    rows = parse_rows(args.rows)
+    sched = dataclasses.replace(QUICK) if args.quick else Schedule()
+    for key in ("steps", "batch_size", "threads", "val_max_frames", "longtail_max_frames"):
+        if getattr(args, key) is not None:
+            setattr(sched, key, getattr(args, key))
+    out = Path(args.out)
+    results_dir = Path(args.results) if args.results else (out / "results" if args.quick else Path("results"))
+    for name in ("table1.md", "table2.md", "table3.md", "claims.md"):
+        check_writable(results_dir / name, args.force)
+    train_root = ensure_world(Path(args.train_root), "train", sched, args.seed)
+    longtail_root = ensure_world(Path(args.longtail_root), "longtail", sched, args.seed)
+
+    results: dict[str, dict] = {}
+    for row in rows:
+        needed = row.same_as or row.name
+        if needed in results:
+            continue
+        print(f"== row {needed}", file=sys.stderr)
+        results[needed] = run_row(ROW_BY_NAME[needed], args, sched, train_root, longtail_root, out)
+    command = "ehope reproduce " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else "ehope reproduce"
+    machine = f"{platform.machine()} CPU, {sched.threads} torch thread(s), torch {torch.__version__}, device {args.device}"
+    tables = make_tables(results, command, args.quick, machine)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    for name, text in tables.items():
+        atomic_write_text(results_dir / name, text)
+    atomic_write_json(results_dir / "reproduce.json", {k: _slim(v) for k, v in results.items()}, indent=2)
+    print(tables["table1.md"] + "\n" + tables["table2.md"] + "\n" + tables["table3.md"] + "\n" + tables["claims.md"])
+    print(f"wrote {results_dir}")
+    return 0
