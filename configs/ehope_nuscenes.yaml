@@ -4,7 +4,7 @@
 # Every key is documented in ehope/model/config.py; unknown keys are an error.
 name: ehope_nuscenes
 pillars:
-  point_range: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
+  point_range: [-51.2, -51.2, -3.0, 51.2, 51.2, 5.0]
   pillar_size: [0.2, 0.2]
   channels: 64
 backbone:

@@ -2,7 +2,7 @@
 # Every key is documented in ehope/model/config.py; unknown keys are an error.
 name: ehope_tiny
 pillars:
-  point_range: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
+  point_range: [-51.2, -51.2, -3.0, 51.2, 51.2, 5.0]
   pillar_size: [0.8, 0.8]
   channels: 32
 backbone:

@@ -27,8 +27,9 @@ ROUTING_MODES = ("lid", "static_deep", "random")
 class PillarConfig:
     """Pillar grid and the PFN layer (PointPillars)."""
 
-    # x_min, y_min, z_min, x_max, y_max, z_max in the ego frame, metres.
-    point_range: list[float] = field(default_factory=lambda: [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0])
+    # x_min, y_min, z_min, x_max, y_max, z_max in the ego frame (origin: rear axle on the ground), metres;
+    # z from -3 to 5 m is CenterPoint's -5..3 m about a LiDAR mounted 1.84 m up.
+    point_range: list[float] = field(default_factory=lambda: [-51.2, -51.2, -3.0, 51.2, 51.2, 5.0])
     pillar_size: list[float] = field(default_factory=lambda: [0.8, 0.8])  # x, y metres
     channels: int = 32  # PFN output width = BEV input channels
     # nuScenes writes intensity in 0..255; scale it to ~0..1 before the PFN.
