@@ -16,9 +16,11 @@ from ehope.io import OutputExistsError
 # (name, module, one-line purpose) — add a line here when a command works end to end.
 COMMANDS: list[tuple[str, str, str]] = [
     ("bench", "ehope.bench.cli", "speed and memory benchmarks (medians, ratios, CSV and PNG)"),
+    ("simulate", "ehope.sim.cli", "generate the embedded LiDAR driving world as a nuScenes-schema dataroot"),
     ("flops", "ehope.model.flops", "analytic GFLOPs per frame, per route and per stage, of a model config"),
     ("viz", "ehope.viz", "bird's-eye-view PNG of a frame (points, boxes by class, ids) or GIF of a scene"),
     ("summary", "ehope.summary", "table of a dataroot: frames, points, objects per class, occlusion events"),
+    ("demo", "ehope.demo", "the main job on the embedded world: small data set, summary table, BEV pictures"),
     ("train", "ehope.train", "train a model (one process or torchrun DDP; exact --resume)"),
     ("eval", "ehope.evaluate", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
     ("detect", "ehope.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),

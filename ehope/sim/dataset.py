@@ -1,0 +1,466 @@
+"""Render scenes to a nuScenes-schema dataroot (DESIGN.md §2): ``generate_dataset``.
+
+Layout written at ``out``::
+
+    v1.0-ehope/{attribute,calibrated_sensor,category,ego_pose,instance,log,map,sample,
+                sample_annotation,sample_data,scene,sensor,visibility}.json, splits.json
+    samples/LIDAR_TOP/<log>__LIDAR_TOP__<timestamp>.pcd.bin   float32 x 5, LiDAR frame
+    maps/<token>.png                                           map placeholder
+    splits.json                                                custom splits (copy)
+    side_table.json                                            ehope.data.side_table
+    .ehope_sim/                                                run manifest + per-scene parts
+
+Every file is written atomically. A run writes each scene's point clouds, then that
+scene's table rows to ``.ehope_sim/scenes/<name>.json`` (its completion marker); the
+tables are assembled from those parts at the end. An interrupted run started again with
+the same arguments skips the finished scenes. Existing output is never replaced without
+``force``.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import zlib
+import struct
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ehope.data.side_table import (
+    OcclusionInterval, Rule, SceneSide, SideTable, occlusion_intervals, write_side_table,
+)
+from ehope.errors import ConfigError
+from ehope.geometry import yaw_to_quaternion
+from ehope.io import OutputExistsError, atomic_write_bytes, atomic_write_json, check_writable, read_json
+from ehope.sim.lidar import BoxSet, LidarConfig, RayCaster, Weather
+from ehope.sim.scenarios import LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario
+from ehope.sim.world import CATEGORY_SPECS, STRUCTURE_SPECS, SceneSpec
+
+VERSION = "v1.0-ehope"
+CHANNEL = "LIDAR_TOP"
+ANNOTATION_RANGE = 80.0  # metres from the ego within which agents are annotated
+CAST_RANGE_MARGIN = 15.0
+SUITES = ("train", "longtail")
+
+DETECTION_OF = {
+    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.rigid": "bus",
+    "vehicle.car": "car", "vehicle.construction": "construction_vehicle", "vehicle.motorcycle": "motorcycle",
+    "human.pedestrian.adult": "pedestrian", "human.pedestrian.child": "pedestrian",
+    "human.pedestrian.construction_worker": "pedestrian", "human.pedestrian.police_officer": "pedestrian",
+    "movable_object.trafficcone": "traffic_cone", "vehicle.trailer": "trailer", "vehicle.truck": "truck",
+}
+CATEGORY_DESCRIPTIONS = {
+    "vehicle.car": "Passenger car.", "vehicle.emergency.police": "Police vehicle.",
+    "vehicle.emergency.ambulance": "Ambulance.", "vehicle.truck": "Truck or tractor unit.",
+    "vehicle.bus.rigid": "Rigid bus.", "vehicle.trailer": "Trailer hitched to a truck.",
+    "vehicle.construction": "Construction vehicle.", "human.pedestrian.adult": "Adult pedestrian.",
+    "human.pedestrian.child": "Child pedestrian.", "human.pedestrian.construction_worker": "Construction worker.",
+    "human.pedestrian.police_officer": "Police officer.", "vehicle.motorcycle": "Motorcycle.",
+    "vehicle.bicycle": "Bicycle.", "movable_object.trafficcone": "Traffic cone.",
+    "movable_object.barrier": "Temporary barrier.",
+}
+ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
+              "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
+VISIBILITY = (("1", "v0-40", "visibility of whole object is between 0 and 40%"),
+              ("2", "v40-60", "visibility of whole object is between 40 and 60%"),
+              ("3", "v60-80", "visibility of whole object is between 60 and 80%"),
+              ("4", "v80-100", "visibility of whole object is between 80 and 100%"))
+TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map", "sample",
+          "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+BASE_TIMESTAMP = 1_700_000_000_000_000  # microseconds; scenes are spaced one hour apart
+
+
+def token(*parts) -> str:
+    """A deterministic 32-hex token from its parts (same inputs, same token)."""
+    return hashlib.md5("/".join(str(p) for p in parts).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class ScenePlan:
+    index: int
+    name: str
+    split: str
+    scenario: Scenario
+
+
+def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None) -> list[ScenePlan]:
+    """Which scenes a suite holds, with their scenario and split (deterministic in ``seed``).
+
+    ``scenarios`` (long-tail suite only) picks scripted scenarios by name; scene names
+    keep the scenario's index in the full suite, so a subset renders the same scenes.
+    """
+    if suite == "longtail":
+        index = {sc.name: i for i, sc in enumerate(LONGTAIL_SCENARIOS)}
+        if scenarios is not None:
+            unknown = [n for n in scenarios if n not in index]
+            if unknown:
+                raise ConfigError(f"unknown long-tail scenario(s) {', '.join(unknown)}; "
+                                  f"see ehope.sim.LONGTAIL_SCENARIOS")
+            picked = [index[n] for n in scenarios]
+        else:
+            picked = list(range(len(LONGTAIL_SCENARIOS) if scenes is None else scenes))
+        return [ScenePlan(i, f"longtail-{i:04d}", "longtail", LONGTAIL_SCENARIOS[i]) for i in picked]
+    if suite == "train":
+        n = 60 if scenes is None else scenes
+        n_val = 0 if n < 2 else max(1, n // 5)
+        plans = []
+        for i in range(n):
+            # Other seeds than the long-tail suite: the stream is keyed by suite name.
+            rng = np.random.default_rng([seed, 7_000_001, i])
+            split = "synth_val" if (n_val and i % 5 == 4 and sum(p.split == "synth_val" for p in plans) < n_val) else "synth_train"
+            plans.append(ScenePlan(i, f"synth-{i:04d}", split, train_scenario(i, rng)))
+        # Small suites: make sure the val split is not empty.
+        if n_val and not any(p.split == "synth_val" for p in plans):
+            p = plans[-1]
+            plans[-1] = ScenePlan(p.index, p.name, "synth_val", p.scenario)
+        return plans
+    raise ConfigError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
+
+
+# ----------------------------------------------------------------------------------------
+# Rendering one scene
+# ----------------------------------------------------------------------------------------
+
+def _ground_paint(spec: SceneSpec, lidar_pose):
+    """Ground reflectivity with lane markings, as a function of LiDAR-frame (x, y)."""
+    marks = spec.lane_marks
+    if not marks:
+        return None
+    px, py, pyaw = lidar_pose
+    c, s = np.cos(pyaw), np.sin(pyaw)
+
+    def paint(x, y):
+        gx = px + x * c - y * s
+        gy = py + x * s + y * c
+        refl = np.full(x.shape, 0.09)
+        for axis, offset, dashed in marks:
+            across, along = (gy, gx) if axis == "x" else (gx, gy)
+            on = np.abs(across - offset) < 0.08
+            if dashed:
+                on &= np.mod(along, 9.0) < 3.0
+            refl = np.where(on, 0.55, refl)
+        return refl
+
+    return paint
+
+
+def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np.random.Generator):
+    """Yield, per frame: (points (P, 5) float32, agent indices annotated, their point counts,
+    visibility levels, per-structure-name point counts, noise level)."""
+    agents = spec.agents
+    n_agents = len(agents)
+    a_size = np.array([a.size for a in agents]).reshape(n_agents, 3)
+    a_z = np.array([a.z for a in agents]).reshape(n_agents)
+    a_refl = np.array([a.reflectivity for a in agents]).reshape(n_agents)
+    st = spec.structures
+    s_center = np.array([x.center for x in st]).reshape(len(st), 3)
+    s_size = np.array([x.size for x in st]).reshape(len(st), 3)
+    s_yaw = np.array([x.yaw for x in st]).reshape(len(st))
+    s_refl = np.array([STRUCTURE_SPECS[x.kind][0] for x in st]).reshape(len(st))
+    s_rough = np.array([STRUCTURE_SPECS[x.kind][1] for x in st]).reshape(len(st))
+    named = {x.name: i for i, x in enumerate(st) if x.name}
+    s_radius = 0.5 * np.hypot(s_size[:, 0], s_size[:, 1])
+    mx, my, h, myaw = lidar.mount_x, lidar.mount_y, lidar.mount_height, lidar.mount_yaw
+    reach = lidar.max_range + CAST_RANGE_MARGIN
+    for f in range(spec.frames):
+        ex, ey = spec.ego_xy[f]
+        eyaw = spec.ego_yaw[f]
+        ce, se = np.cos(eyaw), np.sin(eyaw)
+        lx, ly = ex + mx * ce - my * se, ey + mx * se + my * ce
+        lyaw = eyaw + myaw
+        cl, sl = np.cos(lyaw), np.sin(lyaw)
+        # Agents near the ego, in the LiDAR frame.
+        if n_agents:
+            axy = np.array([a.xy[f] for a in agents])
+            ayaw = np.array([a.yaw[f] for a in agents])
+            d_ego = np.hypot(axy[:, 0] - ex, axy[:, 1] - ey)
+            near = np.flatnonzero(d_ego < reach)
+        else:
+            axy = np.zeros((0, 2))
+            ayaw = np.zeros(0)
+            d_ego = np.zeros(0)
+            near = np.zeros(0, np.int64)
+        dx, dy = axy[near, 0] - lx, axy[near, 1] - ly
+        c_agents = np.stack([dx * cl + dy * sl, -dx * sl + dy * cl, a_z[near] - h], -1).reshape(-1, 3)
+        sdx, sdy = s_center[:, 0] - lx, s_center[:, 1] - ly
+        s_near = np.flatnonzero(np.hypot(sdx, sdy) - s_radius < reach)
+        c_struct = np.stack([sdx[s_near] * cl + sdy[s_near] * sl, -sdx[s_near] * sl + sdy[s_near] * cl,
+                             s_center[s_near, 2] - h], -1).reshape(-1, 3)
+        boxes = BoxSet(
+            center=np.concatenate([c_agents, c_struct]),
+            size=np.concatenate([a_size[near], s_size[s_near]]),
+            yaw=np.concatenate([ayaw[near] - lyaw, s_yaw[s_near] - lyaw]),
+            reflectivity=np.concatenate([a_refl[near], s_refl[s_near]]),
+            roughness=np.concatenate([np.zeros(len(near)), s_rough[s_near]]),
+        )
+        weather = Weather(spec.weather_kind, float(spec.weather_intensity[f]))
+        sweep = caster.cast(boxes, rng, weather, _ground_paint(spec, (lx, ly, lyaw)))
+        counts = np.zeros(n_agents, np.int64)
+        rays = np.zeros(n_agents, np.int64)
+        nearest = np.zeros(n_agents, np.int64)
+        counts[near] = sweep.box_points[: len(near)]
+        rays[near] = sweep.box_rays[: len(near)]
+        nearest[near] = sweep.box_nearest[: len(near)]
+        annotated = np.flatnonzero(d_ego <= ANNOTATION_RANGE)
+        vis_frac = np.where(rays > 0, nearest / np.maximum(rays, 1), 0.0)
+        vis = np.digitize(vis_frac, [0.4, 0.6, 0.8]) + 1  # 1..4 as nuScenes' visibility tokens
+        s_counts = {}
+        where = {int(i): j for j, i in enumerate(s_near)}
+        for name, i in named.items():
+            j = where.get(i)
+            s_counts[name] = int(sweep.box_points[len(near) + j]) if j is not None else 0
+        yield sweep.points, annotated, counts, vis, s_counts, weather.noise_level()
+
+
+def _scene_transform(rng: np.random.Generator):
+    """A rigid road-local → global placement (so the global frame is not the ego frame)."""
+    theta = float(rng.uniform(-np.pi, np.pi))
+    offset = np.array([rng.uniform(300, 2500), rng.uniform(300, 2500)])
+    return theta, offset
+
+
+def _to_global(theta, offset, xy, yaw):
+    c, s = np.cos(theta), np.sin(theta)
+    xy = np.asarray(xy, np.float64)
+    g = np.stack([xy[..., 0] * c - xy[..., 1] * s, xy[..., 0] * s + xy[..., 1] * c], -1) + offset
+    return g, np.asarray(yaw) + theta
+
+
+def _r(x, nd=4):
+    return [round(float(v), nd) for v in x]
+
+
+def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, lidar: LidarConfig,
+                caster: RayCaster, calib_token: str, pbar=None) -> dict:
+    """Render one scene: write its point clouds and return its table rows and side-table part."""
+    rng = np.random.default_rng([seed, 1 if suite == "longtail" else 2, plan.index])
+    dt = 1.0 / lidar.frequency_hz
+    spec = build_scene(plan.scenario, plan.name, rng, frames, dt)
+    theta, offset = _scene_transform(rng)
+    scene_tok = token(suite, seed, plan.name, "scene")
+    log_tok = token(suite, seed, plan.name, "log")
+    logfile = f"ehope-{suite}-{plan.index:04d}"
+    t0 = BASE_TIMESTAMP + plan.index * 3_600_000_000 + (0 if suite == "longtail" else 500_000_000_000)
+    step = int(round(1e6 / lidar.frequency_hz))
+    ego_g, ego_gyaw = _to_global(theta, offset, spec.ego_xy, spec.ego_yaw)
+    agent_g = [_to_global(theta, offset, a.xy, a.yaw) for a in spec.agents]
+    attrs = [a.attributes(dt) for a in spec.agents]
+    vel = [np.gradient(g[0], dt, axis=0) if spec.frames > 1 else np.zeros((1, 2)) for g in agent_g]
+    inst_tok = [token(suite, seed, plan.name, "instance", k) for k in range(len(spec.agents))]
+    cat_of = [a.category for a in spec.agents]
+
+    samples, sample_data, ego_poses, anns = [], [], [], []
+    per_instance: dict[int, list[dict]] = {}
+    counts_all = np.full((spec.frames, len(spec.agents)), -1, np.int64)
+    noise, rules_per_frame, struct_points = [], [], {}
+    sample_toks = [token(suite, seed, plan.name, "sample", f) for f in range(spec.frames)]
+    sd_toks = [token(suite, seed, plan.name, "sample_data", f) for f in range(spec.frames)]
+    timestamps = [t0 + f * step for f in range(spec.frames)]
+    rules_g = []
+    for rz in spec.rules:
+        a, _ = _to_global(theta, offset, rz.start_xy, 0.0)
+        b, _ = _to_global(theta, offset, rz.end_xy, 0.0)
+        rules_g.append((rz, a, b))
+    for f, (points, annotated, counts, vis, s_counts, nl) in enumerate(render_scene(spec, lidar, caster, rng)):
+        ts = timestamps[f]
+        fname = f"samples/{CHANNEL}/{logfile}__{CHANNEL}__{ts}.pcd.bin"
+        atomic_write_bytes(out / fname, np.ascontiguousarray(points, np.float32).tobytes())
+        samples.append({"token": sample_toks[f], "timestamp": ts, "prev": sample_toks[f - 1] if f else "",
+                        "next": sample_toks[f + 1] if f + 1 < spec.frames else "", "scene_token": scene_tok})
+        sample_data.append({
+            "token": sd_toks[f], "sample_token": sample_toks[f], "ego_pose_token": sd_toks[f],
+            "calibrated_sensor_token": calib_token, "timestamp": ts, "fileformat": "pcd", "is_key_frame": True,
+            "height": 0, "width": 0, "filename": fname, "prev": sd_toks[f - 1] if f else "",
+            "next": sd_toks[f + 1] if f + 1 < spec.frames else "",
+        })
+        ego_poses.append({"token": sd_toks[f], "timestamp": ts, "rotation": _r(yaw_to_quaternion(ego_gyaw[f]), 8),
+                          "translation": _r([ego_g[f, 0], ego_g[f, 1], 0.0])})
+        for k in annotated:
+            k = int(k)
+            counts_all[f, k] = counts[k]
+            a = spec.agents[k]
+            ann_tok = token(suite, seed, plan.name, "ann", k, f)
+            attr = attrs[k][f]
+            rec = {
+                "token": ann_tok, "sample_token": sample_toks[f], "instance_token": inst_tok[k],
+                "visibility_token": str(int(vis[k])),
+                "attribute_tokens": [token("attribute", attr)] if attr else [],
+                "translation": _r([agent_g[k][0][f, 0], agent_g[k][0][f, 1], a.z]),
+                "size": _r(a.size, 3), "rotation": _r(yaw_to_quaternion(agent_g[k][1][f]), 8),
+                "prev": "", "next": "", "num_lidar_pts": int(counts[k]), "num_radar_pts": 0,
+            }
+            per_instance.setdefault(k, []).append(rec)
+            anns.append(rec)
+        # Rules in force: the ego is between the zone's start (its sign) and end.
+        active = []
+        for rz, a, b in rules_g:
+            ab = b - a
+            u = float(np.dot(ego_g[f] - a, ab) / max(np.dot(ab, ab), 1e-9))
+            if 0.0 <= u <= 1.0:
+                active.append(asdict(Rule(rz.kind, float(rz.value), rz.sign, tuple(_r(a, 2)), tuple(_r(b, 2)))))
+        rules_per_frame.append(active)
+        noise.append(round(float(nl), 4))
+        for name, c in s_counts.items():
+            struct_points.setdefault(name, []).append(c)
+        if pbar is not None:
+            pbar.update(1)
+    instances = []
+    for k, recs in per_instance.items():
+        for i, rec in enumerate(recs):
+            rec["prev"] = recs[i - 1]["token"] if i else ""
+            rec["next"] = recs[i + 1]["token"] if i + 1 < len(recs) else ""
+        instances.append({"token": inst_tok[k], "category_token": token("category", cat_of[k]),
+                          "nbr_annotations": len(recs), "first_annotation_token": recs[0]["token"],
+                          "last_annotation_token": recs[-1]["token"]})
+    kept = sorted(per_instance)
+    side = {
+        "scene_token": scene_tok, "scene_name": plan.name, "family": spec.family, "scenario": spec.scenario,
+        "description": spec.description, "weather": spec.weather_kind, "sample_tokens": sample_toks,
+        "timestamps": timestamps, "noise_level": noise, "instance_tokens": [inst_tok[k] for k in kept],
+        "instance_classes": [DETECTION_OF.get(cat_of[k], "") for k in kept],
+        "visible_points": counts_all[:, kept].tolist(), "rules": rules_per_frame, "structure_points": struct_points,
+    }
+    return {
+        "scene": {"token": scene_tok, "log_token": log_tok, "nbr_samples": spec.frames,
+                  "first_sample_token": sample_toks[0], "last_sample_token": sample_toks[-1], "name": plan.name,
+                  "description": f"{spec.family}: {spec.scenario}. {spec.description}"},
+        "log": {"token": log_tok, "logfile": logfile, "vehicle": "ehope-ego", "date_captured": "2026-01-01",
+                "location": f"ehope-{spec.family}"},
+        "split": plan.split, "sample": samples, "sample_data": sample_data, "ego_pose": ego_poses,
+        "instance": instances, "sample_annotation": anns, "side": side,
+    }
+
+
+# ----------------------------------------------------------------------------------------
+# The dataset
+# ----------------------------------------------------------------------------------------
+
+def _static_tables(lidar: LidarConfig, calib_token: str) -> dict[str, list]:
+    sensor_tok = token("sensor", CHANNEL)
+    l2e = lidar.lidar_to_ego()
+    return {
+        "attribute": [{"token": token("attribute", a), "name": a, "description": a.replace(".", " ")} for a in ATTRIBUTES],
+        "category": [{"token": token("category", c), "name": c, "description": CATEGORY_DESCRIPTIONS[c]}
+                     for c in CATEGORY_SPECS],
+        "visibility": [{"token": t, "level": lvl, "description": d} for t, lvl, d in VISIBILITY],
+        "sensor": [{"token": sensor_tok, "channel": CHANNEL, "modality": "lidar"}],
+        "calibrated_sensor": [{"token": calib_token, "sensor_token": sensor_tok,
+                               "translation": _r(l2e[:3, 3]), "rotation": _r(yaw_to_quaternion(lidar.mount_yaw), 8),
+                               "camera_intrinsic": []}],
+    }
+
+
+def _png_placeholder() -> bytes:
+    """A 1x1 grey PNG: the devkit needs the map table's file to exist, not to be a real map."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    raw = b"\x00\x80"
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 1, 1, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+
+
+def _manifest(suite, scenes, frames, seed, lidar: LidarConfig) -> dict:
+    return {"generator": "ehope.sim", "format": 1, "suite": suite, "scenes": scenes, "frames": frames, "seed": seed,
+            "lidar": asdict(lidar)}
+
+
+OWNED = (VERSION, "samples", "maps", ".ehope_sim", "splits.json", "side_table.json")
+
+
+def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | None = None, seed: int = 0,
+                     force: bool = False, lidar: LidarConfig | None = None, progress: bool = True,
+                     scenarios=None) -> Path:
+    """Write a nuScenes-schema dataroot for ``suite`` ("train" or "longtail") at ``out``.
+
+    ``scenes``: number of scenes (longtail: the first N of the 50 scripted scenarios; train:
+    default 60); ``frames``: frames per scene (default 100 at 10 Hz); ``seed``: same seed,
+    same bytes. An unfinished run with the same arguments resumes; a finished or different
+    one is kept unless ``force``. ``scenarios``: long-tail scenario names to render instead
+    of the first ``scenes``. Returns the dataroot path.
+    """
+    out = Path(out)
+    lidar = lidar or LidarConfig()
+    frames = 100 if frames is None else int(frames)
+    if frames < 2:
+        raise ConfigError(f"--frames must be at least 2, got {frames}")
+    if scenes is not None and scenes < 1:
+        raise ConfigError(f"--scenes must be at least 1, got {scenes}")
+    if suite == "longtail" and scenes is not None and scenes > len(LONGTAIL_SCENARIOS):
+        raise ConfigError(f"the longtail suite has {len(LONGTAIL_SCENARIOS)} scenarios; --scenes {scenes} is too many")
+    if scenarios is not None and suite != "longtail":
+        raise ConfigError("scenarios= picks long-tail scenarios; it needs suite='longtail'")
+    plans = plan_suite(suite, scenes, seed, scenarios)
+    manifest = _manifest(suite, [p.name for p in plans], frames, seed, lidar)
+    work = out / ".ehope_sim"
+    mpath = work / "manifest.json"
+    if force and out.exists():
+        for name in OWNED:
+            p = out / name
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+    elif mpath.is_file():
+        old = read_json(mpath, "simulator manifest")
+        if old.get("complete"):
+            raise OutputExistsError(f"{out} already holds a finished dataset; pass --force to overwrite it")
+        old.pop("complete", None)
+        if old != manifest:
+            raise OutputExistsError(
+                f"{out} holds an unfinished dataset made with other settings; pass --force to overwrite it")
+    else:
+        check_writable(out, force=False)
+    (work / "scenes").mkdir(parents=True, exist_ok=True)
+    atomic_write_json(mpath, manifest, indent=1)
+
+    calib_token = token("calibrated_sensor", CHANNEL, json.dumps(asdict(lidar), sort_keys=True))
+    caster = RayCaster(lidar)
+    todo = [p for p in plans if not (work / "scenes" / f"{p.name}.json").is_file()]
+    pbar = tqdm(total=len(todo) * frames, desc=f"simulate {suite}", unit="frame", disable=not progress)
+    for plan in todo:
+        part = write_scene(out, plan, suite, seed, frames, lidar, caster, calib_token, pbar)
+        atomic_write_json(work / "scenes" / f"{plan.name}.json", part)
+    pbar.close()
+
+    # Assemble the tables from the per-scene parts, in scene order.
+    tables = _static_tables(lidar, calib_token)
+    for name in ("log", "scene", "sample", "sample_data", "ego_pose", "instance", "sample_annotation"):
+        tables[name] = []
+    splits: dict[str, list[str]] = {}
+    side_scenes, intervals = [], []
+    for plan in plans:
+        part = read_json(work / "scenes" / f"{plan.name}.json", "simulator scene part")
+        tables["log"].append(part["log"])
+        tables["scene"].append(part["scene"])
+        for name in ("sample", "sample_data", "ego_pose", "instance", "sample_annotation"):
+            tables[name].extend(part[name])
+        splits.setdefault(part["split"], []).append(plan.name)
+        s = dict(part["side"])
+        s["rules"] = [[Rule(r["kind"], r["value"], r["sign"], tuple(r["start"]), tuple(r["end"])) for r in fr]
+                      for fr in s["rules"]]
+        sc = SceneSide(**s)
+        side_scenes.append(sc)
+        intervals.extend(occlusion_intervals(sc.points_matrix(), sc.timestamps, sc.sample_tokens, sc.scene_name,
+                                             sc.instance_tokens, sc.instance_classes))
+        for name, pts in sc.structure_points.items():
+            intervals.extend(occlusion_intervals(np.asarray(pts)[:, None], sc.timestamps, sc.sample_tokens,
+                                                 sc.scene_name, [name], ["sign"], annotated=False))
+    map_tok = token("map", suite, seed)
+    map_file = f"maps/{map_tok}.png"
+    atomic_write_bytes(out / map_file, _png_placeholder())
+    tables["map"] = [{"token": map_tok, "log_tokens": [lg["token"] for lg in tables["log"]],
+                      "category": "semantic_prior", "filename": map_file}]
+    if suite == "train":
+        splits.setdefault("synth_train", [])
+        splits.setdefault("synth_val", [])
+    for name in TABLES:
+        atomic_write_json(out / VERSION / f"{name}.json", tables[name])
+    # The devkit reads custom splits from <dataroot>/<version>/splits.json; a copy sits at the root.
+    atomic_write_json(out / VERSION / "splits.json", splits, indent=1)
+    atomic_write_json(out / "splits.json", splits, indent=1)
+    write_side_table(out, SideTable(side_scenes, intervals, generator=manifest))
+    atomic_write_json(mpath, dict(manifest, complete=True), indent=1)
+    return out

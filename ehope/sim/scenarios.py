@@ -1,0 +1,716 @@
+"""Scene families and the scripted long-tail scenarios (DESIGN.md §3).
+
+A family builder takes a random generator, the number of frames and keyword parameters
+and returns a ``SceneSpec`` in a road-local frame (the writer places it in the global
+frame). Families differ on purpose in agent count, motion diversity and clutter:
+
+- ``highway``: 2-4 lanes each way, fast traffic, trucks with trailers, lane changes,
+  guard rails and a median wall; few agents per metre of view, little clutter.
+- ``urban``: a street between building facades, parked cars, sidewalks with pedestrians,
+  cyclists, buses, trees and poles, jaywalkers the ego brakes for.
+- ``intersection``: two crossing streets, signal phases, turning traffic, pedestrians on
+  crosswalks; the most agents and the most varied motion.
+- ``construction``: a lane closure marked by cones and barriers, a construction vehicle
+  and workers, a retroreflective sign announcing a temporary speed limit.
+- ``weather``: a highway or urban layout under rain, fog or snow.
+- ``occlusion``: a parked car or a sign hidden by a passing truck for 5-10 s, or a car
+  hidden behind a bus.
+
+``LONGTAIL_SCENARIOS`` lists the 50 scripted scenarios of the long-tail suite.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ehope.sim.world import (
+    AgentTrack, Path, RuleZone, SceneSpec, Structure, boxes_overlap, build_path, drive,
+    sample_size, static_track, track_on_path, trailer_behind,
+)
+
+FAMILIES: tuple[str, ...] = ("highway", "urban", "intersection", "construction", "weather", "occlusion")
+
+LANE_W = 3.5
+
+
+class SceneBuilder:
+    """Collects agents and structures, rejecting agents whose boxes would ever overlap."""
+
+    def __init__(self, rng: np.random.Generator, frames: int, dt: float):
+        self.rng = rng
+        self.frames = frames
+        self.dt = dt
+        self.agents: list[AgentTrack] = []
+        self.structures: list[Structure] = []
+        self.rules: list[RuleZone] = []
+        self.ego: AgentTrack | None = None
+        self.lane_marks: list = []
+
+    # -- agents -----------------------------------------------------------------------
+    def set_ego(self, path: Path, s: np.ndarray) -> None:
+        self.ego = track_on_path("vehicle.car", path, s, self.rng, size=(1.9, 4.8, 1.6))
+
+    def add(self, track: AgentTrack, check: bool = True, group: tuple[AgentTrack, ...] = ()) -> bool:
+        """Add ``track`` (and its ``group``, e.g. a trailer) unless it would collide."""
+        members = (track,) + tuple(group)
+        if check:
+            others = self.agents + ([self.ego] if self.ego is not None else [])
+            for m in members:
+                if any(boxes_overlap(m, o) for o in others):
+                    return False
+        base = len(self.agents)
+        for j, m in enumerate(members):
+            if m.attached_to == -2:  # placeholder: attach to the first member
+                m.attached_to = base
+            self.agents.append(m)
+        return True
+
+    def vehicle(self, category: str, path: Path, s: np.ndarray, trailer: bool = False, **kw) -> bool:
+        truck = track_on_path(category, path, s, self.rng, **kw)
+        group = ()
+        if trailer:
+            tr = trailer_behind(truck, path, s, self.rng, index=-2)
+            group = (tr,)
+        return self.add(truck, group=group)
+
+    def static(self, category: str, xy, yaw: float, **kw) -> bool:
+        return self.add(static_track(category, xy, yaw, self.frames, self.rng, **kw))
+
+    # -- structures -------------------------------------------------------------------
+    def box(self, kind: str, center, size, yaw: float = 0.0, name: str = "") -> None:
+        self.structures.append(Structure(kind, np.asarray(center, float), np.asarray(size, float), float(yaw), name))
+
+    def wall_along_x(self, kind: str, x0: float, x1: float, y: float, width: float, height: float,
+                     piece: float = 40.0) -> None:
+        """A long wall cut into pieces (keeps each box's angular footprint small)."""
+        n = max(1, int(np.ceil((x1 - x0) / piece)))
+        edges = np.linspace(x0, x1, n + 1)
+        for a, b in zip(edges[:-1], edges[1:]):
+            self.box(kind, ((a + b) / 2, y, height / 2), (width, b - a, height))
+
+    def facades(self, x0: float, x1: float, y_edge: float, side: int, tall: tuple = (6, 25)) -> None:
+        """Buildings along one side of a street (``side`` +1 left, -1 right of +x)."""
+        x = x0
+        while x < x1:
+            length = self.rng.uniform(10, 30)
+            depth = self.rng.uniform(8, 18)
+            if self.rng.random() < 0.85:
+                h = self.rng.uniform(*tall)
+                self.box("building", (x + length / 2, y_edge + side * (depth / 2 + self.rng.uniform(0, 1.5)), h / 2),
+                         (depth, length, h))
+            x += length + self.rng.uniform(0, 6)
+
+    def tree(self, x: float, y: float) -> None:
+        trunk_h = self.rng.uniform(2.0, 3.5)
+        crown = self.rng.uniform(2.0, 4.5)
+        self.box("pole", (x, y, trunk_h / 2), (0.35, 0.35, trunk_h))
+        self.box("vegetation", (x, y, trunk_h + crown / 2), (crown, crown * self.rng.uniform(0.8, 1.2), crown),
+                 yaw=self.rng.uniform(0, np.pi))
+
+    def pole(self, x: float, y: float, h: float = 8.0) -> None:
+        self.box("pole", (x, y, h / 2), (0.3, 0.3, h))
+
+    def bushes(self, x0, x1, y, side, n) -> None:
+        for _ in range(n):
+            w = self.rng.uniform(0.8, 2.5)
+            self.box("vegetation", (self.rng.uniform(x0, x1), y + side * self.rng.uniform(0, 4), w / 2 * 0.8),
+                     (w, w * self.rng.uniform(1, 2.5), w * 0.8), yaw=self.rng.uniform(0, np.pi))
+
+    def sign(self, x: float, y: float, facing_yaw: float, name: str, plate: float = 0.9) -> None:
+        """A retroreflective sign on a post; the plate faces traffic coming along ``facing_yaw``."""
+        self.box("sign_post", (x, y, 1.1), (0.12, 0.12, 2.2))
+        # Thin along the facing direction (l), wide across (w).
+        self.box("sign", (x, y, 2.2 + plate / 2), (plate, 0.06, plate), yaw=facing_yaw, name=name)
+
+    def spec(self, name: str, family: str, scenario: str, description: str, **kw) -> SceneSpec:
+        assert self.ego is not None
+        return SceneSpec(
+            name=name, family=family, scenario=scenario, description=description, frames=self.frames,
+            dt=self.dt, ego_xy=self.ego.xy, ego_yaw=self.ego.yaw, agents=self.agents,
+            structures=self.structures, rules=self.rules, lane_marks=self.lane_marks, **kw,
+        )
+
+
+def straight(x0: float, y: float, heading: float = 0.0, length: float = 2000.0) -> Path:
+    return build_path((x0, y), heading, [("straight", length)])
+
+
+def lane_y(lane: int, direction: int = 1) -> float:
+    """Centre of lane ``lane`` (0 = the inner lane next to the centre line, counting outward)
+    for traffic along +x (``direction`` 1) or -x (right-hand traffic)."""
+    return -direction * (lane + 0.5) * LANE_W
+
+
+def _rotate_path(path: Path, heading: float) -> Path:
+    c, s_ = np.cos(heading), np.sin(heading)
+    p = path.points
+    return Path(np.stack([p[:, 0] * c - p[:, 1] * s_, p[:, 0] * s_ + p[:, 1] * c], -1))
+
+
+def _traffic_on_lanes(b: SceneBuilder, lanes: int, x_lo: float, x_hi: float, speeds: list[float],
+                      density: float, mix: dict[str, float], lane_change: float = 0.0,
+                      direction: int = 1, trailer_p: float = 0.5, exclude=None) -> None:
+    """Populate straight lanes with vehicles: per-lane speeds, a category mix, lane changes."""
+    rng = b.rng
+    cats = list(mix)
+    probs = np.array([mix[c] for c in cats], float)
+    probs /= probs.sum()
+    heading = 0.0 if direction == 1 else np.pi
+    for lane in range(lanes):
+        y = lane_y(lane, direction)
+        x = x_lo + rng.uniform(0, 20)
+        while x < x_hi:
+            cat = cats[rng.choice(len(cats), p=probs)]
+            v = max(2.0, speeds[lane] * rng.uniform(0.92, 1.05))
+            start = x if direction == 1 else -x
+            # Paths start 300 m back so arc length 300 is the spawn point.
+            if rng.random() < lane_change and lanes > 1:
+                to = lane + (1 if lane == 0 else (-1 if lane == lanes - 1 else rng.choice([-1, 1])))
+                lateral = (lane_y(to, direction) - y) * (1 if direction == 1 else -1)
+                at = rng.uniform(5, 60)
+                path = build_path((start - 300 * (1 if direction == 1 else -1), y), heading,
+                                  [("straight", 300 + at), ("shift", rng.uniform(35, 60), lateral), ("straight", 2000)])
+            else:
+                path = build_path((start - 300 * (1 if direction == 1 else -1), y), heading, [("straight", 2400)])
+            s = drive(b.frames, b.dt, v, s0=300.0)
+            if exclude is None or not exclude(x, lane, direction):
+                trailer = cat == "vehicle.truck" and rng.random() < trailer_p
+                b.vehicle(cat, path, s, trailer=trailer)
+            x += rng.exponential(1.0 / density) + 12.0
+
+
+HIGHWAY_MIX = {"vehicle.car": 0.68, "vehicle.truck": 0.16, "vehicle.bus.rigid": 0.04,
+               "vehicle.motorcycle": 0.05, "vehicle.emergency.police": 0.02, "vehicle.construction": 0.01,
+               "vehicle.emergency.ambulance": 0.01}
+URBAN_MIX = {"vehicle.car": 0.7, "vehicle.truck": 0.07, "vehicle.bus.rigid": 0.07, "vehicle.motorcycle": 0.06,
+             "vehicle.bicycle": 0.06, "vehicle.emergency.police": 0.02, "vehicle.emergency.ambulance": 0.02}
+
+
+# ----------------------------------------------------------------------------------------
+# Families
+# ----------------------------------------------------------------------------------------
+
+def highway(rng, frames, dt, lanes: int = 3, ego_speed: float = 27.0, density: float = 0.02,
+            lane_change: float = 0.25, brake: bool = False, ego_lane: int = 1, trailer_p: float = 0.6,
+            mix: dict | None = None, **_):
+    b = SceneBuilder(rng, frames, dt)
+    ego_lane = min(ego_lane, lanes - 1)
+    ego_path = straight(-300.0, lane_y(ego_lane))
+    keys = ()
+    if brake:
+        t_b = rng.uniform(0.3, 0.5) * frames * dt
+        keys = ((0, ego_speed), (t_b, ego_speed), (t_b + 3.0, ego_speed * 0.35), (t_b + 6.0, ego_speed * 0.6))
+    ego_s = drive(frames, dt, ego_speed, s0=300.0, speed_keys=keys, decel=5.0)
+    b.set_ego(ego_path, ego_s)
+    travel = ego_s[-1] - ego_s[0]
+    if brake:
+        # A lead vehicle brakes hard ahead of the ego: the reason for the ego's braking.
+        lead_s = drive(frames, dt, ego_speed, s0=300.0 + 28.0, decel=6.0,
+                       speed_keys=tuple((t - 0.8, v) for t, v in keys))
+        b.vehicle("vehicle.car", ego_path, lead_s, role="lead")
+    speeds = [ego_speed * f for f in np.linspace(0.82, 1.12, lanes)]
+    mix = mix or HIGHWAY_MIX
+    excl = (lambda x, lane, d: d == 1 and lane == ego_lane and -40 < x < 60) if brake else None
+    _traffic_on_lanes(b, lanes, -120, travel + 150, speeds, density, mix, lane_change, 1, trailer_p, excl)
+    _traffic_on_lanes(b, lanes, -150 - travel, 250, speeds[::-1], density, mix, lane_change * 0.5, -1, trailer_p)
+    half = lanes * LANE_W
+    x0, x1 = -150, travel + 250
+    b.wall_along_x("wall", x0, x1, 0.0, 0.6, 0.9)  # concrete median
+    b.wall_along_x("guardrail", x0, x1, -half - 1.5, 0.3, 0.8)
+    b.wall_along_x("guardrail", x0, x1, half + 1.5, 0.3, 0.8)
+    for x in np.arange(x0, x1, 60.0):
+        b.pole(x + rng.uniform(-3, 3), 0.0 + 0.5, 10.0)
+    for side in (-1, 1):
+        for x in np.arange(x0, x1, rng.uniform(20, 45)):
+            if rng.random() < 0.5:
+                b.tree(x + rng.uniform(-5, 5), side * (half + rng.uniform(5, 14)))
+        b.bushes(x0, x1, side * (half + 3.0), side, int((x1 - x0) / 40))
+    b.lane_marks = [("x", side * k * LANE_W, k not in (0, lanes)) for side in (-1, 1) for k in range(1, lanes + 1)]
+    return b
+
+
+def urban(rng, frames, dt, lanes: int = 1, ego_speed: float = 10.0, peds: int = 24, parked: float = 0.6,
+          jaywalkers: int = 1, cyclists: int = 3, bus: bool = True, trees: bool = True, **_):
+    b = SceneBuilder(rng, frames, dt)
+    road_half = lanes * LANE_W + 2.5  # lanes + a parking lane each side
+    walk = 3.5
+    ego_path = straight(-300.0, lane_y(0))
+    travel_guess = ego_speed * frames * dt
+    stops = []
+    jay_x = []
+    for j in range(jaywalkers):
+        xj = rng.uniform(0.25, 0.6) * travel_guess + 15 + 25 * j
+        t_cross = max(0.5, (xj - 14) / max(ego_speed, 1.0))
+        jay_x.append((xj, t_cross))
+        stops.append((300.0 + xj - 6.0, t_cross + 3.5))
+    ego_s = drive(frames, dt, ego_speed, s0=300.0, stops=tuple(stops))
+    b.set_ego(ego_path, ego_s)
+    travel = ego_s[-1] - ego_s[0]
+    x0, x1 = -100, travel + 120
+    # Jaywalkers cross in front of the ego (the reason it brakes).
+    for xj, tc in jay_x:
+        v = rng.uniform(1.2, 1.8)
+        t_start = max(0.0, tc - (road_half + 1) / v)
+        path = build_path((xj, -road_half - 1.5), np.pi / 2, [("straight", 60)])
+        s = drive(frames, dt, v, v0=0.0, s0=0.0, stops=((0.0, t_start),), accel=1.5)
+        b.add(track_on_path("human.pedestrian.adult", path, s, rng, z_ground=0.0, role="jaywalker"))
+    # Moving traffic both ways.
+    _traffic_on_lanes(b, lanes, -60, travel + 80, [ego_speed * 1.05] * lanes, 0.02, URBAN_MIX, 0.1, 1, 0.2,
+                      exclude=lambda x, lane, d: lane == 0 and -20 < x < 40)
+    _traffic_on_lanes(b, lanes, -80 - travel, 100, [ego_speed] * lanes, 0.025, URBAN_MIX, 0.1, -1, 0.2)
+    # Parked cars on both curbs.
+    for side in (-1, 1):
+        y = side * (lanes * LANE_W + 1.2)
+        x = x0 + rng.uniform(0, 8)
+        while x < x1:
+            if rng.random() < parked:
+                cat = "vehicle.car" if rng.random() < 0.9 else "vehicle.truck"
+                b.static(cat, (x, y), 0.0 if side < 0 else np.pi, parked=True)
+            x += rng.uniform(5.5, 8.0)
+    # Cyclists by the right edge.
+    for _ in range(cyclists):
+        cat = "vehicle.bicycle" if rng.random() < 0.7 else "vehicle.motorcycle"
+        v = rng.uniform(3.5, 6.0) if cat == "vehicle.bicycle" else rng.uniform(7, 11)
+        direction = 1 if rng.random() < 0.7 else -1
+        y = direction * -(lanes * LANE_W - 0.9)
+        xs = rng.uniform(-30, travel + 60)
+        path = build_path((xs - 300 * direction, y), 0.0 if direction == 1 else np.pi, [("straight", 2400)])
+        b.vehicle(cat, path, drive(frames, dt, v, s0=300.0))
+    if bus:
+        xs = rng.uniform(20, travel + 40)
+        path = build_path((xs - 300, lane_y(0)), 0.0, [("straight", 2400)])
+        stop_at = 300.0 + rng.uniform(20, 60)
+        b.vehicle("vehicle.bus.rigid", path, drive(frames, dt, ego_speed * 0.8, s0=300.0,
+                                                      stops=((stop_at, rng.uniform(3, 7)),)))
+    # Sidewalks, pedestrians, parked bicycles.
+    for side in (-1, 1):
+        y_walk = side * (road_half + walk / 2)
+        b.wall_along_x("sidewalk", x0, x1, y_walk, walk, 0.15)
+        for _ in range(peds // 2):
+            cat = "human.pedestrian.adult" if rng.random() < 0.85 else "human.pedestrian.child"
+            yp = y_walk + rng.uniform(-1.2, 1.2)
+            xp = rng.uniform(x0 + 20, x1 - 20)
+            if rng.random() < 0.3:
+                b.static(cat, (xp, yp), rng.uniform(-np.pi, np.pi), z_ground=0.15)
+            else:
+                d = rng.choice([-1, 1])
+                path = build_path((xp - d * 100, yp), 0.0 if d == 1 else np.pi, [("straight", 400)])
+                b.add(track_on_path(cat, path, drive(frames, dt, rng.uniform(0.9, 1.7), s0=100.0), rng, z_ground=0.15))
+        for _ in range(rng.integers(0, 4)):
+            b.static("vehicle.bicycle", (rng.uniform(x0, x1), side * (road_half + 0.5)), np.pi / 2,
+                     ridden=False, z_ground=0.15)
+        b.facades(x0, x1, side * (road_half + walk), side)
+        for x in np.arange(x0, x1, 25.0):
+            b.pole(x + rng.uniform(-2, 2), side * (road_half + 0.4), 7.0)
+        if trees:
+            for x in np.arange(x0 + 10, x1, rng.uniform(9, 16)):
+                if rng.random() < 0.7:
+                    b.tree(x + rng.uniform(-2, 2), side * (road_half + walk - 0.8))
+    b.lane_marks = [("x", 0.0, False)] + [("x", s_ * k * LANE_W, True) for s_ in (-1, 1) for k in range(1, lanes)]
+    return b
+
+
+def intersection(rng, frames, dt, ego_turn: str = "straight", ego_speed: float = 9.0, red_for: float = 3.5,
+                 cross_density: float = 0.05, peds: int = 30, **_):
+    """Two 2-lane-each-way streets crossing at the origin; the ego arrives from -x.
+
+    Lane 0 is the inner lane (next to the centre line); left turns leave from it, right
+    turns from the outer lane 1. The main road is red until ``red_for`` seconds, then green.
+    """
+    b = SceneBuilder(rng, frames, dt)
+    lanes = 2
+    half = lanes * LANE_W
+    walk = 4.0
+    stop_line = half + 3.0  # distance of the stop lines from the junction centre
+    T = frames * dt
+    t_green = red_for
+    r_left, r_right = 10.0, 6.0
+
+    def approach(dist: float, lane: int, turn: str) -> tuple[tuple[float, float], list]:
+        """Start point and segments for a vehicle ``dist`` m before the centre along +x, in local
+        coordinates of an approach heading +x (rotated by the caller)."""
+        y = lane_y(lane)
+        if turn == "left":
+            xa = (0.5 * LANE_W) - r_left  # end in the inner lane of the road to the left
+            return (-dist, y), [("straight", xa + dist), ("arc", r_left, np.pi / 2), ("straight", 400)]
+        if turn == "right":
+            xa = -(1.5 * LANE_W) - r_right
+            return (-dist, y), [("straight", xa + dist), ("arc", r_right, -np.pi / 2), ("straight", 400)]
+        return (-dist, y), [("straight", 800)]
+
+    ego_lane = 1 if ego_turn == "right" else 0
+    dist0 = 45.0 + rng.uniform(0, 10)
+    start, segs = approach(dist0, ego_lane, ego_turn)
+    ego_path = build_path(start, 0.0, segs)
+    stop_s = dist0 - stop_line - 2.5
+    ego_s = drive(frames, dt, ego_speed, s0=0.0, stops=((stop_s, t_green),), accel=1.8)
+    b.set_ego(ego_path, ego_s)
+
+    # Approaches: heading of travel, the light they obey, how many vehicles queue or arrive.
+    approaches = [(0.0, t_green, 2), (np.pi, t_green, 3), (np.pi / 2, -1.0, 0), (-np.pi / 2, -1.0, 0)]
+    for heading, t_go, n_queue in approaches:
+        main = t_go > 0
+        for lane in range(lanes):
+            if heading == 0.0 and lane == ego_lane:
+                continue
+            queued = 0
+            dist = stop_line + 3.0 + rng.uniform(0, 6)
+            n = n_queue if main else int(rng.poisson(cross_density * 220))
+            for k in range(n):
+                cat = "vehicle.car" if rng.random() < 0.78 else str(rng.choice(
+                    ["vehicle.truck", "vehicle.bus.rigid", "vehicle.motorcycle", "vehicle.bicycle",
+                     "vehicle.emergency.police"]))
+                turn = "straight"
+                if rng.random() < 0.35:
+                    turn = "left" if lane == 0 else "right"
+                start, segs = approach(dist, lane, turn)
+                v = rng.uniform(7, 11)
+                if main:
+                    # Queued at the red light, go on green (one after another).
+                    s = drive(frames, dt, v, v0=0.0, s0=0.0,
+                              stops=((dist - stop_line - 1.0 - 8.0 * queued, t_go + 1.2 * queued),))
+                    queued += 1
+                    dist += rng.uniform(7.5, 9.5)
+                else:
+                    # Cross traffic flows on its green and queues when it turns red at t_green.
+                    t_line = (dist - stop_line) / v
+                    stops_ = ()
+                    if t_line > t_green - 1.0:
+                        stops_ = ((dist - stop_line - 1.0 - 8.0 * queued, T + 10.0),)
+                        queued += 1
+                    s = drive(frames, dt, v, s0=0.0, stops=stops_)
+                    dist += rng.exponential(1.0 / max(cross_density, 1e-3)) + 10.0
+                # The path is built in the approach frame, then rotated into place.
+                b.vehicle(cat, _rotate_path(build_path(start, 0.0, segs), heading), s,
+                          trailer=(cat == "vehicle.truck" and rng.random() < 0.3))
+    # Pedestrians: crosswalk crossers (walking while their signal allows), corner standers, sidewalk walkers.
+    for k in range(peds):
+        cat = "human.pedestrian.adult" if rng.random() < 0.88 else "human.pedestrian.child"
+        corner = rng.integers(0, 4)
+        sx, sy = (1 if corner in (0, 3) else -1), (1 if corner in (0, 1) else -1)
+        cx, cy = sx * (half + walk / 2 + 0.5), sy * (half + walk / 2 + 0.5)
+        mode = rng.random()
+        if mode < 0.35:
+            # Cross the cross road (parallel to the main road) during main green, or the main road before.
+            v = rng.uniform(1.1, 1.7)
+            if rng.random() < 0.5:
+                path = build_path((cx, cy), np.pi if sx > 0 else 0.0, [("straight", 2 * abs(cx) + 6)])
+                t0 = rng.uniform(t_green, t_green + 4)
+            else:
+                path = build_path((cx, cy), -np.pi / 2 if sy > 0 else np.pi / 2, [("straight", 2 * abs(cy) + 6)])
+                t0 = rng.uniform(0, max(0.1, t_green - 3))
+            s = drive(frames, dt, v, v0=0.0, stops=((0.0, t0),), accel=1.5)
+            b.add(track_on_path(cat, path, s, rng, z_ground=0.0))
+        elif mode < 0.6:
+            b.static(cat, (cx + rng.uniform(-1.5, 1.5), cy + rng.uniform(-1.5, 1.5)), rng.uniform(-np.pi, np.pi),
+                     z_ground=0.15)
+        else:
+            along_x = rng.random() < 0.5
+            v = rng.uniform(0.9, 1.6)
+            if along_x:
+                p0 = (cx * rng.uniform(1.5, 5), cy + rng.uniform(-1, 1))
+                hd = np.pi if p0[0] > 0 else 0.0
+            else:
+                p0 = (cx + rng.uniform(-1, 1), cy * rng.uniform(1.5, 5))
+                hd = -np.pi / 2 if p0[1] > 0 else np.pi / 2
+            path = build_path(p0, hd, [("straight", 60)])
+            b.add(track_on_path(cat, path, drive(frames, dt, v, s0=0.0), rng, z_ground=0.15))
+    # Corners: sidewalks, buildings, poles, signal masts, a few trees.
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            b.box("sidewalk", (sx * (half + 40), sy * (half + walk / 2), 0.075), (walk, 80, 0.15))
+            b.box("sidewalk", (sx * (half + walk / 2), sy * (half + walk + 40), 0.075), (walk, 80, 0.15), yaw=np.pi / 2)
+            bx, by = sx * (half + walk + 1.0), sy * (half + walk + 1.0)
+            for k in range(3):
+                w = rng.uniform(12, 25)
+                h = rng.uniform(8, 30)
+                b.box("building", (bx + sx * (w / 2 + 28 * k), by + sy * (w / 2), h / 2), (w, w * rng.uniform(0.8, 1.3), h))
+                b.box("building", (bx + sx * (w / 2), by + sy * (w / 2 + 30 * (k + 1)), h / 2), (w, w, h * 0.8))
+            b.pole(sx * (half + 0.6), sy * (half + 0.6), 6.5)
+            for k in range(4):
+                if rng.random() < 0.6:
+                    b.tree(sx * (half + 15 + 12 * k), sy * (half + walk - 0.8))
+    b.lane_marks = [("x", 0.0, False), ("y", 0.0, False), ("x", LANE_W, True), ("x", -LANE_W, True),
+                    ("y", LANE_W, True), ("y", -LANE_W, True)]
+    return b
+
+
+def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0, ego_speed: float = 16.0,
+                 zone_length: float = 110.0, cones_spacing: float = 5.0, workers: int = 3, **_):
+    """Two lanes each way; lane ``closed_lane`` (0 right, 1 left) of the ego's side is closed."""
+    b = SceneBuilder(rng, frames, dt)
+    lanes = 2
+    ego_lane = 1 - closed_lane
+    sign_x = rng.uniform(35, 55)
+    taper = 30.0
+    zs = sign_x + rng.uniform(30, 45)  # taper start
+    ze = zs + taper + zone_length
+    ego_path = straight(-300.0, lane_y(ego_lane))
+    limit = limit_kmh / 3.6
+    ego_s = drive(frames, dt, ego_speed, s0=300.0, limits=((300.0 + sign_x, 300.0 + ze, limit),), decel=2.5)
+    b.set_ego(ego_path, ego_s)
+    travel = ego_s[-1] - ego_s[0]
+    y_closed = lane_y(closed_lane)
+    y_line = -LANE_W  # boundary between lanes 0 and 1
+    side = 1 if closed_lane == 1 else -1  # the closed lane lies to this side of the boundary
+    # Cones: a taper from the outer edge of the closed lane to the boundary, then along it.
+    edge_y = y_line + side * LANE_W
+    for u in np.arange(0, taper + 0.01, cones_spacing * 0.6):
+        y = edge_y + (y_line - edge_y) * (u / taper) + side * 0.3
+        b.static("movable_object.trafficcone", (zs + u, y), 0.0)
+    for x in np.arange(zs + taper, ze, cones_spacing):
+        b.static("movable_object.trafficcone", (x, y_line + side * 0.3), 0.0)
+    # Barriers across the closed lane at the start of the zone and at its end.
+    for x in (zs + taper + 2.0, ze - 1.0):
+        for k in range(2):
+            b.static("movable_object.barrier", (x, y_closed + (k - 0.5) * 1.6), np.pi / 2)
+    # Work area: a construction vehicle (sometimes two) and workers.
+    xw = rng.uniform(zs + taper + 15, ze - 30)
+    b.static("vehicle.construction", (xw, y_closed), 0.0, parked=True)
+    if rng.random() < 0.5:
+        b.static("vehicle.construction", (xw + 18, y_closed), 0.0, parked=False)
+    for k in range(workers):
+        p0 = (xw + rng.uniform(-12, 12), y_closed + rng.uniform(-1.0, 1.0))
+        if rng.random() < 0.5:
+            b.static("human.pedestrian.construction_worker", p0, rng.uniform(-np.pi, np.pi))
+        else:
+            path = build_path(p0, rng.choice([0.0, np.pi]), [("straight", 20)])
+            b.add(track_on_path("human.pedestrian.construction_worker", path, drive(frames, dt, 0.6), rng))
+    # The sign (retroreflective) on the right shoulder, facing the ego's traffic.
+    sign_name = "sign-speed-limit"
+    b.sign(sign_x, lane_y(0) - LANE_W / 2 - 1.2, 0.0, sign_name)
+    b.rules.append(RuleZone("lane_closure", float(closed_lane), np.array([sign_x, 0.0]), np.array([ze, 0.0]), sign_name))
+    b.rules.append(RuleZone("speed_limit", float(limit_kmh), np.array([sign_x, 0.0]), np.array([ze, 0.0]), sign_name))
+    # Traffic: vehicles in the closed lane merge before the taper; everyone obeys the limit.
+    for k in range(int(rng.integers(6, 12))):
+        lane = int(rng.integers(0, 2))
+        x = rng.uniform(-80, travel + 60)
+        if abs(x) < 15 and lane == ego_lane:
+            continue
+        v = ego_speed * rng.uniform(0.9, 1.1)
+        y = lane_y(lane)
+        if lane == closed_lane and x < zs:
+            path = build_path((x - 300, y), 0.0, [("straight", 300 + max(zs - x - 50, 1)),
+                                                   ("shift", 40, lane_y(ego_lane) - y), ("straight", 2000)])
+        elif lane == closed_lane:
+            continue
+        else:
+            path = build_path((x - 300, y), 0.0, [("straight", 2400)])
+        s = drive(frames, dt, v, s0=300.0, limits=((300.0 + sign_x - x, 300.0 + ze - x, limit),), decel=2.5)
+        cat = "vehicle.car" if rng.random() < 0.75 else rng.choice(["vehicle.truck", "vehicle.motorcycle"])
+        b.vehicle(cat, path, s, trailer=cat == "vehicle.truck" and rng.random() < 0.4)
+    _traffic_on_lanes(b, lanes, -100 - travel, 200, [ego_speed * 1.1] * 2, 0.02, HIGHWAY_MIX, 0.0, -1)
+    x0, x1 = -100, travel + 200
+    b.wall_along_x("guardrail", x0, x1, -lanes * LANE_W - 1.5, 0.3, 0.8)
+    b.wall_along_x("guardrail", x0, x1, lanes * LANE_W + 1.5, 0.3, 0.8)
+    b.wall_along_x("wall", x0, x1, 0.0, 0.5, 0.8)
+    for side_ in (-1, 1):
+        b.bushes(x0, x1, side_ * (lanes * LANE_W + 3), side_, int((x1 - x0) / 25))
+    b.lane_marks = [("x", -LANE_W, True), ("x", LANE_W, True), ("x", -2 * LANE_W, False), ("x", 2 * LANE_W, False)]
+    return b
+
+
+def weather(rng, frames, dt, kind: str = "rain", intensity: float = 0.7, layout: str = "highway", **kw):
+    base = highway if layout == "highway" else urban
+    b = base(rng, frames, dt, **kw)
+    b.weather_kind = kind
+    # Slowly varying intensity (gusts, patches of fog).
+    phase = rng.uniform(0, 2 * np.pi)
+    t = np.arange(frames) * dt
+    b.weather_intensity = np.clip(intensity * (1 + 0.2 * np.sin(0.4 * t + phase)), 0, 1)
+    return b
+
+
+def occlusion(rng, frames, dt, case: str = "parked_car_behind_truck", occluder_speed: float = 3.0,
+              trailer: bool = True, hide_for: float = 4.5, **_):
+    """Scripted occlusion cases; the interval itself is measured from the ray hits."""
+    b = SceneBuilder(rng, frames, dt)
+    T = frames * dt
+    if case in ("parked_car_behind_truck", "sign_behind_truck"):
+        # The ego waits at a red light; on the far side of the street stands the target; a
+        # truck (with trailer) in the oncoming lane rolls past between them.
+        ego_path = straight(-300.0, lane_y(0))
+        ego_s = drive(frames, dt, 0.0, v0=0.0, s0=300.0, stops=((300.0, T + 1),))
+        b.set_ego(ego_path, ego_s)
+        tx = rng.uniform(6.0, 10.0)
+        if case == "parked_car_behind_truck":
+            b.static("vehicle.car", (tx, 2 * LANE_W + 1.2), np.pi, parked=True, size=(1.9, 4.6, 1.6))
+            b.agents[-1].role = "hidden_target"
+        else:
+            b.sign(tx, 2 * LANE_W + 1.5, np.pi, "sign-speed-limit", plate=1.0)
+            b.rules.append(RuleZone("speed_limit", 30.0, np.array([tx, 0.0]), np.array([tx + 400.0, 0.0]),
+                                    "sign-speed-limit"))
+        # The truck's front enters the target's shadow about 1 s in: the shadow on the truck's
+        # lane is the target's extent scaled by the ratio of lateral distances from the sensor.
+        y_truck = lane_y(0, -1)
+        v = occluder_speed
+        x_l, y_l = 0.94, lane_y(0)
+        y_target = 2 * LANE_W + 1.2
+        frac = (y_truck - 1.3 - y_l) / (y_target - y_l)
+        shadow_hi = x_l + frac * (tx + 2.3 - x_l)
+        x_start = shadow_hi + v * 1.0 + 7.5 / 2
+        path = build_path((x_start + 300, y_truck), np.pi, [("straight", 2400)])
+        s = drive(frames, dt, v, s0=300.0)
+        b.vehicle("vehicle.truck", path, s, trailer=trailer, role="occluder", size=(2.6, 7.5, 3.6))
+        # A little background: pedestrians, parked cars on our side, facades.
+        for k in range(6):
+            b.static("vehicle.car", (-30 + 7 * k + rng.uniform(-0.5, 0.5), -2 * LANE_W - 1.2), 0.0, parked=True)
+        for k in range(6):
+            b.static("human.pedestrian.adult", (rng.uniform(-30, 40), -2 * LANE_W - 4.0 + rng.uniform(-1, 1)),
+                     rng.uniform(-np.pi, np.pi), z_ground=0.15)
+        b.facades(-80, 100, 2 * LANE_W + 6.0, 1)
+        b.facades(-80, 100, -2 * LANE_W - 6.0, -1)
+        b.wall_along_x("sidewalk", -80, 100, 2 * LANE_W + 4.0, 4.0, 0.15)
+        b.wall_along_x("sidewalk", -80, 100, -2 * LANE_W - 4.0, 4.0, 0.15)
+    elif case == "car_behind_bus":
+        # The ego drives in lane 0; a bus keeps pace beside it in lane 1; a car in lane 2 drifts
+        # back into the bus's shadow, stays hidden, then overtakes and reappears ahead.
+        v = 10.0
+        ego_path = straight(-300.0, lane_y(0))
+        b.set_ego(ego_path, drive(frames, dt, v, s0=300.0))
+        bus_path = straight(-300.0 + 4.0, lane_y(1))
+        b.vehicle("vehicle.bus.rigid", bus_path, drive(frames, dt, v, s0=300.0), role="occluder",
+                  size=(2.9, 12.0, 3.4))
+        car_path = straight(-300.0, lane_y(2))
+        # Start visible 35 m ahead, drift back into the shadow, keep pace for ``hide_for``
+        # seconds, then overtake and reappear ahead.
+        keys = ((0.0, v - 4.0), (2.4, v - 4.0), (2.9, v), (2.9 + hide_for, v), (3.7 + hide_for, v + 5.0),
+                (T + 1, v + 5.0))
+        b.vehicle("vehicle.car", car_path, drive(frames, dt, v, v0=v - 4.0, s0=300.0 + 35.0, speed_keys=keys,
+                                                 accel=6.0, decel=6.0), role="hidden_target", size=(1.9, 4.6, 1.6))
+        _traffic_on_lanes(b, 3, -80, v * T + 80, [v] * 3, 0.01, URBAN_MIX, 0.0, -1)
+        for side in (-1, 1):
+            b.wall_along_x("sidewalk", -80, v * T + 120, side * (3 * LANE_W + 2.0), 4.0, 0.15)
+            b.facades(-80, v * T + 120, side * (3 * LANE_W + 4.0), side)
+    else:
+        raise ValueError(f"unknown occlusion case {case!r}")
+    b.lane_marks = [("x", 0.0, False), ("x", -LANE_W, True), ("x", -2 * LANE_W, True)]
+    return b
+
+
+BUILDERS = {"highway": highway, "urban": urban, "intersection": intersection, "construction": construction,
+            "weather": weather, "occlusion": occlusion}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A named, scripted scene: family builder + its parameters."""
+
+    name: str
+    family: str
+    description: str
+    params: dict = field(default_factory=dict)
+
+
+def build_scene(scenario: Scenario, scene_name: str, rng: np.random.Generator, frames: int, dt: float) -> SceneSpec:
+    b = BUILDERS[scenario.family](rng, frames, dt, **scenario.params)
+    kind = getattr(b, "weather_kind", "clear")
+    inten = getattr(b, "weather_intensity", np.zeros(frames))
+    return b.spec(scene_name, scenario.family, scenario.name, scenario.description, weather_kind=kind,
+                  weather_intensity=inten)
+
+
+def _longtail() -> tuple[Scenario, ...]:
+    s = []
+    add = lambda name, fam, desc, **p: s.append(Scenario(name, fam, desc, p))
+    # Highway (8)
+    add("highway_light_traffic", "highway", "Sparse three-lane highway traffic at speed.", density=0.01)
+    add("highway_dense_lane_changes", "highway", "Dense traffic with frequent lane changes.", density=0.035, lane_change=0.5)
+    add("highway_truck_convoy", "highway", "Trucks with trailers dominate the right lanes.",
+        mix={"vehicle.truck": 0.6, "vehicle.car": 0.4}, trailer_p=0.9)
+    add("highway_hard_braking", "highway", "A lead car brakes hard; the ego brakes behind it.", brake=True)
+    add("highway_four_lanes", "highway", "Four lanes each way, mixed traffic.", lanes=4, density=0.025)
+    add("highway_two_lanes_bus", "highway", "Two-lane road with coaches and motorcycles.", lanes=2,
+        mix={"vehicle.bus.rigid": 0.3, "vehicle.car": 0.5, "vehicle.motorcycle": 0.2})
+    add("highway_emergency_vehicles", "highway", "Police cars and an ambulance in fast traffic.",
+        mix={"vehicle.emergency.police": 0.25, "vehicle.emergency.ambulance": 0.15, "vehicle.car": 0.6})
+    add("highway_slow_jam", "highway", "Slow congested traffic.", ego_speed=8.0, density=0.06, lane_change=0.3)
+    # Urban (9)
+    add("urban_busy_sidewalks", "urban", "Crowded sidewalks, parked cars both sides.", peds=40)
+    add("urban_jaywalker", "urban", "A pedestrian crosses mid-block; the ego stops.", jaywalkers=1)
+    add("urban_two_jaywalkers", "urban", "Two jaywalkers in succession.", jaywalkers=2)
+    add("urban_cyclists", "urban", "Many cyclists and motorcycles in the curb lane.", cyclists=8)
+    add("urban_bus_stop", "urban", "A bus stops ahead of the ego.", bus=True, jaywalkers=0)
+    add("urban_two_lane_avenue", "urban", "A wide avenue with two lanes each way.", lanes=2, peds=30)
+    add("urban_quiet_street", "urban", "A quiet residential street.", peds=8, parked=0.3, jaywalkers=0, cyclists=1)
+    add("urban_no_trees_canyon", "urban", "Street canyon without trees.", trees=False, peds=20)
+    add("urban_fully_parked", "urban", "Every curb spot taken.", parked=0.95, peds=16)
+    # Intersection (9)
+    add("intersection_straight", "intersection", "Red light, then straight through.", ego_turn="straight")
+    add("intersection_left_turn", "intersection", "Unprotected left turn.", ego_turn="left")
+    add("intersection_right_turn", "intersection", "Right turn past a crosswalk.", ego_turn="right")
+    add("intersection_busy_crosswalks", "intersection", "Many pedestrians on the crosswalks.", peds=50)
+    add("intersection_dense_cross_traffic", "intersection", "Dense cross traffic.", cross_density=0.09)
+    add("intersection_long_red", "intersection", "A long red phase.", red_for=6.0)
+    add("intersection_short_red", "intersection", "Green shortly after arrival.", red_for=1.5)
+    add("intersection_quiet", "intersection", "A quiet junction.", peds=10, cross_density=0.02)
+    add("intersection_left_busy", "intersection", "Left turn with many pedestrians.", ego_turn="left", peds=45)
+    # Construction (8)
+    add("construction_left_lane_closed", "construction", "Left lane closed, 40 km/h.", closed_lane=1, limit_kmh=40)
+    add("construction_right_lane_closed", "construction", "Right lane closed, 50 km/h.", closed_lane=0, limit_kmh=50)
+    add("construction_low_limit", "construction", "Lane closure at 30 km/h.", limit_kmh=30)
+    add("construction_long_zone", "construction", "A long work zone.", zone_length=180.0)
+    add("construction_dense_cones", "construction", "Cones every 3 m.", cones_spacing=3.0)
+    add("construction_many_workers", "construction", "Six workers on site.", workers=6)
+    add("construction_fast_approach", "construction", "Fast approach, 60 km/h limit.", ego_speed=22.0, limit_kmh=60)
+    add("construction_short_zone", "construction", "A short closure.", zone_length=60.0, closed_lane=0)
+    # Weather (8)
+    add("weather_light_rain_highway", "weather", "Light rain on the highway.", kind="rain", intensity=0.4)
+    add("weather_heavy_rain_highway", "weather", "Heavy rain on the highway.", kind="rain", intensity=1.0)
+    add("weather_heavy_rain_urban", "weather", "Heavy rain in town.", kind="rain", intensity=0.9, layout="urban")
+    add("weather_fog_highway", "weather", "Dense fog on the highway.", kind="fog", intensity=0.9)
+    add("weather_fog_urban", "weather", "Fog in town.", kind="fog", intensity=0.6, layout="urban")
+    add("weather_snow_highway", "weather", "Snowfall on the highway.", kind="snow", intensity=0.8)
+    add("weather_snow_urban", "weather", "Heavy snow in town.", kind="snow", intensity=1.0, layout="urban")
+    add("weather_drizzle_urban", "weather", "Drizzle in town.", kind="rain", intensity=0.25, layout="urban")
+    # Occlusion (8)
+    add("occlusion_parked_car_truck_slow", "occlusion", "A parked car hidden by a slow truck and trailer.",
+        case="parked_car_behind_truck", occluder_speed=2.6)
+    add("occlusion_parked_car_truck", "occlusion", "A parked car hidden by a passing truck and trailer.",
+        case="parked_car_behind_truck", occluder_speed=3.2)
+    add("occlusion_parked_car_truck_solo", "occlusion", "A parked car hidden by a slow rigid truck.",
+        case="parked_car_behind_truck", occluder_speed=1.4, trailer=False)
+    add("occlusion_sign_truck_slow", "occlusion", "A speed-limit sign hidden by a slow truck and trailer.",
+        case="sign_behind_truck", occluder_speed=2.6)
+    add("occlusion_sign_truck", "occlusion", "A speed-limit sign hidden by a passing truck and trailer.",
+        case="sign_behind_truck", occluder_speed=3.2)
+    add("occlusion_car_behind_bus", "occlusion", "A car hidden behind a bus that keeps pace with the ego.",
+        case="car_behind_bus")
+    add("occlusion_car_behind_bus_long", "occlusion", "A car hidden behind a bus for longer.", case="car_behind_bus",
+        hide_for=5.5)
+    add("occlusion_parked_car_truck_fast", "occlusion", "A parked car briefly hidden by a faster truck.",
+        case="parked_car_behind_truck", occluder_speed=4.0)
+    assert len(s) == 50, len(s)
+    return tuple(s)
+
+
+LONGTAIL_SCENARIOS: tuple[Scenario, ...] = _longtail()
+
+
+def train_scenario(index: int, rng: np.random.Generator) -> Scenario:
+    """A randomised scenario for training scene ``index`` (families in turn)."""
+    family = FAMILIES[index % len(FAMILIES)]
+    p: dict = {}
+    if family == "highway":
+        p = dict(lanes=int(rng.integers(2, 5)), ego_speed=float(rng.uniform(18, 30)), density=float(rng.uniform(0.01, 0.04)),
+                 lane_change=float(rng.uniform(0, 0.5)), brake=bool(rng.random() < 0.25), ego_lane=int(rng.integers(0, 3)))
+    elif family == "urban":
+        p = dict(lanes=int(rng.integers(1, 3)), ego_speed=float(rng.uniform(6, 12)), peds=int(rng.integers(6, 40)),
+                 parked=float(rng.uniform(0.2, 0.9)), jaywalkers=int(rng.integers(0, 3)), cyclists=int(rng.integers(0, 7)),
+                 bus=bool(rng.random() < 0.5), trees=bool(rng.random() < 0.7))
+    elif family == "intersection":
+        p = dict(ego_turn=str(rng.choice(["straight", "left", "right"])), red_for=float(rng.uniform(1.0, 6.0)),
+                 cross_density=float(rng.uniform(0.02, 0.09)), peds=int(rng.integers(10, 50)))
+    elif family == "construction":
+        p = dict(closed_lane=int(rng.integers(0, 2)), limit_kmh=float(rng.choice([30, 40, 50, 60])),
+                 ego_speed=float(rng.uniform(12, 22)), zone_length=float(rng.uniform(60, 180)),
+                 cones_spacing=float(rng.uniform(3, 7)), workers=int(rng.integers(1, 6)))
+    elif family == "weather":
+        p = dict(kind=str(rng.choice(["rain", "fog", "snow"])), intensity=float(rng.uniform(0.2, 1.0)),
+                 layout=str(rng.choice(["highway", "urban"])))
+    else:
+        case = str(rng.choice(["parked_car_behind_truck", "sign_behind_truck", "car_behind_bus"]))
+        p = dict(case=case, occluder_speed=float(rng.uniform(1.5, 4.5)), trailer=bool(rng.random() < 0.7),
+                 hide_for=float(rng.uniform(3.0, 6.0)))
+    return Scenario(f"train_{family}", family, f"Randomised {family} scene.", p)

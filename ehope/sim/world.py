@@ -1,0 +1,303 @@
+"""The world a scene is made of: paths, agent tracks, static structures, rules.
+
+Agents move along ``Path`` polylines with a per-frame speed profile, so lane following,
+lane changes, turns and braking are all "a path and a speed profile". Every agent's whole
+trajectory is computed up front (``AgentTrack``), which keeps the per-frame work down to
+ray casting and lets the scene check that no two boxes ever overlap.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# nuScenes categories we emit, with (w, l, h) mean size, size jitter (fraction),
+# LiDAR reflectivity and whether the class has a motion attribute family.
+CATEGORY_SPECS: dict[str, tuple[tuple[float, float, float], float, float]] = {
+    "vehicle.car": ((1.9, 4.6, 1.7), 0.08, 0.45),
+    "vehicle.emergency.police": ((2.0, 5.0, 1.6), 0.03, 0.6),
+    "vehicle.emergency.ambulance": ((2.3, 6.2, 2.6), 0.04, 0.7),
+    "vehicle.truck": ((2.5, 7.0, 3.2), 0.12, 0.4),
+    "vehicle.bus.rigid": ((2.9, 11.5, 3.4), 0.05, 0.5),
+    "vehicle.trailer": ((2.5, 11.0, 3.6), 0.12, 0.45),
+    "vehicle.construction": ((2.8, 6.5, 3.2), 0.15, 0.55),
+    "human.pedestrian.adult": ((0.65, 0.7, 1.75), 0.08, 0.35),
+    "human.pedestrian.child": ((0.5, 0.5, 1.2), 0.1, 0.35),
+    "human.pedestrian.construction_worker": ((0.7, 0.75, 1.8), 0.06, 0.8),
+    "human.pedestrian.police_officer": ((0.7, 0.75, 1.8), 0.06, 0.7),
+    "vehicle.motorcycle": ((0.8, 2.1, 1.5), 0.08, 0.5),
+    "vehicle.bicycle": ((0.6, 1.75, 1.3), 0.06, 0.3),
+    "movable_object.trafficcone": ((0.4, 0.4, 0.75), 0.1, 0.85),
+    "movable_object.barrier": ((2.2, 0.5, 1.0), 0.15, 0.6),
+}
+
+# Static structure kinds: reflectivity and extra range noise (vegetation is ragged).
+STRUCTURE_SPECS: dict[str, tuple[float, float]] = {
+    "building": (0.3, 0.0),
+    "wall": (0.35, 0.0),
+    "guardrail": (0.55, 0.0),
+    "pole": (0.4, 0.0),
+    "vegetation": (0.2, 0.12),
+    "sidewalk": (0.18, 0.0),
+    "sign": (0.97, 0.0),  # retroreflective sheeting
+    "sign_post": (0.4, 0.0),
+}
+
+
+def sample_size(category: str, rng: np.random.Generator) -> np.ndarray:
+    mean, jitter, _ = CATEGORY_SPECS[category]
+    return np.asarray(mean) * (1 + jitter * np.clip(rng.standard_normal(3), -2, 2))
+
+
+class Path:
+    """A polyline in the global ground plane, sampled by arc length."""
+
+    def __init__(self, points: np.ndarray):
+        pts = np.asarray(points, np.float64)
+        seg = np.diff(pts, axis=0)
+        keep = np.concatenate([[True], np.hypot(seg[:, 0], seg[:, 1]) > 1e-6])
+        self.points = pts[keep]
+        seg = np.diff(self.points, axis=0)
+        self.s = np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
+        self.heading = np.arctan2(seg[:, 1], seg[:, 0])
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def sample(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (N, 2) and headings (N,) at arc lengths ``s`` (extrapolated linearly)."""
+        s = np.asarray(s, np.float64)
+        i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.heading) - 1)
+        h = self.heading[i]
+        ds = s - self.s[i]
+        xy = self.points[i] + np.stack([np.cos(h), np.sin(h)], -1) * ds[..., None]
+        # Smooth the heading across polyline vertices by sampling the chord around s.
+        a = self._chord(s - 0.6)
+        b = self._chord(s + 0.6)
+        d = b - a
+        heading = np.where(np.hypot(d[..., 0], d[..., 1]) > 1e-6, np.arctan2(d[..., 1], d[..., 0]), h)
+        return xy, heading
+
+    def _chord(self, s):
+        i = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.heading) - 1)
+        h = self.heading[i]
+        ds = s - self.s[i]
+        return self.points[i] + np.stack([np.cos(h), np.sin(h)], -1) * ds[..., None]
+
+
+def build_path(start, heading: float, segments: list[tuple]) -> Path:
+    """A path from ``start`` with ``heading`` and a list of segments:
+
+    ``("straight", length)``, ``("arc", radius, angle)`` (angle > 0 turns left),
+    ``("shift", length, lateral)`` (a lane change: a smooth sideways move, + = left).
+    """
+    pts = [np.asarray(start, np.float64)]
+    pos = pts[0].copy()
+    h = float(heading)
+    for seg in segments:
+        kind = seg[0]
+        if kind == "straight":
+            n = max(2, int(seg[1] / 2.0) + 1)
+            for u in np.linspace(0, seg[1], n)[1:]:
+                pts.append(pos + u * np.array([np.cos(h), np.sin(h)]))
+            pos = pts[-1].copy()
+        elif kind == "arc":
+            radius, angle = seg[1], seg[2]
+            n = max(4, int(abs(angle) * radius / 0.5))
+            sign = np.sign(angle)
+            centre = pos + radius * np.array([np.cos(h + sign * np.pi / 2), np.sin(h + sign * np.pi / 2)])
+            a0 = h - sign * np.pi / 2
+            for u in np.linspace(0, angle, n + 1)[1:]:
+                a = a0 + u
+                pts.append(centre + radius * np.array([np.cos(a), np.sin(a)]))
+            pos = pts[-1].copy()
+            h = h + angle
+        elif kind == "shift":
+            length, lateral = seg[1], seg[2]
+            n = max(6, int(length / 1.0))
+            fwd = np.array([np.cos(h), np.sin(h)])
+            left = np.array([-np.sin(h), np.cos(h)])
+            for u in np.linspace(0, 1, n + 1)[1:]:
+                pts.append(pos + fwd * u * length + left * lateral * 0.5 * (1 - np.cos(np.pi * u)))
+            pos = pts[-1].copy()
+        else:
+            raise ValueError(f"unknown path segment {kind!r}")
+    return Path(np.stack(pts))
+
+
+def speed_profile(frames: int, dt: float, keys: list[tuple[float, float]]) -> np.ndarray:
+    """Per-frame speed (m/s) by linear interpolation of (time s, speed) key points."""
+    t = np.arange(frames) * dt
+    kt = np.array([k[0] for k in keys], np.float64)
+    kv = np.array([k[1] for k in keys], np.float64)
+    return np.maximum(np.interp(t, kt, kv), 0.0)
+
+
+@dataclass
+class AgentTrack:
+    """One annotated agent over the whole scene (global frame)."""
+
+    category: str
+    size: np.ndarray  # (3,) w, l, h
+    xy: np.ndarray  # (T, 2)
+    yaw: np.ndarray  # (T,)
+    z: float  # box centre height
+    parked: bool = False  # vehicle attribute "parked" rather than "stopped" when still
+    ridden: bool = True  # cycles: with rider
+    reflectivity: float = 0.45
+    role: str = ""  # scenario role, e.g. "occluder", "hidden_target", "lead"
+    attached_to: int = -1  # a trailer's tractor (index into the scene's agents)
+
+    def speed(self, dt: float) -> np.ndarray:
+        v = np.gradient(self.xy, dt, axis=0) if len(self.xy) > 1 else np.zeros_like(self.xy)
+        return v
+
+    def attributes(self, dt: float) -> list[str]:
+        """The nuScenes attribute name per frame ('' for cones and barriers)."""
+        speed = np.hypot(*self.speed(dt).T)
+        moving = speed > 0.3
+        cat = self.category
+        if cat.startswith("human.pedestrian"):
+            return ["pedestrian.moving" if m else "pedestrian.standing" for m in moving]
+        if cat in ("vehicle.bicycle", "vehicle.motorcycle"):
+            return ["cycle.with_rider" if (self.ridden or m) else "cycle.without_rider" for m in moving]
+        if cat.startswith("movable_object"):
+            return [""] * len(moving)
+        still = "vehicle.parked" if self.parked else "vehicle.stopped"
+        return ["vehicle.moving" if m else still for m in moving]
+
+
+def drive(frames: int, dt: float, v_cruise: float, v0: float | None = None, s0: float = 0.0,
+          stops: tuple = (), limits: tuple = (), accel: float = 2.0, decel: float = 3.0,
+          speed_keys: tuple = ()) -> np.ndarray:
+    """Per-frame arc length of a simple longitudinal controller.
+
+    ``stops``: (s_stop, t_go) — stop before arc length ``s_stop`` until time ``t_go`` (a red
+    light, a jaywalker); ``limits``: (s_from, s_to, v_max) speed limits on a stretch (a work
+    zone); ``speed_keys``: (t, v) key points overriding ``v_cruise`` over time (braking).
+    Acceleration and deceleration are bounded, so braking looks like braking.
+    """
+    v = v_cruise if v0 is None else v0
+    s = s0
+    out = np.empty(frames)
+    kt = np.array([k[0] for k in speed_keys]) if speed_keys else None
+    kv = np.array([k[1] for k in speed_keys]) if speed_keys else None
+    for i in range(frames):
+        out[i] = s
+        t = i * dt
+        target = float(np.interp(t, kt, kv)) if speed_keys else v_cruise
+        for s_from, s_to, v_max in limits:
+            lead = max(v * v - v_max * v_max, 0.0) / (2 * decel) + 2.0
+            if s_from - lead <= s <= s_to:
+                target = min(target, v_max)
+        for s_stop, t_go in stops:
+            if t < t_go and s < s_stop + 0.5:
+                target = min(target, np.sqrt(2 * decel * 0.8 * max(s_stop - s - 0.3, 0.0)))
+        dv = np.clip(target - v, -decel * 1.6 * dt, accel * dt)
+        v = max(v + dv, 0.0)
+        s += v * dt
+    return out
+
+
+def track_on_path(category: str, path: Path, s: np.ndarray, rng: np.random.Generator, size=None,
+                  z_ground: float = 0.0, **kw) -> AgentTrack:
+    """An agent following ``path`` at per-frame arc lengths ``s``."""
+    size = sample_size(category, rng) if size is None else np.asarray(size, np.float64)
+    xy, yaw = path.sample(np.asarray(s, np.float64))
+    refl = CATEGORY_SPECS[category][2] * float(np.clip(1 + 0.15 * rng.standard_normal(), 0.6, 1.4))
+    return AgentTrack(category, size, xy, yaw, z_ground + size[2] / 2, reflectivity=refl, **kw)
+
+
+def static_track(category: str, xy, yaw: float, frames: int, rng: np.random.Generator, size=None,
+                 z_ground: float = 0.0, **kw) -> AgentTrack:
+    size = sample_size(category, rng) if size is None else np.asarray(size, np.float64)
+    xy = np.broadcast_to(np.asarray(xy, np.float64), (frames, 2)).copy()
+    refl = CATEGORY_SPECS[category][2] * float(np.clip(1 + 0.15 * rng.standard_normal(), 0.6, 1.4))
+    return AgentTrack(category, size, xy, np.full(frames, float(yaw)), z_ground + size[2] / 2,
+                      reflectivity=refl, **kw)
+
+
+def trailer_behind(truck: AgentTrack, path: Path, s_truck: np.ndarray, rng, index: int) -> AgentTrack:
+    """A trailer hitched behind ``truck`` on the same path (``s_truck`` its per-frame arc length)."""
+    size = sample_size("vehicle.trailer", rng)
+    size[0] = truck.size[0]
+    gap = 0.8
+    s = np.asarray(s_truck) - (truck.size[1] / 2 + gap + size[1] / 2)
+    xy, yaw = path.sample(s)
+    return AgentTrack("vehicle.trailer", size, xy, yaw, size[2] / 2 + 0.1, parked=truck.parked,
+                      reflectivity=0.45, attached_to=index)
+
+
+@dataclass
+class Structure:
+    """A static box that reflects LiDAR but is not annotated (buildings, poles, signs...)."""
+
+    kind: str
+    center: np.ndarray  # (3,)
+    size: np.ndarray  # (3,) w, l, h
+    yaw: float
+    name: str = ""  # e.g. the sign's id for the side table
+
+    @property
+    def reflectivity(self) -> float:
+        return STRUCTURE_SPECS[self.kind][0]
+
+
+@dataclass
+class RuleZone:
+    """A traffic rule active while the ego is inside a stretch of road (e.g. a work zone)."""
+
+    kind: str  # "lane_closure" | "speed_limit"
+    value: float  # closed lane index, or the limit in km/h
+    start_xy: np.ndarray  # where the rule begins (the sign), global
+    end_xy: np.ndarray  # where it ends, global
+    sign: str = ""  # the sign structure that announces it
+
+
+@dataclass
+class SceneSpec:
+    """Everything needed to render a scene's frames."""
+
+    name: str
+    family: str
+    scenario: str
+    description: str
+    frames: int
+    dt: float
+    ego_xy: np.ndarray  # (T, 2)
+    ego_yaw: np.ndarray  # (T,)
+    agents: list[AgentTrack]
+    structures: list[Structure]
+    weather_kind: str = "clear"
+    weather_intensity: np.ndarray = None  # (T,)
+    rules: list[RuleZone] = field(default_factory=list)
+    lane_marks: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (origin, direction) of marked lines
+    location: str = "ehope-synthetic"
+
+    def __post_init__(self) -> None:
+        if self.weather_intensity is None:
+            self.weather_intensity = np.zeros(self.frames)
+
+
+def boxes_overlap(a: AgentTrack, b: AgentTrack, margin: float = 0.2) -> bool:
+    """Whether two tracks' ground footprints ever intersect (separating-axis test per frame)."""
+    if min(len(a.xy), len(b.xy)) == 0:
+        return False
+    d = b.xy - a.xy
+    if np.all(np.hypot(d[:, 0], d[:, 1]) > 0.5 * (np.hypot(a.size[0], a.size[1]) + np.hypot(b.size[0], b.size[1])) + margin):
+        return False
+
+    def axes(t):
+        c, s = np.cos(t.yaw), np.sin(t.yaw)
+        return np.stack([c, s], -1), np.stack([-s, c], -1)
+
+    ua, va = axes(a)
+    ub, vb = axes(b)
+    sep = np.zeros(len(d), bool)
+    for ax in (ua, va, ub, vb):
+        proj = np.abs(np.sum(d * ax, -1))
+        ra = (a.size[1] / 2 * np.abs(np.sum(ua * ax, -1)) + a.size[0] / 2 * np.abs(np.sum(va * ax, -1)))
+        rb = (b.size[1] / 2 * np.abs(np.sum(ub * ax, -1)) + b.size[0] / 2 * np.abs(np.sum(vb * ax, -1)))
+        sep |= proj > ra + rb + margin
+    return bool((~sep).any())
