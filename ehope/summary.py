@@ -5,6 +5,11 @@ one group "all"): scenes, frames, LiDAR points per frame, annotated objects per 
 class, and occlusion events (DESIGN.md §7: an object inside its class range, seen before
 and after ≥ 5.0 s with 0 LiDAR points; counted from the side table's occlusion intervals).
 
+Occlusion events are the side table's intervals of ≥ 5.0 s (``SideTable.events``) for
+annotated objects; hidden signs (not annotated, so not in the detection metrics) are
+counted beside them as "(+N sign)".
+the class-range condition of §7 is applied by the Occ-Track metric, not here.
+
 Point counts are the records in each key frame's ``.pcd.bin`` (file size / 20 bytes), so
 the summary reads no point data and stays fast on large dataroots.
 """
@@ -40,6 +45,8 @@ class GroupSummary:
     objects: dict[str, int]  # annotated boxes (object × frame) per detection class
     instances: dict[str, int]  # distinct objects per detection class
     occlusion_events: int | None  # None when there is no side table
+    sign_occlusion_events: int | None = None  # the same for unannotated structures (signs)
+    rule_frames: int | None = None  # frames with a traffic rule active for the ego (side table)
 
     @property
     def total_objects(self) -> int:
@@ -60,13 +67,17 @@ class DatasetSummary:
 
     def to_markdown(self) -> str:
         head = f"# Data set summary\n\n`{self.dataroot}` · version `{self.version}` · split `{self.split or 'all scenes'}`\n\n"
-        cols = ["family", "scenes", "frames", "points/frame (mean, min–max)", "objects", "occlusion events"]
+        cols = ["family", "scenes", "frames", "points/frame (mean, min–max)", "objects", "occlusion events",
+                "frames with rules"]
         rows = []
         for g in self.groups:
             occ = "n/a" if g.occlusion_events is None else str(g.occlusion_events)
+            if g.sign_occlusion_events:
+                occ += f" (+{g.sign_occlusion_events} sign)"
+            rules = "n/a" if g.rule_frames is None else str(g.rule_frames)
             pts = f"{g.points_mean:,.0f} ({g.points_min:,}–{g.points_max:,})" if g.frames else "–"
             name = f"**{g.name}**" if g.name == ALL else g.name
-            rows.append([name, str(g.scenes), str(g.frames), pts, f"{g.total_objects:,}", occ])
+            rows.append([name, str(g.scenes), str(g.frames), pts, f"{g.total_objects:,}", occ, rules])
         text = head + _table(cols, rows)
         cls_cols = ["family"] + [c for c in DETECTION_CLASSES]
         cls_rows = [[g.name] + [f"{g.objects[c]:,} ({g.instances[c]})" for c in DETECTION_CLASSES] for g in self.groups]
@@ -83,27 +94,20 @@ def _table(cols: list[str], rows: list[list[str]]) -> str:
 
 
 def _side_info(dataroot: Path, scenes: list[str]):
-    """(family per scene name, occlusion events per scene name) from the side table, or None."""
-    try:
-        from ehope.data.side_table import load_side_table
-    except ImportError:
-        return None
-    if not any((dataroot / name).exists() for name in ("ehope_side_table.json", "side_table.json", "side_table")):
-        # Let the side-table module decide what its file is called; only skip the obvious absence.
-        pass
-    try:
-        table = load_side_table(dataroot)
-    except (FileNotFoundError, OSError):
-        return None
-    except Exception as err:  # a present but broken side table is a data error, not a silent "n/a"
-        from ehope.errors import DataError
+    """(family, occlusion events, frames with active rules) per scene name, or None without a side table."""
+    from ehope.data.side_table import FILENAME, load_side_table
 
-        if isinstance(err, DataError) and "not found" in str(err):
-            return None
-        raise
-    families = {name: table.scene_family(name) for name in scenes}
-    events = {name: table.occlusion_event_count(name, min_duration=OCCLUSION_MIN_S) for name in scenes}
-    return families, events
+    if not (dataroot / FILENAME).is_file():
+        return None
+    table = load_side_table(dataroot)  # present but broken: DataError, not a silent "n/a"
+    by_name = {sc.scene_name: sc for sc in table.scenes}
+    families = {name: by_name[name].family if name in by_name else "unknown" for name in scenes}
+    events = {name: [0, 0] for name in scenes}  # [annotated objects, unannotated structures (signs)]
+    for ev in table.events(OCCLUSION_MIN_S, annotated_only=False):
+        if ev.scene_name in events:
+            events[ev.scene_name][0 if ev.annotated else 1] += 1
+    rule_frames = {name: sum(1 for r in by_name[name].rules if r) if name in by_name else 0 for name in scenes}
+    return families, events, rule_frames
 
 
 def summarize_dataset(dataroot: str | os.PathLike, version: str = "v1.0-ehope", split: str | None = None,
@@ -153,12 +157,14 @@ def _group(name: str, scenes: list[str], per_scene: dict, side) -> GroupSummary:
     points = np.array([n for s in scenes for n in per_scene[s][0]], dtype=np.int64)
     objects = {c: int(sum(per_scene[s][1][c] for s in scenes)) for c in DETECTION_CLASSES}
     instances = {c: len(set().union(*(per_scene[s][2][c] for s in scenes))) if scenes else 0 for c in DETECTION_CLASSES}
-    events = None if side is None else int(sum(side[1][s] for s in scenes))
+    events = None if side is None else int(sum(side[1][s][0] for s in scenes))
+    signs = None if side is None else int(sum(side[1][s][1] for s in scenes))
+    rules = None if side is None else int(sum(side[2][s] for s in scenes))
     return GroupSummary(
         name=name, scenes=len(scenes), frames=len(points),
         points_mean=float(points.mean()) if len(points) else 0.0,
         points_min=int(points.min()) if len(points) else 0, points_max=int(points.max()) if len(points) else 0,
-        objects=objects, instances=instances, occlusion_events=events,
+        objects=objects, instances=instances, occlusion_events=events, sign_occlusion_events=signs, rule_frames=rules,
     )
 
 

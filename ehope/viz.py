@@ -38,13 +38,16 @@ LEGEND = (
 EGO_SIZE = (1.9, 4.6)  # (w, l) metres, a mid-size car
 
 
-def _draw_boxes(ax, boxes: Boxes, dashed: bool, show_ids: bool) -> None:
+def _draw_boxes(ax, boxes: Boxes, dashed: bool, show_ids: bool, fade_empty: bool = False) -> None:
     if boxes is None or len(boxes) == 0:
         return
     from matplotlib.collections import LineCollection
+    from matplotlib.colors import to_rgba
 
     corners = box_corners_bev(boxes.center, boxes.size, boxes.yaw)  # (N, 4, 2)
-    colors = [CLASS_COLORS[DETECTION_CLASSES[int(k)]] for k in boxes.label]
+    # Ground truth with 0 LiDAR points (occluded or out of sight) is drawn faded.
+    faded = (boxes.num_points == 0) if fade_empty else np.zeros(len(boxes), bool)
+    colors = [to_rgba(CLASS_COLORS[DETECTION_CLASSES[int(k)]], 0.3 if f else 1.0) for k, f in zip(boxes.label, faded)]
     outlines = np.concatenate([corners, corners[:, :1]], axis=1)
     front = corners[:, [0, 3]].mean(axis=1)
     headings = np.stack([boxes.center[:, :2], front], axis=1)
@@ -83,14 +86,16 @@ def draw_bev(points: np.ndarray | None, gt: Boxes | None = None, pred: Boxes | N
         # Height colouring with robust limits, so one tall pole does not wash out the ground.
         z = pts[:, 2]
         lo, hi = (np.percentile(z, [2, 98]) if len(z) else (0.0, 1.0))
-        sc = ax.scatter(pts[:, 0], pts[:, 1], c=z, s=0.25, cmap="viridis", vmin=lo, vmax=max(hi, lo + 0.5),
+        # Dot size shrinks with density so that sparse (few-beam) and dense clouds both read.
+        size = float(np.clip(8000.0 / max(len(pts), 1), 0.15, 1.2)) * 0.6
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=z, s=size, cmap="viridis", vmin=lo, vmax=max(hi, lo + 0.5),
                         linewidths=0, rasterized=True, zorder=1)
         if fig is not None:
             cbar = fig.colorbar(sc, ax=ax, fraction=0.035, pad=0.01)
             cbar.set_label("point height z (m)", fontsize=7)
             cbar.ax.tick_params(labelsize=6)
     # Ids once: the prediction's (tracker ids) when there is one, else the ground truth's.
-    _draw_boxes(ax, gt, dashed=False, show_ids=show_ids and pred is None)
+    _draw_boxes(ax, gt, dashed=False, show_ids=show_ids and pred is None, fade_empty=True)
     _draw_boxes(ax, pred, dashed=True, show_ids=show_ids)
     ego = box_corners_bev([0.0, 0.0, 0.0], [EGO_SIZE[0], EGO_SIZE[1], 1.5], 0.0)[0]
     ax.add_patch(Polygon(ego, closed=True, facecolor=BLUE, edgecolor=BLUE, alpha=0.85, zorder=5))
@@ -107,6 +112,8 @@ def draw_bev(points: np.ndarray | None, gt: Boxes | None = None, pred: Boxes | N
     if title:
         ax.set_title(title, fontsize=9)
     handles = [Line2D([], [], color=c, linewidth=2.5, label=t) for c, t in LEGEND]
+    if gt is not None and len(gt) and (gt.num_points == 0).any():
+        handles.append(Line2D([], [], color="black", alpha=0.3, linewidth=1.5, label="ground truth, 0 LiDAR points"))
     if pred is not None:
         handles += [Line2D([], [], color="black", linewidth=1.2, label="ground truth"),
                     Line2D([], [], color="black", linewidth=1.2, linestyle=(0, (3, 2)), label="prediction")]
@@ -137,8 +144,28 @@ def render_frame(frame: Frame, pred: Boxes | None = None, extent: float = 50.0, 
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
 
+def _gif_palette():
+    from matplotlib import colormaps
+    from matplotlib.colors import to_rgb
+    from PIL import Image
+
+    colors = [np.full(3, v) for v in np.linspace(0, 1, 24)]
+    for base in ("#f4f4f2", "#dddddd", "#ffffff"):
+        for c in (GREEN, PURPLE, ORANGE, GREY, BLUE):
+            for a in (1.0, 0.75, 0.5, 0.3, 0.15):
+                colors.append(a * np.array(to_rgb(c)) + (1 - a) * np.array(to_rgb(base)))
+    colors += list(colormaps["viridis"](np.linspace(0, 1, 120))[:, :3])
+    table = (np.clip(np.asarray(colors[:256]), 0, 1) * 255).round().astype(np.uint8)
+    flat = np.zeros((256, 3), np.uint8)
+    flat[: len(table)] = table
+    flat[len(table):] = table[-1]
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(flat.reshape(-1).tolist())
+    return palette
+
+
 def write_gif(frames: Sequence[Frame], out: str | os.PathLike, fps: float = 5.0, extent: float = 50.0,
-              dpi: int = 70, prefix: str = "", force: bool = True, progress: bool = True) -> Path:
+              dpi: int = 80, prefix: str = "", force: bool = True, progress: bool = True) -> Path:
     """An animated GIF of consecutive frames (PIL), written atomically."""
     from PIL import Image
     from tqdm import tqdm
@@ -149,8 +176,9 @@ def write_gif(frames: Sequence[Frame], out: str | os.PathLike, fps: float = 5.0,
     images = []
     for frame in tqdm(frames, desc=f"gif {Path(out).name}", unit="frame", disable=not progress, leave=False):
         images.append(Image.fromarray(render_frame(frame, extent=extent, dpi=dpi, prefix=prefix)))
-    # One shared adaptive palette keeps colours steady across frames and the file small.
-    palette = images[0].quantize(colors=128, method=Image.Quantize.MEDIANCUT)
+    # One fixed palette (greys, the class colours and their blends, the height colormap):
+    # colours stay exact and steady across frames, and a class with few pixels keeps its hue.
+    palette = _gif_palette()
     quantized = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in images]
     buf = io.BytesIO()
     quantized[0].save(buf, format="GIF", save_all=True, append_images=quantized[1:],
