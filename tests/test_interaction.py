@@ -1,0 +1,162 @@
+"""make_interaction and the analytic FLOP counts of every interaction module."""
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from ehope.errors import ConfigError
+from ehope.model.interaction import KINDS, make_interaction
+from ehope.model.layers.grassmann import cholesky_qr_flops, householder_qr_flops
+
+
+def test_make_interaction_every_kind_keeps_the_interface():
+    torch.manual_seed(0)
+    features = torch.randn(2, 10, 8)
+    positions = torch.rand(2, 10, 2) * 10
+    mask = torch.ones(2, 10, dtype=torch.bool)
+    for kind in KINDS:
+        net = make_interaction(kind, 8)
+        for route in range(3):
+            out = net(features, positions, mask, route)
+            assert out.shape == features.shape and torch.isfinite(out).all()
+            counts = net.flops(10, route)
+            assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
+    assert make_interaction("none", 8).flops(100, 2)["total"] == 0
+    assert torch.equal(make_interaction("none", 8)(features, positions, mask, 1), features)
+
+
+def test_make_interaction_errors_name_the_problem():
+    with pytest.raises(ConfigError, match="unknown interaction kind 'gnn'"):
+        make_interaction("gnn", 8)
+    with pytest.raises(ConfigError, match="no option.*radius"):
+        make_interaction("ghn", 8, radius=3.0)
+    with pytest.raises(ConfigError, match="heads"):
+        make_interaction("transformer", 10, heads=4)
+    net = make_interaction("ghn", 8)
+    x, p, m = torch.zeros(1, 3, 8), torch.zeros(1, 3, 2), torch.ones(1, 3, dtype=torch.bool)
+    with pytest.raises(ConfigError, match="route"):
+        net(x, p, m, 3)
+    with pytest.raises(ConfigError, match="route"):
+        net.flops(10, -1)
+
+
+def test_qr_flop_formulas():
+    # Householder with explicit Q: 4nk² − (4/3)k³; Cholesky-QR: 2nk² + k³/3 + nk².
+    assert householder_qr_flops(64, 32) == 4 * 64 * 32 * 32 - 4 * 32 ** 3 // 3 == 218454
+    assert cholesky_qr_flops(64, 32) == 2 * 64 * 1024 + 32768 // 3 + 64 * 1024 == 207530
+
+
+def test_ghn_flops_hand_computed():
+    """C = 4, n = 4, one route (ℓ = 1, k = 2), h_max = 2, P = 2 probes, 3 agents in hyperedges
+    of 2 + 1 members. Every term worked out by hand:"""
+    net = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2)
+    f = net.flops(3, 0, members=2)
+    assert f["embed"] == (2 * 4 * 4 * 2 + 4 * 2) * 3 == 216
+    assert f["qr_init"] == 2 * (32 + 2 + 16) * 3 == 300  # CholeskyQR2: two Cholesky-QR passes
+    assert f["phi"] == 2 * 16 * 2 * 3 == 192
+    assert f["group"] == (2 * 4 * 4 + 2 * 4) * 1 == 40  # one non-anchor checked
+    # size 2: m·k = 4 = n → projector form 4n²mk = 256; size 1: m·k = 2 < n → factored 4n(mk)² = 64
+    assert f["message"] == 256 + 64 == 320
+    assert f["scale"] == 16 + 4 == 20
+    assert f["tangent"] == (4 * 4 * 4 + 4 * 2) * 3 == 216
+    assert f["update"] == 2 * 4 * 2 * 3 == 48
+    assert f["retraction"] == 50 * 3 == 150
+    assert f["readout"] == (2 * (32 + 8) + 4 + 16 + 4) * 3 == 312
+    assert f["total"] == 1814
+    # The pairwise variant: every agent sends h_max messages of 4nk² each.
+    pair = make_interaction("pairwise", 4, n=4, routes=((1, 2),), h_max=2, probes=2).flops(3, 0)
+    assert pair["message"] == 4 * 4 * 2 * 2 * 2 * 3 == 384
+
+
+def test_transformer_flops_hand_computed():
+    """C = 4, 2 heads, FFN 8, depth 1, L = 3 agents."""
+    net = make_interaction("transformer", 4, heads=2, depths=(1,), ffn_mult=2)
+    f = net.flops(3, 0)
+    assert f["pos_embed"] == (16 + 4 + 4) * 3 == 72
+    assert f["norm"] == 2 * 7 * 4 * 3 == 168
+    assert f["qkv"] == (2 * 4 * 12 + 12) * 3 == 324
+    assert f["attention"] == 2 * 9 * 4 + 2 * 9 * 4 == 144  # QKᵀ and A·V over all heads
+    assert f["softmax"] == 6 * 2 * 9 == 108
+    assert f["out_proj"] == (32 + 4) * 3 == 108
+    assert f["ffn"] == (64 + 8 + 64 + 64 + 4) * 3 == 612
+    assert f["residual"] == 24
+    assert f["total"] == 1560
+
+
+def test_attention_quadratic_ghn_linear():
+    tf = make_interaction("transformer", 128)
+    ghn = make_interaction("ghn", 128)
+    assert tf.flops(2048, 2)["attention"] == 4 * tf.flops(1024, 2)["attention"]
+    assert ghn.flops(2048, 2)["total"] == 2 * ghn.flops(1024, 2)["total"]  # 1024 is a multiple of h_max
+
+
+def _counted(route_k, n, c, p, rounds, agents, tally):
+    """The matmul part of our tally, i.e. what FlopCounterMode can see (it skips QR,
+    Cholesky, triangular solves and elementwise ops)."""
+    k = route_k
+    group_checked = tally.get("group", 0) // (2 * n * k * k + 2 * k * k)
+    return (2 * c * n * k * agents  # embedding (addmm)
+            + 2 * 2 * n * k * k * agents  # CholeskyQR2 Gram matrices
+            + 2 * 2 * p * n * k * agents + 2 * p * c * agents  # probes (twice) + read-out linear
+            + 2 * n * k * k * group_checked  # Grassmann tests
+            + tally["phi"] + tally["message"]
+            + rounds * (4 * n * k * k + 2 * n * k * k) * agents)  # tangent + retraction Gram
+
+
+@pytest.mark.parametrize("edges", ["hyper", "pairwise"])
+def test_ghn_counted_flops_match_flop_counter_mode(edges):
+    torch.manual_seed(0)
+    routes = ((2, 2), (2, 4), (3, 8))
+    net = make_interaction("ghn", 8, n=8, routes=routes, h_max=3, probes=4, eps_s=3.0, edges=edges)
+    features = torch.randn(2, 30, 8)
+    positions = torch.rand(2, 30, 2) * 8
+    mask = torch.ones(2, 30, dtype=torch.bool)
+    mask[1, 20:] = False
+    for route, (rounds, k) in enumerate(routes):
+        counter = FlopCounterMode(display=False)
+        with counter:
+            net(features, positions, mask, route)
+        tally = net.last_stats.flops
+        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, 50, tally)
+        assert tally["total"] > counter.get_total_flops()  # QR, Cholesky, elementwise on top
+
+
+def test_ghn_analytic_flops_equal_measured_when_hyperedges_are_full():
+    """Agents placed in tight clusters of exactly h_max with identical features: every
+    hyperedge is full and every member passes the Grassmann test, the analytic assumption."""
+    net = make_interaction("ghn", 8, n=8, routes=((2, 2), (2, 4), (2, 8)), h_max=4, probes=4, eps_s=2.0,
+                           shift_grid=False)
+    centres = torch.tensor([[0.3, 0.3], [10.3, 0.3], [0.3, 10.3], [10.3, 10.3]])
+    positions = (centres.repeat_interleave(4, 0) + 0.01 * torch.arange(16).unsqueeze(1)).unsqueeze(0)
+    features = torch.randn(1, 1, 8).expand(1, 16, 8).contiguous()
+    mask = torch.ones(1, 16, dtype=torch.bool)
+    for route in range(3):
+        net(features, positions, mask, route)
+        assert all(sizes == {4: 4} for sizes in net.last_stats.sizes)
+        assert net.last_stats.flops == net.flops(16, route)
+
+
+def test_transformer_linear_flops_match_flop_counter_mode():
+    """FlopCounterMode sees the linear layers but not the fused attention kernel: the
+    difference is exactly our ``attention`` term or zero (if a future torch counts it)."""
+    torch.manual_seed(0)
+    net = make_interaction("transformer", 8, heads=2, depths=(1, 2, 3), ffn_mult=2)
+    x, p, m = torch.randn(1, 12, 8), torch.rand(1, 12, 2), torch.ones(1, 12, dtype=torch.bool)
+    for route in range(3):
+        counter = FlopCounterMode(display=False)
+        with counter:
+            net(x, p, m, route)
+        f = net.flops(12, route)
+        depth = route + 1
+        linear = 2 * 2 * 8 * 12 + depth * 12 * (2 * 8 * 24 + 2 * 8 * 8 + 2 * 2 * 8 * 16)
+        assert counter.get_total_flops() in (linear, linear + f["attention"])
+
+
+def test_euclidean_flops_match_its_tally():
+    net = make_interaction("euclidean", 8, n=8, routes=((2, 2), (2, 4), (2, 8)), h_max=4, eps_s=2.0, shift_grid=False)
+    centres = torch.tensor([[0.3, 0.3], [10.3, 0.3]])
+    positions = (centres.repeat_interleave(4, 0) + 0.01 * torch.arange(8).unsqueeze(1)).unsqueeze(0)
+    x = torch.randn(1, 8, 8)
+    net(x, positions, torch.ones(1, 8, dtype=torch.bool), 1)
+    assert net.last_stats.flops == net.flops(8, 1)
