@@ -438,7 +438,7 @@ def intersection(rng, frames, dt, ego_turn: str = "straight", ego_speed: float =
 
 def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0, ego_speed: float = 16.0,
                  zone_length: float = 110.0, cones_spacing: float = 5.0, workers: int = 3, **_):
-    """Two lanes each way; lane ``closed_lane`` (0 right, 1 left) of the ego's side is closed."""
+    """Two lanes each way; lane ``closed_lane`` (0 inner/left, 1 outer/right) of the ego's side is closed."""
     b = SceneBuilder(rng, frames, dt)
     lanes = 2
     ego_lane = 1 - closed_lane
@@ -453,7 +453,7 @@ def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0,
     travel = ego_s[-1] - ego_s[0]
     y_closed = lane_y(closed_lane)
     y_line = -LANE_W  # boundary between lanes 0 and 1
-    side = 1 if closed_lane == 1 else -1  # the closed lane lies to this side of the boundary
+    side = 1 if closed_lane == 0 else -1  # the closed lane lies to this side (+y / -y) of the boundary
     # Cones: a taper from the outer edge of the closed lane to the boundary, then along it.
     edge_y = y_line + side * LANE_W
     for u in np.arange(0, taper + 0.01, cones_spacing * 0.6):
@@ -479,7 +479,7 @@ def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0,
             b.add(track_on_path("human.pedestrian.construction_worker", path, drive(frames, dt, 0.6), rng))
     # The sign (retroreflective) on the right shoulder, facing the ego's traffic.
     sign_name = "sign-speed-limit"
-    b.sign(sign_x, lane_y(0) - LANE_W / 2 - 1.2, 0.0, sign_name)
+    b.sign(sign_x, -lanes * LANE_W - 0.8, 0.0, sign_name)
     b.rules.append(RuleZone("lane_closure", float(closed_lane), np.array([sign_x, 0.0]), np.array([ze, 0.0]), sign_name))
     b.rules.append(RuleZone("speed_limit", float(limit_kmh), np.array([sign_x, 0.0]), np.array([ze, 0.0]), sign_name))
     # Traffic: vehicles in the closed lane merge before the taper; everyone obeys the limit.
@@ -647,14 +647,14 @@ def _longtail() -> tuple[Scenario, ...]:
     add("intersection_quiet", "intersection", "A quiet junction.", peds=10, cross_density=0.02)
     add("intersection_left_busy", "intersection", "Left turn with many pedestrians.", ego_turn="left", peds=45)
     # Construction (8)
-    add("construction_left_lane_closed", "construction", "Left lane closed, 40 km/h.", closed_lane=1, limit_kmh=40)
-    add("construction_right_lane_closed", "construction", "Right lane closed, 50 km/h.", closed_lane=0, limit_kmh=50)
+    add("construction_left_lane_closed", "construction", "Left lane closed, 40 km/h.", closed_lane=0, limit_kmh=40)
+    add("construction_right_lane_closed", "construction", "Right lane closed, 50 km/h.", closed_lane=1, limit_kmh=50)
     add("construction_low_limit", "construction", "Lane closure at 30 km/h.", limit_kmh=30)
     add("construction_long_zone", "construction", "A long work zone.", zone_length=180.0)
     add("construction_dense_cones", "construction", "Cones every 3 m.", cones_spacing=3.0)
     add("construction_many_workers", "construction", "Six workers on site.", workers=6)
     add("construction_fast_approach", "construction", "Fast approach, 60 km/h limit.", ego_speed=22.0, limit_kmh=60)
-    add("construction_short_zone", "construction", "A short closure.", zone_length=60.0, closed_lane=0)
+    add("construction_short_zone", "construction", "A short closure.", zone_length=60.0, closed_lane=1)
     # Weather (8)
     add("weather_light_rain_highway", "weather", "Light rain on the highway.", kind="rain", intensity=0.4)
     add("weather_heavy_rain_highway", "weather", "Heavy rain on the highway.", kind="rain", intensity=1.0)
