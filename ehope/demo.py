@@ -2,15 +2,15 @@
 
 Steps, each a function of a ``DemoContext`` that records what it wrote:
 
-1. ``step_dataset``  — generate a small data set with one scene per family (highway, urban,
-   intersection, construction zone, adverse weather, occlusion case), reduced sensor,
-   unless it is already there (generation is resumable);
+1. ``step_dataset``  — generate a small long-tail data set, one scripted scenario per scene
+   family (highway, urban, intersection, construction zone, adverse weather, occlusion
+   case) with a reduced sensor, unless it is already there (generation is resumable);
 2. ``step_load``     — open it through nuscenes-devkit and load every frame as the training
    and evaluation code will (``NuScenesFrames``), counting points and boxes;
 3. ``step_summary``  — the summary table (markdown + JSON) with occlusion events from the
    side table;
-4. ``step_pictures`` — a BEV PNG per scene family and one GIF around the longest occlusion
-   of an annotated object.
+4. ``step_pictures`` — a BEV PNG per scene family and one GIF around an occlusion of an
+   annotated object (the scripted occlusion case when present).
 
 A later step (run the trained detector, score it with ``ehope.eval.detection``) is one more
 function appended to ``STEPS``. ``manifest.json`` lists outputs and step timings.
@@ -26,19 +26,23 @@ from pathlib import Path
 from ehope.errors import ConfigError
 from ehope.io import OutputExistsError, atomic_write_json
 
-# The simulator's training suite draws scene i from family i mod 6 (highway, urban,
-# intersection, construction, weather, occlusion), so six scenes give one of each family,
-# with randomised parameters. (The scripted long-tail suite is ordered by family, so a
-# small prefix of it would be all highway.)
-DEMO_SUITE = "train"
-DEMO_SCENES = 6
+# One scripted long-tail scenario per scene family; the occlusion case is a parked car
+# hidden by a passing truck for more than 5 s (an Occ-Track event).
+DEMO_SCENARIOS = (
+    "highway_dense_lane_changes",
+    "urban_busy_sidewalks",
+    "intersection_busy_crosswalks",
+    "construction_left_lane_closed",
+    "weather_heavy_rain_urban",
+    "occlusion_parked_car_truck",
+)
 GIF_FAMILY = "occlusion"
 
 
 @dataclass
 class DemoConfig:
     out: Path = Path("runs/demo")
-    scenes: int = DEMO_SCENES
+    scenarios: tuple[str, ...] = DEMO_SCENARIOS
     frames: int = 100  # per scene, 10 s at 10 Hz: long enough for a >= 5 s occlusion
     beams: int = 16  # reduced sensor: the demo has to run in about a minute on 2 cores
     azimuth_steps: int = 500
@@ -59,7 +63,7 @@ class DemoContext:
     config: DemoConfig
     dataroot: Path | None = None
     version: str = "v1.0-ehope"
-    split: str | None = None  # every scene (the train suite splits them into synth_train / synth_val)
+    split: str = "longtail"
     frames: object = None  # NuScenesFrames once loaded
     outputs: dict[str, str] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
@@ -73,6 +77,7 @@ def log(msg: str) -> None:
 def step_dataset(ctx: DemoContext) -> None:
     from ehope.io import read_json
     from ehope.sim import generate_dataset
+    from ehope.sim.dataset import plan_suite
     from ehope.sim.lidar import LidarConfig
 
     cfg = ctx.config
@@ -83,10 +88,11 @@ def step_dataset(ctx: DemoContext) -> None:
     manifest = root / ".ehope_sim" / "manifest.json"
     if manifest.is_file():
         old = read_json(manifest, "simulator manifest")
-        wanted = {"suite": DEMO_SUITE, "frames": cfg.frames, "seed": cfg.seed, "scenes": cfg.scenes,
+        wanted = {"suite": "longtail", "frames": cfg.frames, "seed": cfg.seed,
+                  "scenes": [p.name for p in plan_suite("longtail", None, cfg.seed, list(cfg.scenarios))],
                   "beams": cfg.beams, "azimuth_steps": cfg.azimuth_steps}
         found = {"suite": old.get("suite"), "frames": old.get("frames"), "seed": old.get("seed"),
-                 "scenes": len(old.get("scenes", [])), "beams": old.get("lidar", {}).get("beams"),
+                 "scenes": old.get("scenes"), "beams": old.get("lidar", {}).get("beams"),
                  "azimuth_steps": old.get("lidar", {}).get("azimuth_steps")}
         if old.get("complete") and found == wanted:
             log(f"reusing the data set in {root}")
@@ -95,9 +101,10 @@ def step_dataset(ctx: DemoContext) -> None:
             diff = ", ".join(f"{k} {found[k]} (wanted {wanted[k]})" for k in wanted if found[k] != wanted[k])
             raise ConfigError(f"{root} holds a data set made with other settings: {diff}; "
                               "remove it or choose another --out")
-    log(f"data set: {cfg.scenes} scenes (one per family) x {cfg.frames} frames, {cfg.beams}-beam LiDAR -> {root}")
-    generate_dataset(root, DEMO_SUITE, scenes=cfg.scenes, frames=cfg.frames, seed=cfg.seed, lidar=lidar,
-                     progress=cfg.progress)
+    log(f"data set: {len(cfg.scenarios)} long-tail scenarios (one per family) x {cfg.frames} frames, "
+        f"{cfg.beams}-beam LiDAR -> {root}")
+    generate_dataset(root, "longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, progress=cfg.progress,
+                     scenarios=list(cfg.scenarios))
 
 
 def step_load(ctx: DemoContext) -> None:
@@ -151,12 +158,13 @@ def step_pictures(ctx: DemoContext) -> None:
                  out=out, force=True).clear()
         ctx.outputs[f"bev_{family}"] = str(out)
         log(f"wrote {out}")
-    # The GIF shows the longest occlusion of an annotated object (its box fades while no
-    # LiDAR point reaches it); without one, the occlusion-family scene from its start.
+    # The GIF shows an occlusion of an annotated object (its box fades while no LiDAR point
+    # reaches it); without one, the occlusion-family scene from its start.
     in_split = set(frames.scene_names())
     hidden = [o for o in side.occlusion_intervals if o.annotated and o.scene_name in in_split]
     if hidden:
-        ev = max(hidden, key=lambda o: o.duration_s)
+        # The scripted occlusion case first, else the longest occlusion anywhere.
+        ev = max(hidden, key=lambda o: (family_of.get(o.scene_name) == GIF_FAMILY, o.duration_s))
         gif_scene = ev.scene_name
         scene_idx = frames.frames_of_scene(gif_scene)
         first = frames.index_of(ev.last_visible_sample) - scene_idx[0]
