@@ -1,0 +1,116 @@
+"""``ehope bench sim``: how fast the embedded world generates, and how big it is.
+
+Generates long-tail scenarios end to end with ``generate_dataset`` (scene building, ray
+casting, weather, writing every ``.pcd.bin`` and table) into a temporary folder, and
+reports frames per second, seconds per 1,000 frames, MB per 1,000 frames and the
+projected time of the full 5,000-frame long-tail suite. By default it renders the first
+``--per-family`` scenarios of every family; ``--full`` renders the whole suite (50 × 100
+frames) and reports its measured time instead of a projection. A second pass times the
+ray casting alone (no scene building, no writing) to show where the time goes.
+Results go to ``benchmarks/results/sim.json`` and ``sim.csv``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ehope.io import atomic_write_text, check_writable
+from ehope.sim.dataset import render_scene
+from ehope.sim.lidar import LidarConfig, RayCaster
+from ehope.sim.scenarios import FAMILIES, LONGTAIL_SCENARIOS, build_scene
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--per-family", type=int, default=1, help="long-tail scenarios per family (default 1: 6 scenes)")
+    parser.add_argument("--frames", type=int, default=100, help="frames per scene (default 100)")
+    parser.add_argument("--full", action="store_true", help="render the whole long-tail suite (50 x --frames)")
+    parser.add_argument("--beams", type=int, default=LidarConfig.beams, help="LiDAR beams (default 32)")
+    parser.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,
+                        help="LiDAR azimuth steps (default 1000)")
+    parser.add_argument("--workdir", default=None, help="where to write the data (default: a temporary folder, removed after)")
+    parser.add_argument("--out", default="benchmarks/results/sim.json", help="result JSON (a CSV is written beside it)")
+    parser.add_argument("--force", action="store_true", help="overwrite existing results")
+
+
+def _size_bytes(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and ".ehope_sim" not in p.parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ehope.sim import generate_dataset
+
+    out = check_writable(args.out, args.force)
+    out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
+    lidar = LidarConfig(beams=args.beams, azimuth_steps=args.azimuth_steps)
+    if args.full:
+        names = [s.name for s in LONGTAIL_SCENARIOS]
+    else:
+        names = [s.name for fam in FAMILIES for s in [x for x in LONGTAIL_SCENARIOS if x.family == fam][: args.per_family]]
+    tmp = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="ehope-bench-sim-"))
+    root = tmp / "dataroot"
+    try:
+        t0 = time.perf_counter()
+        generate_dataset(root, "longtail", frames=args.frames, seed=0, force=True, lidar=lidar, scenarios=names)
+        wall = time.perf_counter() - t0
+        size = _size_bytes(root)
+    finally:
+        if not args.workdir:
+            shutil.rmtree(tmp, ignore_errors=True)
+    n_frames = len(names) * args.frames
+    fps = n_frames / wall
+
+    # Where the time goes: scene building + ray casting without any writing, per family.
+    caster = RayCaster(lidar)
+    cast_rows = []
+    for name in names[: len(FAMILIES)] if args.full else names:
+        sc = next(s for s in LONGTAIL_SCENARIOS if s.name == name)
+        rng = np.random.default_rng(0)
+        t = time.perf_counter()
+        spec = build_scene(sc, "bench", rng, args.frames, 1.0 / lidar.frequency_hz)
+        t_build = time.perf_counter() - t
+        t = time.perf_counter()
+        n_pts = 0
+        for pts, *_ in render_scene(spec, lidar, caster, rng):
+            n_pts += len(pts)
+        t_cast = time.perf_counter() - t
+        cast_rows.append({"scenario": name, "family": sc.family, "agents": len(spec.agents),
+                          "structures": len(spec.structures), "build_s": round(t_build, 3),
+                          "cast_ms_per_frame": round(1000 * t_cast / args.frames, 2),
+                          "points_per_frame": round(n_pts / args.frames)})
+
+    result = {
+        "scenes": len(names), "frames": n_frames, "beams": lidar.beams, "azimuth_steps": lidar.azimuth_steps,
+        "wall_s": round(wall, 2), "frames_per_s": round(fps, 2), "s_per_1000_frames": round(1000 / fps, 1),
+        "mb_per_1000_frames": round(size / 1e6 / n_frames * 1000, 1),
+        "longtail_5000_frames_min": round(5000 / fps / 60, 2) if not args.full else round(wall / 60, 2),
+        "longtail_measured": bool(args.full),
+    }
+    meta = {"machine": platform.machine(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "load_avg_1min": round(os.getloadavg()[0], 2), "note": "single process, one core; CPU may be shared"}
+    print(f"ehope bench sim: {n_frames} frames ({len(names)} scenes, {lidar.beams} beams x {lidar.azimuth_steps} steps)"
+          f" in {wall:.1f} s -> {fps:.2f} frames/s, {result['mb_per_1000_frames']:.0f} MB per 1000 frames")
+    what = "measured" if args.full else "projected"
+    print(f"  long-tail suite (5000 frames): {result['longtail_5000_frames_min']:.1f} min ({what}); "
+          f"target < 15 min; load average {meta['load_avg_1min']} on {meta['cpus']} CPUs")
+    print(f"  {'scenario':40s} {'agents':>6s} {'structs':>7s} {'build s':>7s} {'cast ms/frame':>13s} {'points':>7s}")
+    for r in cast_rows:
+        print(f"  {r['scenario']:40s} {r['agents']:6d} {r['structures']:7d} {r['build_s']:7.2f} "
+              f"{r['cast_ms_per_frame']:13.1f} {r['points_per_frame']:7d}")
+    atomic_write_text(out, json.dumps({"meta": meta, "result": result, "per_scenario": cast_rows}, indent=2) + "\n")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(cast_rows[0].keys()), lineterminator="\n")
+    w.writeheader()
+    w.writerows(cast_rows)
+    atomic_write_text(out_csv, buf.getvalue())
+    print(f"  wrote {out} and {out_csv}")
+    return 0
