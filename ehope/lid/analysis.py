@@ -54,13 +54,31 @@ def auroc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float((ranks[: len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
 
 
-def auroc_ci(pos: np.ndarray, neg: np.ndarray, n_boot: int = 200, seed: int = 0) -> tuple[float, float]:
-    """Bootstrap 95 % interval of the AUROC (positives and negatives resampled separately)."""
+def auroc_ci(pos: np.ndarray, neg: np.ndarray, pos_groups=None, neg_groups=None, n_boot: int = 300,
+             seed: int = 0) -> tuple[float, float]:
+    """Bootstrap 95 % interval of the AUROC, resampling whole groups (scenes) when given.
+
+    Frames of one scene are strongly correlated (consecutive sweeps of the same place), so
+    resampling frames would overstate the confidence; resampling scenes within each class
+    (a cluster bootstrap) does not.
+    """
     if len(pos) == 0 or len(neg) == 0:
         return math.nan, math.nan
     rng = np.random.default_rng(seed)
-    boots = [auroc(pos[rng.integers(0, len(pos), len(pos))], neg[rng.integers(0, len(neg), len(neg))])
-             for _ in range(n_boot)]
+    pos_groups = np.arange(len(pos)) if pos_groups is None else np.asarray(pos_groups)
+    neg_groups = np.arange(len(neg)) if neg_groups is None else np.asarray(neg_groups)
+
+    def members(groups):
+        names = np.unique(groups)
+        return [np.flatnonzero(groups == g) for g in names]
+
+    pos_m, neg_m = members(pos_groups), members(neg_groups)
+
+    def draw(values, groups):
+        pick = rng.integers(0, len(groups), len(groups))
+        return values[np.concatenate([groups[k] for k in pick])]
+
+    boots = [auroc(draw(pos, pos_m), draw(neg, neg_m)) for _ in range(n_boot)]
     lo, hi = np.quantile(boots, [0.025, 0.975])
     return float(lo), float(hi)
 
@@ -104,6 +122,7 @@ def measure_frames(frames, families: dict[str, str], progress: bool = True, seed
 
 def separation_table(rows: list[dict], simple=SIMPLE_FAMILIES, complex_=COMPLEX_FAMILIES) -> list[Separation]:
     fam = np.array([r["family"] for r in rows])
+    scene = np.array([r.get("scene_name", str(i)) for i, r in enumerate(rows)])
     is_pos, is_neg = np.isin(fam, complex_), np.isin(fam, simple)
     points = np.array([r["n_points"] for r in rows], float)
     signals = [(column(s, n), "lid") for s in SPACES for n in NORMS]
@@ -116,23 +135,25 @@ def separation_table(rows: list[dict], simple=SIMPLE_FAMILIES, complex_=COMPLEX_
         # The router sends an invalid estimate to the deep path: score it as most complex.
         x = np.where(invalid, np.inf, x)
         pos, neg = x[is_pos], x[is_neg]
-        lo, hi = auroc_ci(pos, neg)
+        lo, hi = auroc_ci(pos, neg, scene[is_pos], scene[is_neg])
         finite = np.isfinite(x)
-        rho = float(spearmanr(x[finite], points[finite]).statistic) if finite.sum() > 2 else math.nan
+        constant = finite.sum() < 3 or np.ptp(x[finite]) == 0 or np.ptp(points[finite]) == 0
+        rho = math.nan if constant else float(spearmanr(x[finite], points[finite]).statistic)
         table.append(Separation(name, kind, auroc(pos, neg), lo, hi, rho, int(invalid.sum())))
     return table
 
 
 def table_markdown(table: list[Separation], n_simple: int, n_complex: int) -> str:
     lines = [
-        f"| signal | AUROC complex vs simple | 95 % CI | Spearman ρ with point count | invalid frames |",
+        "| signal | AUROC complex vs simple | 95 % CI (scene bootstrap) | Spearman ρ with point count | invalid frames |",
         "|---|---|---|---|---|",
     ]
     for t in table:
         lines.append(f"| `{t.signal}` | {t.auroc:.3f} | {t.ci_low:.3f}–{t.ci_high:.3f} | {t.rho_points:+.2f} | {t.n_invalid} |")
     lines.append("")
     lines.append(f"Simple = {', '.join(SIMPLE_FAMILIES)} ({n_simple} frames); complex = "
-                 f"{', '.join(COMPLEX_FAMILIES)} ({n_complex} frames). `_dn`: range-stratified density "
+                 f"{', '.join(COMPLEX_FAMILIES)} ({n_complex} frames); n_agents counts ground-truth boxes "
+                 f"(an oracle). `_dn`: range-stratified density "
                  f"normalisation. AUROC 0.5 = no separation, < 0.5 = inverted.")
     return "\n".join(lines) + "\n"
 

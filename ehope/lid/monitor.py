@@ -30,7 +30,9 @@ ESTIMATORS = ("fit", "mle")
 class LIDConfig:
     """Settings of the LID monitor (lower-case keys; saved by ``ehope calibrate``)."""
 
-    feature_space: str = "xyz"  # xyz | xyzt | pillar_rp | stem (see features.py)
+    # Default chosen by measurement (docs/lid.md): pillar_rp separates simple from complex
+    # scenes best on the embedded world; xyz is inverted there (scan-pattern artefact).
+    feature_space: str = "pillar_rp"  # xyz | xyzt | pillar_rp | stem (see features.py)
     estimator: str = "fit"  # fit: Facco's linear fit (discarding the top ratios); mle: (N−1)/Σ log μ
     discard_fraction: float = 0.1
     voxel_size: float = 0.2  # metres, de-duplication/voxelisation for xyz and xyzt
