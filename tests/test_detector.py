@@ -220,3 +220,12 @@ def test_memory_seam_is_called_in_frame_order(frames):
     assert resets == [0, 3]  # a new episode at the first frame and when the scene changes
     assert all(d.agent_features.shape[1] == model.config.agents.dim for d in dets)
     assert "memory" in dets[0].timings
+
+
+def test_losses_stay_finite_under_autocast(frames):
+    # CUDA trains with fp16 autocast; CPU autocast (bfloat16) rounds scores near 1 the same way.
+    model = make_model("none")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        losses = model.training_loss(collate_frames(frames[:2]))
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert losses["loss"].dtype == torch.float32

@@ -53,8 +53,10 @@ class AgentEncoder(nn.Module):
         peaks = find_peaks(head.heatmap.detach(), self.config.agents.num_agents)
         feats = gather_cells(bev, peaks.cells)
         code = gather_cells(head.regression, peaks.cells)
-        scores = gather_cells(torch.sigmoid(head.heatmap), peaks.cells)
-        tokens = self.embed(torch.cat([feats, code, scores], dim=-1))
+        # float32: under CUDA autocast fp16 scores near 1 would round to 1 and their logit to inf.
+        scores = gather_cells(torch.sigmoid(head.heatmap.float()), peaks.cells)
+        code = code.float()
+        tokens = self.embed(torch.cat([feats, code.to(feats.dtype), scores.to(feats.dtype)], dim=-1))
         boxes = decode_codes(code, peaks.cells, self.config)
         mask = peaks.score >= max(self.config.agents.min_score, 0.0)
         return Agents(tokens, boxes[..., :2], scores, mask, peaks.cells, code, boxes)
@@ -82,7 +84,7 @@ class AgentBoxHead(nn.Module):
         nn.init.zeros_(self.delta.bias)
 
     def forward(self, refined: torch.Tensor, agents: Agents) -> AgentOutput:
-        delta = self.delta(self.mlp(torch.cat([refined, agents.features], dim=-1)))
+        delta = self.delta(self.mlp(torch.cat([refined, agents.features.to(refined.dtype)], dim=-1))).float()
         code = agents.code + delta[..., :CODE_SIZE]
         logits = torch.logit(agents.scores.clamp(1e-4, 1 - 1e-4)) + delta[..., CODE_SIZE:]
         return AgentOutput(code, logits, decode_codes(code, agents.cells, self.config))

@@ -11,6 +11,7 @@ def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float 
     Cells where ``target == 1`` are positives; elsewhere the (1 - target)^beta factor
     forgives predictions near a centre, where the Gaussian is high.
     """
+    logits, target = logits.float(), target.float()  # fp16 (autocast) would underflow the small terms
     log_p = F.logsigmoid(logits)
     log_1mp = F.logsigmoid(-logits)
     p = log_p.exp()
@@ -25,6 +26,7 @@ def masked_l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
 
     pred, target: (..., D); mask: (...) bool; weights: (D,).
     """
+    pred, target = pred.float(), target.float()
     m = mask.to(pred.dtype).unsqueeze(-1)
     loss = ((pred - target).abs() * m * weights).sum()
     return loss / mask.sum().clamp(min=1).to(pred.dtype)
@@ -32,6 +34,7 @@ def masked_l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0, normaliser=None) -> torch.Tensor:
     """Binary focal loss (Lin et al. 2017) summed, divided by ``normaliser`` (default: #positives)."""
+    logits, target = logits.float(), target.float()
     p = torch.sigmoid(logits)
     ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
     pt = p * target + (1 - p) * (1 - target)
