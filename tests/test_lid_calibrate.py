@@ -2,6 +2,7 @@
 import argparse
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,7 +116,8 @@ def test_commands_end_to_end(mini_longtail, tmp_path, capsys):
     assert main(["calibrate", *args, "--out", str(out)]) == 2  # exists, no --force
     assert "already exists" in capsys.readouterr().err
     lid_out = tmp_path / "lid"
-    assert main(["lid", *args, "--out", str(lid_out), "--calibration", str(out)]) == 0
+    stem_cfg = str(Path(__file__).resolve().parents[1] / "configs" / "ehope_tiny.yaml")
+    assert main(["lid", *args, "--out", str(lid_out), "--calibration", str(out), "--stem-config", stem_cfg]) == 0
     text = capsys.readouterr().out
     assert "AUROC" in text and "best LID signal" in text
     csv_rows = (lid_out / "frames.csv").read_text().splitlines()
@@ -123,6 +125,6 @@ def test_commands_end_to_end(mini_longtail, tmp_path, capsys):
     assert {"highway", "intersection", "construction"} <= {r.split(",")[3] for r in csv_rows[1:]}
     assert (lid_out / "families.png").stat().st_size > 1000
     sep = (lid_out / "separation.csv").read_text().splitlines()
-    assert len(sep) == 1 + 6 + 4
+    assert len(sep) == 1 + 7 + 4 and any(r.startswith("d_stem,lid,") for r in sep)
     assert main(["lid", *args, "--out", str(lid_out)]) == 2  # non-empty output folder, no --force
     assert main(["calibrate", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c.yaml")]) == 2

@@ -96,11 +96,16 @@ class Separation:
     n_invalid: int
 
 
-def measure_frames(frames, families: dict[str, str], progress: bool = True, seed: int = 0) -> list[dict]:
-    """One record per frame: family, baselines and d̂ in every space × density setting."""
+def measure_frames(frames, families: dict[str, str], progress: bool = True, seed: int = 0, stem_fn=None) -> list[dict]:
+    """One record per frame: family, baselines and d̂ in every space × density setting.
+
+    ``stem_fn`` (points → (P, C) embeddings, e.g. a detector's ``pillars.embed``) adds a
+    ``d_stem`` column: d̂ of the detector's own pillar-encoder embeddings.
+    """
     from tqdm import tqdm
 
     monitors = {(s, n): LIDMonitor(LIDConfig(feature_space=s, density_norm=n)) for s in SPACES for n in NORMS}
+    stem_monitor = LIDMonitor(LIDConfig(feature_space="stem"))
     rng = np.random.default_rng(seed)
     rows = []
     for i in tqdm(range(len(frames)), desc="ehope lid", disable=not progress, unit="frame"):
@@ -116,6 +121,8 @@ def measure_frames(frames, families: dict[str, str], progress: bool = True, seed
         for (space, norm), mon in monitors.items():
             est = mon.estimate(frame.points if space == "xyzt" else key)
             row[column(space, norm)] = est.d_hat
+        if stem_fn is not None:
+            row["d_stem"] = stem_monitor.estimate(key, stem=stem_fn(key)).d_hat
         rows.append(row)
     return rows
 
@@ -126,6 +133,8 @@ def separation_table(rows: list[dict], simple=SIMPLE_FAMILIES, complex_=COMPLEX_
     is_pos, is_neg = np.isin(fam, complex_), np.isin(fam, simple)
     points = np.array([r["n_points"] for r in rows], float)
     signals = [(column(s, n), "lid") for s in SPACES for n in NORMS]
+    if rows and "d_stem" in rows[0]:
+        signals.append(("d_stem", "lid"))
     signals += [("n_points", "baseline"), ("occupied_pillars", "baseline"), ("n_agents", "baseline"),
                 ("random", "baseline")]
     table = []
@@ -213,6 +222,27 @@ def frames_csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
+def stem_embedder(config_path: str, checkpoint: str | None):
+    """points → the detector's pillar-encoder embeddings (the ``stem`` feature space)."""
+    import torch
+
+    from ehope.model.config import load_config
+    from ehope.model.detector import EnhancedHOPE
+
+    torch.manual_seed(0)
+    model = EnhancedHOPE(load_config(config_path)).eval()
+    if checkpoint:
+        from ehope.checkpoint import load_weights
+
+        load_weights(checkpoint, model)
+
+    def embed(points: np.ndarray):
+        with torch.no_grad():
+            return model.pillars.embed(torch.from_numpy(np.asarray(points, np.float32)))
+
+    return embed
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_lid_options(parser)
     parser.add_argument("--out", default="runs/lid", help="output folder (default: runs/lid)")
@@ -222,6 +252,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target-shares", default="0.4,0.35,0.25",
                         help="shallow,medium,deep shares that place the drawn thresholds (default: 0.4,0.35,0.25)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default: 0)")
+    parser.add_argument("--stem-config", default=None,
+                        help="detector config (configs/*.yaml): also measure d̂ of its pillar-encoder embeddings (d_stem)")
+    parser.add_argument("--stem-checkpoint", default=None,
+                        help="weights for --stem-config (default: the untrained, seeded encoder)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -234,7 +268,8 @@ def run(args: argparse.Namespace) -> int:
         families = load_side_table(args.dataroot).sample_families()
     except (DataError, FileNotFoundError) as err:
         raise DataError(f"ehope lid needs the simulator's side table for scene families: {err}") from None
-    rows = measure_frames(frames, families, progress=not args.no_progress, seed=args.seed)
+    rows = measure_frames(frames, families, progress=not args.no_progress, seed=args.seed,
+                          stem_fn=stem_embedder(args.stem_config, args.stem_checkpoint) if args.stem_config else None)
     n_simple = sum(r["family"] in SIMPLE_FAMILIES for r in rows)
     n_complex = sum(r["family"] in COMPLEX_FAMILIES for r in rows)
     if n_simple == 0 or n_complex == 0:
