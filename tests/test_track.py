@@ -158,22 +158,32 @@ def test_sign_finder_needs_bright_elevated_compact_returns():
     assert len(find_signs(dim, RuleMonitor().config)) == 0
 
 
-def test_rules_are_recalled_from_memory_while_the_sign_is_hidden():
+def cones(xs, y):
+    n = len(xs)
+    return Boxes(np.c_[xs, np.full(n, y), np.full(n, 0.4)], np.tile([0.4, 0.4, 0.75], (n, 1)), np.zeros(n),
+                 np.full(n, CLASS_INDEX["traffic_cone"]))
+
+
+def test_rules_are_recalled_from_memory_while_the_evidence_is_hidden():
     with_mem, without = RuleMonitor(use_memory=True), RuleMonitor(use_memory=False)
-    sign_g = np.array([60.0, 5.0, 2.0])
-    for t in range(100):  # 10 s: sign visible for 5 s, then hidden
-        pose = make_transform([0.5 * t, 0.0, 0.0], yaw=0.0)
-        pts = sign_points(sign_g - pose[:3, 3]) if t < 50 else with_intensity(np.zeros((0, 3)))
-        r_mem = with_mem.update(pts, Boxes.empty(), pose, noise=-5.0)
-        r_none = without.update(pts, Boxes.empty(), pose, noise=-5.0)
+    sign_g, cone_x = np.array([60.0, 5.0, 2.0]), np.array([70.0, 75.0, 80.0, 85.0])
+    offset = make_transform([2000.0, -3000.0, 0.0], yaw=0.7)  # somewhere on a large map
+    for t in range(100):  # 10 s: sign and cones seen for 3 s, then hidden for 7 s
+        pose = offset @ make_transform([0.5 * t, 0.0, 0.0], yaw=0.0)
+        seen = t < 30
+        pts = sign_points(sign_g - [0.5 * t, 0, 0]) if seen else with_intensity(np.zeros((0, 3)))
+        det = cones(cone_x - 0.5 * t, 3.0) if seen else Boxes.empty()
+        r_mem = with_mem.update(pts, det, pose, noise=-5.0)
+        r_none = without.update(pts, det, pose, noise=-5.0)
         if t == 10:
             assert {r.kind for r in r_none} == {"lane_closure", "speed_limit"}
     assert r_none == []
     kinds = {r.kind: r for r in r_mem}
     assert set(kinds) == {"lane_closure", "speed_limit"} and all(r.source == "memory" for r in r_mem)
     assert abs(kinds["speed_limit"].value - 30.0) < 3.0
-    assert kinds["lane_closure"].value > 0  # the sign stood on the left
-    assert np.hypot(*(np.array(kinds["lane_closure"].position) - sign_g[:2])) < 3.0
+    assert kinds["lane_closure"].value > 0  # the cones stood on the left
+    sign_global = offset[:2, :2] @ sign_g[:2] + offset[:2, 3]
+    assert np.hypot(*(np.array(kinds["speed_limit"].position) - sign_global)) < 3.0
     with_mem.reset()
     assert with_mem.update(with_intensity(np.zeros((0, 3))), Boxes.empty(), np.eye(4)) == []
 

@@ -209,10 +209,14 @@ class NeuralMemory(nn.Module):
     """
 
     def __init__(self, dim_in: int, key_dim: int = 32, hidden: int = 64, lr: float = 0.5,
-                 momentum: float = 0.5, decay: float = 0.002, project: bool = True):
+                 momentum: float = 0.5, decay: float = 0.002, project: bool = True,
+                 max_grad_norm: float | None = None):
         super().__init__()
         self.key_dim, self.hidden = key_dim, hidden
         self.lr, self.momentum_coef, self.decay = lr, momentum, decay
+        # Per-frame cap on the surprise's norm (as titans-pytorch's max_grad_norm): one very
+        # surprising frame cannot throw the weights into the nonlinear regime.
+        self.max_grad_norm = max_grad_norm
         if project:
             self.to_k = nn.Linear(dim_in, key_dim, bias=False)
             self.to_v = nn.Linear(dim_in, key_dim, bias=False)
@@ -311,6 +315,10 @@ class NeuralMemory(nn.Module):
         """
         c = keys.shape[0]
         grads = self._grads(self.state, keys, values, strength)
+        if self.max_grad_norm is not None:
+            norm = torch.sqrt(sum(g.flatten(1).pow(2).sum(1) for g in grads.values()))  # (c,)
+            factor = (self.max_grad_norm / norm.clamp(min=1e-12)).clamp(max=1.0)
+            grads = {k: g * factor.view(-1, *([1] * (g.dim() - 1))) for k, g in grads.items()}
         eta, alpha, theta = self.momentum_coef, self.decay, self.lr
         steps = torch.arange(c, device=keys.device)
         # S_t = η S_{t-1} − θ u_t  →  S_t = η^t S_0 − θ Σ_{s≤t} η^{t−s} u_s     (t = 1..c)
@@ -367,8 +375,8 @@ class NoiseConfig:
     angular_radius: float = 0.03  # a return is isolated if no other return lies within range × this
     min_radius: float = 0.3  # metres, floor of that radius near the sensor
     max_points: int = 20000  # random subsample for speed
-    midpoint: float = 0.02
-    scale: float = 0.005
+    midpoint: float = 0.0045
+    scale: float = 0.001
     seed: int = 0
 
 

@@ -101,14 +101,26 @@ def draw_case(runs: dict[str, list], moments: list[int], title: str, extent: flo
     return buf.getvalue()
 
 
+def resolve_scene(frames, wanted: str) -> str:
+    """A scene name, or the scene whose description (nuScenes scene table) names ``wanted``."""
+    names = frames.scene_names()
+    if wanted in names:
+        return wanted
+    for rec in frames.nusc.scene:
+        if rec["name"] in names and wanted in rec.get("description", "").replace(".", " ").split():
+            return rec["name"]
+    raise DataError(f"--scene {wanted!r}: no scene of that name or description in the split")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dataroot", help="a long-tail dataroot (ehope simulate --suite longtail)")
     parser.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default v1.0-ehope)")
     parser.add_argument("--split", default="longtail", help="split holding the scene (default longtail)")
     parser.add_argument("--scene", default="occlusion_sign_truck_slow",
-                        help="scene name (default occlusion_sign_truck_slow: a sign hidden by a truck)")
-    parser.add_argument("--times", type=float, nargs=3, default=[0.0, 5.0, 10.0],
-                        help="the three moments in seconds from the scene start (default 0 5 10; clipped to the scene)")
+                        help="scene name, or a scenario named in the scene description (default occlusion_sign_truck_slow: a sign hidden by a truck)")
+    parser.add_argument("--times", type=float, nargs=3, default=[0.0, 5.0, 8.5],
+                        help="the three moments, seconds from the scene start (default 0 5 8.5: in the default scene the "
+                             "sign is seen for 0.5 s, then hidden until 8.8 s)")
     parser.add_argument("--detections", default="noisy-gt", help="'noisy-gt' or a devkit detection result JSON")
     parser.add_argument("--out", default="runs/figure6_memory_case.png", help="output PNG (a JSON of the rules is written beside it)")
     parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
@@ -121,15 +133,14 @@ def run(args: argparse.Namespace) -> int:
     out = check_writable(args.out, args.force)
     out_json = check_writable(Path(out).with_suffix(".json"), args.force)
     frames = NuScenesFrames(args.dataroot, version=args.version, split=args.split, with_annotations=True)
-    if args.scene not in frames.scene_names():
-        raise DataError(f"--scene {args.scene!r} is not in split {args.split} of {args.dataroot}")
+    scene = resolve_scene(frames, args.scene)
     dets = "noisy-gt" if args.detections == "noisy-gt" else load_detection_file(args.detections, frames.nusc)
-    runs = {"with memory (HOPE)": run_case(frames, args.scene, "hope", dets),
-            "memoryless (CenterPoint-style)": run_case(frames, args.scene, "greedy", dets)}
+    runs = {"with memory (HOPE)": run_case(frames, scene, "hope", dets),
+            "memoryless (CenterPoint-style)": run_case(frames, scene, "greedy", dets)}
     seq = next(iter(runs.values()))
     stamps = np.array([(f.timestamp - seq[0][0].timestamp) / 1e6 for f, _ in seq])
     moments = [int(np.argmin(np.abs(stamps - t))) for t in args.times]
-    png = draw_case(runs, moments, f"{args.scene}: sign seen, hidden, no evidence left "
+    png = draw_case(runs, moments, f"{scene} ({args.scene}): sign seen, hidden, no evidence left "
                                    f"({'noisy ground-truth detections' if dets == 'noisy-gt' else args.detections})")
     atomic_write_bytes(out, png)
     summary = {name: [{"t": float(stamps[k]), "rules": [r.to_dict() for r in s[k][1].rules],

@@ -2,12 +2,13 @@
 
 :class:`RuleMonitor` is the perceiver side of the construction-zone case. It looks for
 
-* construction signs: compact clusters of *retroreflective* returns (intensity near the
-  top of the 0-255 scale) standing clear of the ground — a sign face on a post, not a
-  cone or a lane mark — found in the raw points;
-* closure lines: three or more detected barriers / traffic cones within a short stretch.
+* signs: compact clusters of *retroreflective* returns (intensity near the top of the
+  0-255 scale) standing clear of the ground — a sign face on a post, not a cone or a lane
+  mark — found in the raw points: a temporary ``speed_limit``;
+* closure lines: three or more detected barriers / traffic cones within a short stretch:
+  a ``lane_closure``.
 
-Each finding becomes a :class:`Rule` (``lane_closure`` and a temporary ``speed_limit``)
+Each finding becomes a :class:`Rule`
 and is *written into a neural long-term memory* (:class:`ehope.model.memory.NeuralMemory`)
 under a fixed key per rule kind: the value encodes presence, the global position of the
 zone and the rule's value. Every frame the rules are *recalled* from the memory by their
@@ -57,10 +58,11 @@ class RuleConfig:
     cluster_radius: float = 1.0  # metres, single-linkage radius on the ground plane
     closure_min_objects: int = 3  # barriers / cones within closure_stretch make a closure line
     closure_stretch: float = 30.0
-    default_speed_limit: float = 30.0  # km/h: a work-zone sign implies a temporary limit
+    default_speed_limit: float = 30.0  # km/h reported for a seen sign (LiDAR cannot read the number)
     presence_threshold: float = 0.5  # recalled presence above this keeps a rule active
-    write_frames: int = 1  # how many gradient steps per frame a sighting gets
-    pos_scale: float = 100.0  # metres, scale of the stored position
+    write_frames: int = 2  # how many gradient steps per frame a sighting gets
+    pos_scale: float = 100.0  # metres, scale of the stored position (relative to the episode origin)
+    max_grad_norm: float | None = 1.0
     key_dim: int = 32
     hidden: int = 64
     lr: float = 1.0
@@ -128,7 +130,7 @@ class RuleMonitor:
         with torch.random.fork_rng(devices=[]):  # seeded initial weights without touching the global RNG
             torch.manual_seed(config.seed)
             self.memory = NeuralMemory(config.key_dim, config.key_dim, config.hidden, config.lr, config.momentum,
-                                       config.decay, project=False).to(self.device)
+                                       config.decay, project=False, max_grad_norm=config.max_grad_norm).to(self.device)
         self.memory.requires_grad_(False)
         self.gate = ContextualGate().to(self.device)
         self.gate.requires_grad_(False)
@@ -138,12 +140,16 @@ class RuleMonitor:
 
     def reset(self) -> None:
         self.memory.reset()
+        # Positions are stored relative to where the episode began, so the stored values
+        # stay O(1) whatever the map's global offset (large values destabilise the memory).
+        self.origin: np.ndarray | None = None
 
     # value layout: [presence, x / s, y / s, value / 100, side], the rest zero
     def _encode(self, present: bool, xy, value: float, side: float) -> torch.Tensor:
         v = torch.zeros(self.config.key_dim)
         s = self.config.pos_scale
-        v[:5] = torch.tensor([1.0 if present else 0.0, xy[0] / s, xy[1] / s, value / 100.0, side])
+        rel = np.asarray(xy, np.float64) - self.origin
+        v[:5] = torch.tensor([1.0 if present else 0.0, rel[0] / s, rel[1] / s, value / 100.0, side])
         return v.to(self.device)
 
     def _decode(self, v: torch.Tensor) -> tuple[float, tuple[float, float], float, float]:
@@ -152,36 +158,45 @@ class RuleMonitor:
         # Forgetting shrinks the whole readout; dividing by the presence undoes that for the payload.
         p = float(v[0])
         q = v / max(p, 1e-3)
-        return p, (float(q[1] * s), float(q[2] * s)), float(q[3] * 100.0), float(q[4])
+        return p, (float(q[1] * s + self.origin[0]), float(q[2] * s + self.origin[1])), float(q[3] * 100.0), float(q[4])
 
     def observe(self, points: np.ndarray | None, detections, ego_to_global: np.ndarray) -> list[Rule]:
-        """This frame's evidence as rules (global frame), no memory involved."""
+        """This frame's evidence as rules (global frame), no memory involved.
+
+        A sign announces the temporary speed limit (LiDAR cannot read the number: the
+        configured default is reported); a line of barriers / cones is a lane closure, on
+        the side of the ego path where it stands.
+        """
         cfg = self.config
-        anchors = []
-        if points is not None:
-            anchors += list(find_signs(points, cfg)[:, :2])
+        rules = []
+
+        def to_global(xy):
+            g = ego_to_global[:2, :2] @ xy + ego_to_global[:2, 3]
+            return (float(g[0]), float(g[1]))
+
+        signs = find_signs(points, cfg)[:, :2] if points is not None else np.zeros((0, 2))
+        if len(signs):
+            near = signs[np.argmin(np.hypot(signs[:, 0], signs[:, 1]))]
+            rules.append(Rule("speed_limit", cfg.default_speed_limit, to_global(near), "observed"))
         closure = find_closure(detections, cfg)
         if closure is not None:
-            anchors.append(closure)
-        if not anchors:
-            return []
-        ego_xy = np.asarray(anchors)
-        near = ego_xy[np.argmin(np.hypot(ego_xy[:, 0], ego_xy[:, 1]))]
-        glob = ego_to_global[:2, :2] @ near + ego_to_global[:2, 3]
-        side = 1.0 if near[1] >= 0 else -1.0
-        pos = (float(glob[0]), float(glob[1]))
-        return [Rule("lane_closure", side, pos, "observed"), Rule("speed_limit", cfg.default_speed_limit, pos, "observed")]
+            rules.append(Rule("lane_closure", 1.0 if closure[1] >= 0 else -1.0, to_global(closure), "observed"))
+        return rules
 
     def update(self, points: np.ndarray | None, detections, ego_to_global: np.ndarray, noise: float = -10.0) -> list[Rule]:
         """One frame: write what is seen (gated), then report the rules recalled from memory."""
-        seen = self.observe(points, detections, np.asarray(ego_to_global, np.float64))
+        ego_to_global = np.asarray(ego_to_global, np.float64)
+        if self.origin is None:
+            self.origin = ego_to_global[:2, 3].copy()
+        seen = self.observe(points, detections, ego_to_global)
         if not self.use_memory:
             return seen
         cfg = self.config
         if seen:
-            side = seen[0].value
-            keys = self.keys
-            values = torch.stack([self._encode(True, r.position, r.value, side) for r in seen])
+            slot = [RULE_KINDS.index(r.kind) for r in seen]
+            keys = self.keys[slot]
+            values = torch.stack([self._encode(True, r.position, r.value, r.value if r.kind == "lane_closure" else 0.0)
+                                  for r in seen])
             surprise = self.memory.surprise(keys, values)
             gate = self.gate(surprise, ContextualGate.reliability(noise).to(self.device))
             # A sign in plain view is strong evidence: write it even once the memory already
