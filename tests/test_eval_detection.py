@@ -119,3 +119,52 @@ def test_default_attributes_are_valid_for_every_class():
     for name in DETECTION_CLASSES:
         for speed in (0.0, 5.0):
             assert default_attribute(name, speed) in VALID_ATTRIBUTES[name]
+
+
+# --- on the embedded world ---------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def synth_gt(tiny_dataroot):
+    frames = NuScenesFrames(tiny_dataroot, split="synth_val")  # a custom split from splits.json
+    # The devkit drops ground truth with 0 points; a prediction there would be a false positive.
+    dets = {f.sample_token: f.boxes.subset(f.boxes.num_points > 0) for f in frames}
+    attrs = {f.sample_token: [a for a, n in zip(f.meta["attributes"], f.boxes.num_points) if n > 0] for f in frames}
+    return frames, dets, attrs
+
+
+def test_embedded_world_round_trip_scores_one(tiny_dataroot, synth_gt, tmp_path):
+    frames, dets, attrs = synth_gt
+    report = evaluate_detections(tiny_dataroot, "v1.0-ehope", "synth_val", dets, tmp_path / "ev", nusc=frames.nusc,
+                                 attributes=attrs)
+    assert len(report.present_classes) >= 3 and report.num_samples == len(frames)
+    for c in report.present_classes:
+        assert report.per_class_ap[c] == pytest.approx(1.0)
+    assert report.map == pytest.approx(len(report.present_classes) / 10)
+    assert report.map_present == pytest.approx(1.0) and report.tp_errors["vel_err"] < 1.0
+    assert report.lt_classes and report.lt_map == pytest.approx(1.0)
+    assert all(report.per_class_tp[c]["vel_err"] < 1e-6 for c in report.present_classes
+               if c not in ("traffic_cone", "barrier"))
+
+
+def test_embedded_world_shift_halves_ap(tiny_dataroot, synth_gt, tmp_path):
+    frames, dets, attrs = synth_gt
+    shifted = {t: replace(b, center=b.center + [1.5, 0.0, 0.0]) for t, b in dets.items()}
+    report = evaluate_detections(tiny_dataroot, "v1.0-ehope", "synth_val", shifted, tmp_path / "ev",
+                                 nusc=frames.nusc, attributes=attrs)
+    # Matches at 2 m and 4 m only; a few boxes cross the class range when shifted.
+    for c in report.present_classes:
+        assert 0.4 <= report.per_class_ap[c] <= 0.55
+        assert report.per_class_tp[c]["trans_err"] == pytest.approx(1.5, abs=1e-3)
+    assert report.map_present == pytest.approx(0.5, abs=0.05)
+    assert report.lt_map == pytest.approx(np.mean([report.per_class_ap[c] for c in report.lt_classes]))
+    # Dropping every other prediction as well lowers recall and AP further.
+    halved = {t: b.subset(np.arange(len(b)) % 2 == 0) for t, b in shifted.items()}
+    worse = evaluate_detections(tiny_dataroot, "v1.0-ehope", "synth_val", halved, tmp_path / "ev2", nusc=frames.nusc)
+    assert worse.map_present < report.map_present - 0.1
+
+
+def test_custom_split_needs_splits_json_where_the_devkit_reads_it(tmp_path):
+    root = write_mini_layout(tmp_path / "m", scenes=("scene-0061",), keys=2)
+    frames = NuScenesFrames(root, "v1.0-mini")
+    with pytest.raises(DataError, match="DetectionEval reads .*v1.0-mini/splits.json"):
+        evaluate_detections(root, "v1.0-mini", "mine", {}, tmp_path / "ev", nusc=frames.nusc)
