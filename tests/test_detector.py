@@ -229,3 +229,12 @@ def test_losses_stay_finite_under_autocast(frames):
         losses = model.training_loss(collate_frames(frames[:2]))
     assert all(torch.isfinite(v) for v in losses.values())
     assert losses["loss"].dtype == torch.float32
+
+
+def test_lid_routing_on_the_pillar_stem(frames):
+    cfg = small_config("none", "lid")
+    cfg.routing.monitor = {"feature_space": "stem"}
+    model = EnhancedHOPE(cfg)
+    dets = model.predict(frames[:2])
+    assert all(np.isfinite(d.d_hat) for d in dets)
+    assert model.pillars.embed(frames[0].points).shape[1] == cfg.pillars.channels

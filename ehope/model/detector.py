@@ -157,7 +157,10 @@ class EnhancedHOPE(nn.Module):
         nan = np.full(b, math.nan)
         if route is not None:
             if hasattr(route, "gate") and hasattr(route, "index"):  # a RouteDecision
-                return Routing(route.gate.to(dev), route.weights.to(dev), route.index.to(dev), nan, not hard)
+                gate, index = route.gate.to(dev), route.index.to(dev)
+                # A (straight-through) one-hot gate runs only the chosen paths; a soft one mixes all.
+                one_hot = torch.allclose(gate.detach(), F.one_hot(index, NUM_ROUTES).to(gate.dtype), atol=1e-6)
+                return Routing(gate, route.weights.to(dev), index, nan, not one_hot)
             route = torch.as_tensor(route, device=dev)
             if route.is_floating_point() and route.ndim == 2:
                 if route.shape != (b, NUM_ROUTES):
@@ -192,19 +195,19 @@ class EnhancedHOPE(nn.Module):
         return RouteDecision(weights=r.weights, gate=r.gate, index=r.index, fallback=fallback)
 
     # ------------------------------------------------------------------ forward
-    def _run_routed(self, fn, gate: torch.Tensor, index: torch.Tensor, soft: bool, batch_size: int, *args):
-        """Apply ``fn(route, rows, *args)`` per route group (hard) or mix all routes by ``gate`` (soft)."""
+    def _run_routed(self, fn, gate: torch.Tensor, index: torch.Tensor, soft: bool):
+        """Apply ``fn(route, rows)`` per route group (hard) or mix all routes by ``gate`` (soft)."""
         if soft:
             out = None
             for r in range(NUM_ROUTES):
-                y = fn(r, slice(None), *args)
+                y = fn(r, slice(None))
                 w = gate[:, r].reshape(-1, *([1] * (y.ndim - 1))).to(y.dtype)
                 out = y * w if out is None else out + y * w
             return out
         pieces, order = [], []
         for r in torch.unique(index).tolist():
             rows = torch.nonzero(index == r).flatten()
-            y = fn(r, rows, *args)
+            y = fn(r, rows)
             pieces.append(y * gate[rows, r].reshape(-1, *([1] * (y.ndim - 1))).to(y.dtype))
             order.append(rows)
         order = torch.cat(order)
@@ -221,8 +224,7 @@ class EnhancedHOPE(nn.Module):
         if routing.soft:
             feat = self.backbone.forward_mixed(bev, routing.gate)
         else:
-            feat = self._run_routed(lambda r, rows: self.backbone(bev[rows], r), routing.gate, routing.index,
-                                    False, len(points))
+            feat = self._run_routed(lambda r, rows: self.backbone(bev[rows], r), routing.gate, routing.index, False)
         timings["backbone"] = time.perf_counter() - t
         t = time.perf_counter()
         head = self.head(feat)
@@ -231,7 +233,7 @@ class EnhancedHOPE(nn.Module):
         t = time.perf_counter()
         refined = self._run_routed(
             lambda r, rows: self.interaction(agents.features[rows], agents.positions[rows], agents.mask[rows], r),
-            routing.gate, routing.index, routing.soft, len(points))
+            routing.gate, routing.index, routing.soft)
         timings["interaction"] = time.perf_counter() - t
         return ForwardOutput(head, agents, refined, None, pillars, timings)
 
