@@ -54,16 +54,20 @@ def test_ghn_flops_hand_computed():
     f = net.flops(3, 0, members=2)
     assert f["embed"] == (2 * 4 * 4 * 2 + 4 * 2) * 3 == 216
     assert f["qr_init"] == 2 * (32 + 2 + 16) * 3 == 300  # CholeskyQR2: two Cholesky-QR passes
-    assert f["phi"] == 2 * 16 * 2 * 3 == 192
+    # The singleton (the third agent) has no neighbour: it skips the round (Ū = U).
+    assert f["phi"] == 2 * 16 * 2 * 2 == 128
     assert f["group"] == (2 * 4 * 4 + 2 * 4) * 1 == 40  # one non-anchor checked
-    # size 2: m·k = 4 = n → projector form 4n²mk = 256; size 1: m·k = 2 < n → factored 4n(mk)² = 64
-    assert f["message"] == 256 + 64 == 320
-    assert f["scale"] == 16 + 4 == 20
-    assert f["tangent"] == (4 * 4 * 4 + 4 * 2) * 3 == 216
-    assert f["update"] == 2 * 4 * 2 * 3 == 48
-    assert f["retraction"] == 50 * 3 == 150
-    assert f["readout"] == (2 * (32 + 8) + 4 + 16 + 4) * 3 == 312
-    assert f["total"] == 1814
+    # size 2: m·k = 4 = n → projector form 4n²mk = 256 (+ 1/m on the n × n mean: 16)
+    assert f["message"] == 256
+    assert f["scale"] == 16
+    assert f["tangent"] == (4 * 4 * 4 + 4 * 2) * 2 == 144
+    assert f["update"] == 2 * 4 * 2 * 2 == 32
+    assert f["retraction"] == 50 * 2 == 100
+    assert f["readout"] == (32 + 8) * (3 + 3) + (4 + 16 + 4) * 3 == 312
+    assert f["total"] == 216 + 300 + 128 + 40 + 256 + 16 + 144 + 32 + 100 + 312 == 1544
+    # Factored form: k = 1, m = 2 → m·k = 2 < n = 4: 4n(mk)² = 64 per hyperedge.
+    thin = make_interaction("ghn", 4, n=4, routes=((1, 1),), h_max=2, probes=2).flops(4, 0, members=2)
+    assert thin["message"] == 2 * 4 * 4 * 2 * 2 == 128
     # The pairwise variant: every agent sends h_max messages of 4nk² each.
     pair = make_interaction("pairwise", 4, n=4, routes=((1, 2),), h_max=2, probes=2).flops(3, 0)
     assert pair["message"] == 4 * 4 * 2 * 2 * 2 * 3 == 384
@@ -91,17 +95,18 @@ def test_attention_quadratic_ghn_linear():
     assert ghn.flops(2048, 2)["total"] == 2 * ghn.flops(1024, 2)["total"]  # 1024 is a multiple of h_max
 
 
-def _counted(route_k, n, c, p, rounds, agents, tally):
+def _counted(route_k, n, c, p, rounds, agents, tally, final_rows):
+    # Rows that ran a round: the retraction tally is exactly cholesky_qr_flops per row.
     """The matmul part of our tally, i.e. what FlopCounterMode can see (it skips QR,
     Cholesky, triangular solves and elementwise ops)."""
     k = route_k
     group_checked = tally.get("group", 0) // (2 * n * k * k + 2 * k * k)
     return (2 * c * n * k * agents  # embedding (addmm)
             + 2 * 2 * n * k * k * agents  # CholeskyQR2 Gram matrices
-            + 2 * 2 * p * n * k * agents + 2 * p * c * agents  # probes (twice) + read-out linear
+            + 2 * p * n * k * (agents + final_rows) + 2 * p * c * agents  # probes (start, end) + read-out linear
             + 2 * n * k * k * group_checked  # Grassmann tests
             + tally["phi"] + tally["message"]
-            + rounds * (4 * n * k * k + 2 * n * k * k) * agents)  # tangent + retraction Gram
+            + (4 * n * k * k + 2 * n * k * k) * tally.get("retraction", 0) // cholesky_qr_flops(n, k))  # tangent + Gram
 
 
 @pytest.mark.parametrize("edges", ["hyper", "pairwise"])
@@ -118,7 +123,9 @@ def test_ghn_counted_flops_match_flop_counter_mode(edges):
         with counter:
             net(features, positions, mask, route)
         tally = net.last_stats.flops
-        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, 50, tally)
+        sizes = net.last_stats.sizes[0]
+        final_rows = 50 if edges == "hyper" else 50 - sizes.get(1, 0)
+        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, 50, tally, final_rows)
         assert tally["total"] > counter.get_total_flops()  # QR, Cholesky, elementwise on top
 
 

@@ -125,35 +125,33 @@ class GrassmannRound(nn.Module):
     contiguous memory and every product is one batched matmul without copies.
     """
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, tile_rows: int = 256):
         super().__init__()
+        self.tile_rows = tile_rows
         # Start near the identity: φ(U) ≈ UUᵀ, M_e ≈ the members' mean projector.
         self.A = nn.Parameter(torch.eye(n) + torch.randn(n, n) / (8.0 * math.sqrt(n)))
 
     @staticmethod
-    def hyperedge_messages(ut, wt, buckets: list[tuple[int, int]], tally: dict[str, int]) -> torch.Tensor:
-        """(M_e U_i)ᵀ for every agent; rows sorted so that ``buckets`` [(m, E_m)] are
-        contiguous blocks of E_m hyperedges of m members (``Hyperedges.size_sorted``)."""
-        _, k, n = ut.shape
-        pieces, row = [], 0
-        for m, count in buckets:
-            w_e = wt[row : row + m * count].reshape(count, m * k, n)  # W_eᵀ
-            u_e = ut[row : row + m * count].reshape(count, m * k, n)  # U_eᵀ
-            row += m * count
-            flops, form = message_flops(n, k, m, count)
-            if form == "factored":
-                # Y_e = W_e (W_eᵀ U_e) / m; the 1/m goes on the small (mk × mk) Gram.
-                gram = (w_e @ u_e.transpose(1, 2)) / m
-                y_e = gram.transpose(1, 2) @ w_e
-                _add(tally, "scale", count * (m * k) ** 2)
-            else:
-                # Y_e = (W_e W_eᵀ / m) U_e with the n × n projector mean M_e formed once.
-                proj = (w_e.transpose(1, 2) @ w_e) / m
-                y_e = u_e @ proj
-                _add(tally, "scale", count * n * n)
-            _add(tally, "message", flops)
-            pieces.append(y_e.reshape(count * m, k, n))
-        return torch.cat(pieces) if len(pieces) > 1 else pieces[0]
+    def hyperedge_messages(ut, wt, m: int, tally: dict[str, int]) -> torch.Tensor:
+        """(M_e U_i)ᵀ for the members of E hyperedges of m members, stored as consecutive
+        rows (``Hyperedges.size_sorted``): W_e and U_e are free (E, m·k, n) views."""
+        rows, k, n = ut.shape
+        count = rows // m
+        w_e = wt.reshape(count, m * k, n)  # W_eᵀ
+        u_e = ut.reshape(count, m * k, n)  # U_eᵀ
+        flops, form = message_flops(n, k, m, count)
+        if form == "factored":
+            # Y_e = W_e (W_eᵀ U_e) / m; the 1/m goes on the small (mk × mk) Gram.
+            gram = (w_e @ u_e.transpose(1, 2)) / m
+            y_e = gram.transpose(1, 2) @ w_e
+            _add(tally, "scale", count * (m * k) ** 2)
+        else:
+            # Y_e = (W_e W_eᵀ / m) U_e with the n × n projector mean M_e formed once.
+            proj = (w_e.transpose(1, 2) @ w_e) / m
+            y_e = u_e @ proj
+            _add(tally, "scale", count * n * n)
+        _add(tally, "message", flops)
+        return y_e.reshape(rows, k, n)
 
     @staticmethod
     def pairwise_messages(ut, wt, neighbors: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
@@ -169,25 +167,52 @@ class GrassmannRound(nn.Module):
         _add(tally, "scale", width * k * k * n_agents)
         return gram.transpose(1, 2) @ w_nb
 
-    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
-        """``graph``: [(m, E_m)] buckets of the row order (hyperedges) or a neighbour table."""
-        n_agents, k, n = ut.shape
-        wt = ut @ self.A.t()  # W_jᵀ = U_jᵀ A_tᵀ: one (N·k × n) @ (n × n) GEMM
-        _add(tally, "phi", 2 * n * n * k * n_agents)
-        if isinstance(graph, torch.Tensor):
-            yt = self.pairwise_messages(ut, wt, graph, tally)
-        else:
-            yt = self.hyperedge_messages(ut, wt, graph, tally)
+    def _step(self, ut, yt, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
+        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt``."""
+        rows, k, n = ut.shape
         # Ψ = (I − UUᵀ)Y, in rows Ψᵀ = Yᵀ − (YᵀU)Uᵀ; then Ū = U + ηΨ (fused ops, one pass each).
         psi = torch.baddbmm(yt, yt @ ut.transpose(1, 2), ut, alpha=-1.0)
         u_bar = torch.addcmul(ut, psi, eta)
-        _add(tally, "tangent", (4 * n * k * k + n * k) * n_agents)
-        _add(tally, "update", 2 * n * k * n_agents)
+        _add(tally, "tangent", (4 * n * k * k + n * k) * rows)
+        _add(tally, "update", 2 * n * k * rows)
         if retraction == "cholesky":
-            _add(tally, "retraction", cholesky_qr_flops(n, k) * n_agents)
+            _add(tally, "retraction", cholesky_qr_flops(n, k) * rows)
             return cholesky_qr_rows(u_bar)
-        _add(tally, "retraction", householder_qr_flops(n, k) * n_agents)
+        _add(tally, "retraction", householder_qr_flops(n, k) * rows)
         return qr_rows(u_bar)
+
+    def _phi(self, ut, tally: dict[str, int]) -> torch.Tensor:
+        rows, k, n = ut.shape
+        _add(tally, "phi", 2 * n * n * k * rows)
+        return ut @ self.A.t()  # W_jᵀ = U_jᵀ A_tᵀ: one (rows·k × n) @ (n × n) GEMM
+
+    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
+        """One round on all rows ``ut``. ``graph`` is a neighbour table (pairwise) or the
+        [(m, E_m)] blocks of the size-sorted row order (hyperedges); singletons (m = 1) have
+        no neighbour and keep U (Eq. 3 with an empty sum)."""
+        if isinstance(graph, torch.Tensor):
+            if ut.shape[0] == 0:
+                return ut
+            yt = self.pairwise_messages(ut, self._phi(ut, tally), graph, tally)
+            return self._step(ut, yt, eta, retraction, tally)
+        # Every block is independent: run the whole round block by block and concatenate
+        # once, instead of concatenating messages and bases separately.
+        # Blocks are also cut into tiles of about ``tile_rows`` agents (whole hyperedges):
+        # a tile's bases (tile_rows·n·k floats) stay in cache through all the steps of the
+        # round, where a whole-frame pass would stream them from memory a dozen times.
+        pieces, row = [], 0
+        for m, count in graph:
+            if m == 1:
+                pieces.append(ut[row : row + count])
+                row += count
+                continue
+            step = max(1, self.tile_rows // m) * m
+            for start in range(row, row + m * count, step):
+                block = ut[start : min(start + step, row + m * count)]
+                yt = self.hyperedge_messages(block, self._phi(block, tally), m, tally)
+                pieces.append(self._step(block, yt, eta, retraction, tally))
+            row += m * count
+        return torch.cat(pieces) if len(pieces) > 1 else pieces[0]
 
 
 class _AgentEmbedding(nn.Module):
@@ -272,29 +297,44 @@ class GrassmannHypergraphNet(nn.Module):
         # ``current[row]`` is the agent held in ``ut[row]``: each round reorders the rows so
         # that its hyperedges are contiguous, and the read-out undoes the order once.
         current = torch.arange(n_agents, device=features.device)
+        # Eq. 3 with no hyperedge containing i leaves U_i as it is: agents without a
+        # neighbour (singleton groups) skip the round, so the cost follows the interactions.
         neighbors = None
         if c.edges == "pairwise":
             neighbors = radius_neighbors(agents.pos, agents.frame, c.eps_s, c.h_max - 1)
+            current = ((neighbors >= 0).sum(dim=1) > 0).nonzero().squeeze(1)
+            remap = torch.full((n_agents,), -1, dtype=torch.long, device=features.device)
+            remap[current] = torch.arange(current.numel(), device=features.device)
+            # Neighbours of an agent with neighbours have one too (the radius is symmetric).
+            neighbors = torch.where(neighbors >= 0, remap[neighbors.clamp_min(0)], -1)[current]
             # Compute only as many neighbour slots as the densest agent needs.
-            neighbors = neighbors[:, : int((neighbors >= 0).sum(dim=1).max())]
+            neighbors = neighbors[:, : int((neighbors >= 0).sum(dim=1).max()) if current.numel() else 0]
+            ut = ut[current]
         side = c.eps_s / math.sqrt(2.0)
         for t in range(rounds):
             if neighbors is not None:
                 graph = neighbors
-                stats.sizes.append({int(neighbors.shape[1]) + 1: n_agents})
-            else:
-                offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
-                with torch.no_grad():
-                    edges = build_hyperedges(agents.pos[current], agents.frame[current], c.eps_s, c.h_max,
-                                             offset=offset, bases=ut.detach(),
-                                             min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes)
-                _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
-                stats.sizes.append(edges.size_histogram())
-                perm, graph = edges.size_sorted()
-                ut, current = ut[perm], current[perm]
-            ut = self.rounds[t](ut, graph, eta[t], c.retraction, tally)
+                sizes = {1: n_agents - int(current.numel())}  # isolated agents
+                if current.numel():
+                    sizes[int(neighbors.shape[1]) + 1] = int(current.numel())  # computed slots incl. self
+                stats.sizes.append(sizes)
+                ut = self.rounds[t](ut, graph, eta[t], c.retraction, tally)
+                continue
+            offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
+            with torch.no_grad():
+                edges = build_hyperedges(agents.pos[current], agents.frame[current], c.eps_s, c.h_max,
+                                         offset=offset, bases=ut.detach(),
+                                         min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes)
+            _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
+            stats.sizes.append(edges.size_histogram())
+            perm, buckets = edges.size_sorted()
+            ut, current = ut[perm], current[perm]
+            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally)
         r_final = self._probe_energy(ut, tally)
-        r_final = torch.empty_like(r_final).index_copy(0, current, r_final)
+        if neighbors is not None:
+            r_final = r0.index_copy(0, current, r_final)
+        else:
+            r_final = torch.empty_like(r_final).index_copy(0, current, r_final)
         # × n/k: probe energies of a k-subspace are ≈ k/n of the probe's norm; rescaling
         # gives every route an O(1) read-out at initialisation.
         delta = self.readout[route]((r_final - r0) * (c.n / k))
@@ -331,22 +371,28 @@ class GrassmannHypergraphNet(nn.Module):
         if rest:
             hist[rest] = hist.get(rest, 0) + 1
         edges = sum(hist.values())
+        # Singletons (members = 1) have no neighbour and skip the rounds (Ū = U).
+        active = big_n - hist.get(1, 0) if c.edges == "hyper" else (big_n if c.h_max > 1 else 0)
         retraction = cholesky_qr_flops(n, k) if c.retraction == "cholesky" else householder_qr_flops(n, k)
         for _ in range(rounds):
-            _add(tally, "phi", 2 * n * n * k * big_n)
             if c.edges == "hyper":
                 _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))
                 for size, count in hist.items():
-                    flops, form = message_flops(n, k, size, count)
-                    _add(tally, "message", flops)
-                    _add(tally, "scale", count * ((size * k) ** 2 if form == "factored" else n * n))
-            else:
-                _add(tally, "message", 4 * n * c.h_max * k * k * big_n)
-                _add(tally, "scale", c.h_max * k * k * big_n)
-            _add(tally, "tangent", (4 * n * k * k + n * k) * big_n)
-            _add(tally, "update", 2 * n * k * big_n)
-            _add(tally, "retraction", retraction * big_n)
-        _add(tally, "readout", (2 * (2 * c.probes * n * k + 2 * c.probes * k) + 2 * c.probes + 2 * c.probes * c.dim + c.dim) * big_n)
+                    if size > 1:
+                        flops, form = message_flops(n, k, size, count)
+                        _add(tally, "message", flops)
+                        _add(tally, "scale", count * ((size * k) ** 2 if form == "factored" else n * n))
+            elif active:
+                _add(tally, "message", 4 * n * c.h_max * k * k * active)
+                _add(tally, "scale", c.h_max * k * k * active)
+            if active:
+                _add(tally, "phi", 2 * n * n * k * active)
+                _add(tally, "tangent", (4 * n * k * k + n * k) * active)
+                _add(tally, "update", 2 * n * k * active)
+                _add(tally, "retraction", retraction * active)
+        final_probes = big_n if c.edges == "hyper" else active
+        _add(tally, "readout", ((2 * c.probes * n * k + 2 * c.probes * k) * (big_n + final_probes)
+                                + (2 * c.probes + 2 * c.probes * c.dim + c.dim) * big_n))
         return _finish(tally)
 
 

@@ -47,7 +47,9 @@ def cholesky_qr_rows(xt: torch.Tensor) -> torch.Tensor:
     lower, info = torch.linalg.cholesky_ex(gram)
     if bool((info != 0).any()):
         return qr_rows(xt)
-    return torch.linalg.solve_triangular(lower, xt, upper=False, left=True)
+    # Solved as Q = x R⁻¹ on the column view of the same memory: LAPACK wants column-major
+    # operands, so this form needs no transposing copies and returns row-contiguous Qᵀ.
+    return torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False).transpose(-2, -1)
 
 
 def cholesky_qr2_rows(xt: torch.Tensor) -> torch.Tensor:

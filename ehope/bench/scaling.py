@@ -1,0 +1,275 @@
+"""``ehope bench scaling``: agent-interaction latency vs agent count (paper Figure 3, §4.2).
+
+The GHN on each route and the Transformer baseline of equal depth and the same feature
+width, forward only, eval mode, ``torch.no_grad``, at constant agent density (positions
+uniform in a square whose area grows with L). Median latency after warm-up, peak resident
+memory above the process baseline, and FLOPs per agent per round (the GHN's counted from the
+hyperedges of that very input, the Transformer's analytic). Writes ``NAME.csv``,
+``NAME.json`` (ratios and target checks) and ``NAME.png`` (log-log) to ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import platform
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+
+from ehope.io import atomic_write_bytes, atomic_write_json, atomic_write_text, check_writable
+
+DEFAULT_AGENTS = (32, 64, 128, 192, 256, 384, 1024, 4096, 16384)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--agents", type=int, nargs="+", default=list(DEFAULT_AGENTS),
+                        help="agent counts L to measure (default: %(default)s)")
+    parser.add_argument("--routes", type=int, nargs="+", default=[0, 1, 2],
+                        help="GHN routes to measure (0 shallow ℓ=2 k=8, 1 medium ℓ=4 k=16, 2 deep ℓ=6 k=32)")
+    parser.add_argument("--transformer-routes", type=int, nargs="+", default=[2],
+                        help="Transformer depths to measure, by route (default: 2, i.e. 6 blocks = the deep GHN)")
+    parser.add_argument("--qr-route", type=int, nargs="*", default=[2],
+                        help="routes also timed with Householder-QR retraction instead of Cholesky-QR (empty: none)")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts")
+    parser.add_argument("--dim", type=int, default=128, help="agent feature width C for both models")
+    parser.add_argument("--density", type=float, default=0.05,
+                        help="agents per square metre (0.05: L = 384 fills an 88 m square)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed forwards per configuration (median reported)")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed forwards before timing")
+    parser.add_argument("--max-seconds", type=float, default=20.0,
+                        help="stop repeating a configuration after this many seconds (at least one timed run)")
+    parser.add_argument("--transformer-max-agents", type=int, default=None,
+                        help="skip the Transformer above this L (it is O(L²); default: no limit)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for weights, features and positions")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="output folder")
+    parser.add_argument("--name", default="scaling", help="file name stem of the CSV/JSON/PNG outputs")
+    parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+@dataclass
+class Row:
+    model: str  # "ghn", "ghn-qr", "transformer"
+    route: int
+    depth: int  # rounds ℓ (GHN) or blocks (Transformer)
+    k: int  # subspace dimension (0 for the Transformer)
+    agents: int
+    threads: int
+    median_ms: float
+    min_ms: float
+    repeats: int
+    peak_mem_mb: float  # resident-set high-water mark above the pre-run level (NaN if unknown)
+    flops: int  # one forward
+    flops_per_agent_round: float  # flops / (agents · depth)
+    mean_hyperedge: float  # mean members per hyperedge over the rounds (GHN), 0 otherwise
+
+
+def _rss_kb(field: str) -> int | None:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def _reset_peak() -> bool:
+    """Reset the kernel's resident high-water mark (Linux ≥ 4.0); False where unsupported."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _measure(fn, repeats: int, warmup: int, max_seconds: float) -> tuple[list[float], float]:
+    for _ in range(warmup):
+        fn()
+    baseline = _rss_kb("VmRSS")
+    can_peak = _reset_peak() and baseline is not None
+    times: list[float] = []
+    start = time.perf_counter()
+    while len(times) < repeats and (not times or time.perf_counter() - start < max_seconds):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    peak = _rss_kb("VmHWM") if can_peak else None
+    peak_mb = (peak - baseline) / 1024.0 if peak is not None else float("nan")
+    return times, max(peak_mb, 0.0) if peak_mb == peak_mb else peak_mb
+
+
+def _inputs(agents: int, dim: int, density: float, seed: int):
+    g = torch.Generator().manual_seed(seed + agents)
+    side = math.sqrt(agents / density)
+    features = torch.randn(1, agents, dim, generator=g)
+    positions = torch.rand(1, agents, 2, generator=g) * side
+    mask = torch.ones(1, agents, dtype=torch.bool)
+    return features, positions, mask
+
+
+def run_sweep(args) -> list[Row]:
+    from tqdm import tqdm
+
+    from ehope.model.interaction import make_interaction
+
+    torch.manual_seed(args.seed)
+    ghn = make_interaction("ghn", args.dim).eval()
+    ghn_qr = make_interaction("ghn", args.dim, retraction="qr").eval()
+    ghn_qr.load_state_dict(ghn.state_dict())
+    transformer = make_interaction("transformer", args.dim).eval()
+    plan = []
+    for threads in args.threads:
+        for agents in args.agents:
+            plan += [("ghn", ghn, r, threads, agents) for r in args.routes]
+            plan += [("ghn-qr", ghn_qr, r, threads, agents) for r in args.qr_route]
+            if args.transformer_max_agents is None or agents <= args.transformer_max_agents:
+                plan += [("transformer", transformer, r, threads, agents) for r in args.transformer_routes]
+    rows: list[Row] = []
+    old_threads = torch.get_num_threads()
+    try:
+        for name, model, route, threads, agents in tqdm(plan, desc="scaling", disable=args.no_progress):
+            torch.set_num_threads(threads)
+            features, positions, mask = _inputs(agents, args.dim, args.density, args.seed)
+
+            def forward():
+                with torch.no_grad():
+                    model(features, positions, mask, route)
+
+            times, peak = _measure(forward, args.repeats, args.warmup, args.max_seconds)
+            if name == "transformer":
+                depth, k = model.config.depths[route], 0
+                flops, mean_edge = model.flops(agents, route)["total"], 0.0
+            else:
+                depth, k = model.config.routes[route]
+                stats = model.last_stats
+                flops = stats.flops["total"]
+                edges = sum(sum(h.values()) for h in stats.sizes)
+                mean_edge = agents * len(stats.sizes) / edges if edges else 0.0
+            rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times), 1e3 * min(times),
+                            len(times), round(peak, 1), int(flops), flops / (agents * depth), round(mean_edge, 3)))
+    finally:
+        torch.set_num_threads(old_threads)
+    return rows
+
+
+def summarise(rows: list[Row]) -> dict:
+    """Growth ratios, speed-ups of the deep GHN over the equal-depth Transformer, targets."""
+    t = {(r.model, r.route, r.threads, r.agents): r.median_ms for r in rows}
+    out: dict = {"growth": [], "speedup": [], "targets": []}
+    for (model, route, threads) in sorted({(r.model, r.route, r.threads) for r in rows}):
+        for lo, hi in ((192, 384), (4096, 16384)):
+            if (model, route, threads, lo) in t and (model, route, threads, hi) in t:
+                ratio = t[(model, route, threads, hi)] / t[(model, route, threads, lo)]
+                out["growth"].append({"model": model, "route": route, "threads": threads, "from": lo, "to": hi,
+                                      "ratio": round(ratio, 3)})
+                if model == "ghn":
+                    limit = 2.1 if lo == 192 else 4.4
+                    out["targets"].append({"check": f"GHN route {route} t({hi})/t({lo}) ≤ {limit}", "threads": threads,
+                                           "value": round(ratio, 3), "pass": ratio <= limit})
+    for (model, route, threads, agents), ms in sorted(t.items()):
+        if model == "ghn" and ("transformer", route, threads, agents) in t:
+            speed = t[("transformer", route, threads, agents)] / ms
+            out["speedup"].append({"route": route, "threads": threads, "agents": agents, "transformer_over_ghn": round(speed, 3)})
+            if route == 2 and agents >= 1024:
+                need = 5.0 if agents == 16384 else 1.0
+                out["targets"].append({"check": f"deep GHN ≥ {need}× faster than Transformer at L = {agents}",
+                                       "threads": threads, "value": round(speed, 3), "pass": speed >= need})
+            if route == 2 and agents == 384:
+                out["targets"].append({"check": "speed-up at L = 384 (paper: 7.4× on an A100; reported, not a target)",
+                                       "threads": threads, "value": round(speed, 3), "pass": None})
+        if model == "ghn-qr" and ("ghn", route, threads, agents) in t:
+            out.setdefault("retraction", []).append({"route": route, "threads": threads, "agents": agents,
+                                                     "qr_over_cholesky": round(ms / t[("ghn", route, threads, agents)], 3)})
+    return out
+
+
+def plot(rows: list[Row], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.8))
+    colours = {("ghn", 0): "#9ecae1", ("ghn", 1): "#4292c6", ("ghn", 2): "#08519c", ("ghn-qr", 2): "#41ab5d"}
+    for key in sorted({(r.model, r.route, r.threads) for r in rows}):
+        model, route, threads = key
+        sel = sorted((r for r in rows if (r.model, r.route, r.threads) == key), key=lambda r: r.agents)
+        if not sel:
+            continue
+        colour = "#cb181d" if model == "transformer" else colours.get((model, route), "#6baed6")
+        style = "-" if threads == min(r.threads for r in rows) else "--"
+        label = (f"Transformer {sel[0].depth} blocks" if model == "transformer"
+                 else f"{'GHN' if model == 'ghn' else 'GHN (Householder QR)'} ℓ={sel[0].depth} k={sel[0].k}") + f", {threads} thr"
+        xs = [r.agents for r in sel]
+        ax.plot(xs, [r.median_ms for r in sel], style, marker="o", ms=3, color=colour, label=label)
+        if model != "ghn-qr":
+            bx.plot(xs, [r.flops_per_agent_round for r in sel], style, marker="o", ms=3, color=colour, label=label)
+    for a, ylabel in ((ax, "median latency per frame (ms)"), (bx, "FLOPs per agent per round")):
+        a.set_xscale("log")
+        a.set_yscale("log")
+        a.set_xlabel("agents L (constant density)")
+        a.set_ylabel(ylabel)
+        a.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title(title, fontsize=9)
+    bx.set_title("compute per agent: GHN flat (O(L)), attention grows with L (O(L²))", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def run(args: argparse.Namespace) -> int:
+    from ehope.errors import ConfigError
+
+    if min(args.agents) < 1 or args.repeats < 1 or args.density <= 0 or min(args.threads) < 1:
+        raise ConfigError("--agents, --repeats, --threads must be ≥ 1 and --density > 0")
+    if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)):
+        raise ConfigError("routes must be 0, 1 or 2")
+    out = Path(args.out)
+    paths = {ext: out / f"{args.name}.{ext}" for ext in ("csv", "json", "png")}
+    for path in paths.values():
+        check_writable(path, args.force)
+    rows = run_sweep(args)
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(asdict(rows[0]).keys()))
+    writer.writeheader()
+    for row in rows:
+        writer.writerow(asdict(row))
+    atomic_write_text(paths["csv"], buf.getvalue())
+    machine = f"{platform.processor() or platform.machine()}, torch {torch.__version__}, CPU"
+    summary = {"machine": machine, "dim": args.dim, "density": args.density, "repeats": args.repeats,
+               "command": "ehope bench scaling " + " ".join(_argv(args)), **summarise(rows)}
+    atomic_write_json(paths["json"], summary, indent=2)
+    plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
+    print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'peak MB':>8} {'FLOPs/agent/round':>18}")
+    for r in rows:
+        print(f"{r.model:12} {r.route:5d} {r.depth:2d} {r.k:3d} {r.agents:6d} {r.threads:3d} {r.median_ms:10.2f} "
+              f"{r.peak_mem_mb:8.1f} {r.flops_per_agent_round:18.0f}")
+    for target in summary["targets"]:
+        mark = "n/a " if target["pass"] is None else ("PASS" if target["pass"] else "FAIL")
+        print(f"[{mark}] {target['check']} ({target['threads']} thr): {target['value']}")
+    for item in summary.get("retraction", []):
+        print(f"Householder QR / Cholesky-QR GHN latency, route {item['route']}, L={item['agents']}, "
+              f"{item['threads']} thr: {item['qr_over_cholesky']}")
+    print(f"wrote {paths['csv']}, {paths['json']}, {paths['png']}")
+    return 0
+
+
+def _argv(args) -> list[str]:
+    parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes),
+             "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--dim", str(args.dim),
+             "--density", str(args.density), "--name", args.name]
+    if args.transformer_max_agents is not None:
+        parts += ["--transformer-max-agents", str(args.transformer_max_agents)]
+    return parts
