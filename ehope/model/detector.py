@@ -208,7 +208,9 @@ class EnhancedHOPE(nn.Module):
         for r in torch.unique(index).tolist():
             rows = torch.nonzero(index == r).flatten()
             y = fn(r, rows)
-            pieces.append(y * gate[rows, r].reshape(-1, *([1] * (y.ndim - 1))).to(y.dtype))
+            if gate.requires_grad and torch.is_grad_enabled():  # straight-through: value 1, gradient to the router
+                y = y * gate[rows, r].reshape(-1, *([1] * (y.ndim - 1))).to(y.dtype)
+            pieces.append(y)
             order.append(rows)
         order = torch.cat(order)
         out = torch.cat(pieces)
