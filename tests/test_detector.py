@@ -200,9 +200,11 @@ def test_static_and_random_routing_modes(frames):
     static = make_model("none", mode="static_deep")
     assert static.route_of(frames).index.tolist() == [2, 2, 2, 2]
     a, b = make_model("none", mode="random"), make_model("none", mode="random")
-    many = frames * 5
+    many = [dataclasses.replace(frames[i % 4], sample_token=f"t{i}") for i in range(30)]
     ia, ib = a.route_of(many).index.tolist(), b.route_of(many).index.tolist()
     assert ia == ib and len(set(ia)) == 3  # seeded, and every route is drawn
+    assert a.route_of(many[:5]).index.tolist() == ia[:5]  # the same frame keeps its route
+    assert [d.route for d in a.predict(many[:5])] == ia[:5]
 
 
 def test_memory_seam_is_called_in_frame_order(frames):

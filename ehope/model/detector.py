@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import time
+import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -152,6 +153,12 @@ class EnhancedHOPE(nn.Module):
                 self._d_hat_cache[key] = (est.d_hat, est.valid)
         return d_hat, valid
 
+    def _random_route(self, frame: Frame | None) -> int:
+        """Ablation (f): a uniform route, fixed per sample (seed + sample token) so repeated calls agree."""
+        if frame is not None and frame.sample_token:
+            return zlib.crc32(f"{self.config.routing.seed}:{frame.sample_token}".encode()) % NUM_ROUTES
+        return int(torch.randint(NUM_ROUTES, (1,), generator=self._generator))
+
     def _routing(self, frames, points: list[torch.Tensor], route, hard: bool) -> Routing:
         b, dev = len(points), self.device
         nan = np.full(b, math.nan)
@@ -175,7 +182,8 @@ class EnhancedHOPE(nn.Module):
         if mode == "static_deep":
             index = torch.full((b,), NUM_ROUTES - 1, dtype=torch.long, device=dev)
         elif mode == "random":
-            index = torch.randint(NUM_ROUTES, (b,), generator=self._generator).to(dev)
+            index = torch.tensor([self._random_route(frames[i] if frames is not None else None) for i in range(b)],
+                                 dtype=torch.long, device=dev)
         else:
             d_hat, valid = self._estimate_d_hat(frames, points)
             decision = self.router(torch.as_tensor(d_hat, dtype=torch.float32, device=dev),
