@@ -73,3 +73,16 @@ def test_viz_command(mini_root, tmp_path, capsys):
     capsys.readouterr()
     assert main(["viz", str(tmp_path / "missing"), "--scene", "x", "--out", str(tmp_path / "c.png")]) == 2
     assert "dataroot not found" in capsys.readouterr().err
+
+
+def test_viz_argument_errors_exit_2(mini_root, tmp_path, capsys):
+    for extra in (["--scene", "scene-0103", "--index", "abc", "--out", str(tmp_path / "x.png")],
+                  ["--out", str(tmp_path / "x.png")],  # neither --scene nor --sample
+                  ["--scene", "scene-0103", "--sample", "t", "--out", str(tmp_path / "x.png")]):
+        with pytest.raises(SystemExit) as exc:
+            main(["viz", str(mini_root), "--version", "v1.0-mini", *extra])
+        assert exc.value.code == 2
+        assert "error:" in capsys.readouterr().err
+    assert main(["viz", str(mini_root), "--version", "v1.0-mini", "--scene", "scene-0103", "--gif",
+                 "--frames", "0", "--out", str(tmp_path / "x.gif")]) == 2
+    assert "--frames must be at least 1" in capsys.readouterr().err
