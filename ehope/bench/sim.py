@@ -72,7 +72,9 @@ def run(args: argparse.Namespace) -> int:
     # Where the time goes: scene building + ray casting without any writing, per family.
     caster = RayCaster(lidar)
     cast_rows = []
-    for name in names[: len(FAMILIES)] if args.full else names:
+    # With --full, one scenario per family is enough to see the split.
+    firsts = [next(s.name for s in LONGTAIL_SCENARIOS if s.family == fam) for fam in FAMILIES]
+    for name in firsts if args.full else names:
         sc = next(s for s in LONGTAIL_SCENARIOS if s.name == name)
         rng = np.random.default_rng(0)
         t = time.perf_counter()

@@ -193,7 +193,7 @@ URBAN_MIX = {"vehicle.car": 0.7, "vehicle.truck": 0.07, "vehicle.bus.rigid": 0.0
 
 def highway(rng, frames, dt, lanes: int = 3, ego_speed: float = 27.0, density: float = 0.02,
             lane_change: float = 0.25, brake: bool = False, ego_lane: int = 1, trailer_p: float = 0.6,
-            mix: dict | None = None, **_):
+            mix: dict | None = None, breakdown: bool = False, **_):
     b = SceneBuilder(rng, frames, dt)
     ego_lane = min(ego_lane, lanes - 1)
     ego_path = straight(-300.0, lane_y(ego_lane))
@@ -216,9 +216,17 @@ def highway(rng, frames, dt, lanes: int = 3, ego_speed: float = 27.0, density: f
     _traffic_on_lanes(b, lanes, -150 - travel, 250, speeds[::-1], density, mix, lane_change * 0.5, -1, trailer_p)
     half = lanes * LANE_W
     x0, x1 = -150, travel + 250
+    if breakdown:
+        # A broken-down car on the hard shoulder, warning cones behind it, a police car stopped behind.
+        xb = rng.uniform(0.4, 0.8) * travel + 40
+        b.static("vehicle.car", (xb, -half - 1.5), 0.0, parked=True)
+        b.static("vehicle.emergency.police", (xb - 9.0, -half - 1.5), 0.0, parked=False)
+        for k in range(4):
+            b.static("movable_object.trafficcone", (xb - 18.0 - 8.0 * k, -half - 0.3 - 0.5 * k / 3), 0.0)
+        b.static("movable_object.barrier", (xb - 14.0, -half - 1.6), np.pi / 2)
     b.wall_along_x("wall", x0, x1, 0.0, 0.6, 0.9)  # concrete median
-    b.wall_along_x("guardrail", x0, x1, -half - 1.5, 0.3, 0.8)
-    b.wall_along_x("guardrail", x0, x1, half + 1.5, 0.3, 0.8)
+    b.wall_along_x("guardrail", x0, x1, -half - 3.2, 0.3, 0.8)  # beyond a 3 m hard shoulder
+    b.wall_along_x("guardrail", x0, x1, half + 3.2, 0.3, 0.8)
     for x in np.arange(x0, x1, 60.0):
         b.pole(x + rng.uniform(-3, 3), 0.0 + 0.5, 10.0)
     for side in (-1, 1):
@@ -231,7 +239,7 @@ def highway(rng, frames, dt, lanes: int = 3, ego_speed: float = 27.0, density: f
 
 
 def urban(rng, frames, dt, lanes: int = 1, ego_speed: float = 10.0, peds: int = 24, parked: float = 0.6,
-          jaywalkers: int = 1, cyclists: int = 3, bus: bool = True, trees: bool = True, **_):
+          jaywalkers: int = 1, cyclists: int = 3, bus: bool = True, trees: bool = True, roadworks: bool = False, **_):
     b = SceneBuilder(rng, frames, dt)
     road_half = lanes * LANE_W + 2.5  # lanes + a parking lane each side
     walk = 3.5
@@ -259,12 +267,26 @@ def urban(rng, frames, dt, lanes: int = 1, ego_speed: float = 10.0, peds: int = 
     _traffic_on_lanes(b, lanes, -60, travel + 80, [ego_speed * 1.05] * lanes, 0.02, URBAN_MIX, 0.1, 1, 0.2,
                       exclude=lambda x, lane, d: lane == 0 and -20 < x < 40)
     _traffic_on_lanes(b, lanes, -80 - travel, 100, [ego_speed] * lanes, 0.025, URBAN_MIX, 0.1, -1, 0.2)
-    # Parked cars on both curbs.
+    # Small roadworks in a parking lane: barriers round a pit, cones, a worker.
+    works = []
+    if roadworks:
+        side = int(rng.choice([-1, 1]))
+        xw = rng.uniform(20, travel + 40)
+        y = side * (lanes * LANE_W + 1.2)
+        works.append((side, xw))
+        for dx in (-4.0, 4.0):
+            b.static("movable_object.barrier", (xw + dx, y), np.pi / 2)
+        for dx in (-2.0, 0.0, 2.0):
+            b.static("movable_object.barrier", (xw + dx, y + side * 1.1), 0.0)
+        for dx in (-9.0, -7.0, 7.0):
+            b.static("movable_object.trafficcone", (xw + dx, y - side * 0.6), 0.0)
+        b.static("human.pedestrian.construction_worker", (xw + 1.0, y - side * 0.2), rng.uniform(-np.pi, np.pi))
+    # Parked cars on both curbs (not in the roadworks).
     for side in (-1, 1):
         y = side * (lanes * LANE_W + 1.2)
         x = x0 + rng.uniform(0, 8)
         while x < x1:
-            if rng.random() < parked:
+            if rng.random() < parked and not any(sw == side and abs(x - xw_) < 12 for sw, xw_ in works):
                 cat = "vehicle.car" if rng.random() < 0.9 else "vehicle.truck"
                 b.static(cat, (x, y), 0.0 if side < 0 else np.pi, parked=True)
             x += rng.uniform(5.5, 8.0)
@@ -312,7 +334,7 @@ def urban(rng, frames, dt, lanes: int = 1, ego_speed: float = 10.0, peds: int = 
 
 
 def intersection(rng, frames, dt, ego_turn: str = "straight", ego_speed: float = 9.0, red_for: float = 3.5,
-                 cross_density: float = 0.05, peds: int = 30, **_):
+                 cross_density: float = 0.06, peds: int = 45, **_):
     """Two 2-lane-each-way streets crossing at the origin; the ego arrives from -x.
 
     Lane 0 is the inner lane (next to the centre line); left turns leave from it, right
@@ -348,7 +370,7 @@ def intersection(rng, frames, dt, ego_turn: str = "straight", ego_speed: float =
     b.set_ego(ego_path, ego_s)
 
     # Approaches: heading of travel, the light they obey, how many vehicles queue or arrive.
-    approaches = [(0.0, t_green, 2), (np.pi, t_green, 3), (np.pi / 2, -1.0, 0), (-np.pi / 2, -1.0, 0)]
+    approaches = [(0.0, t_green, 3), (np.pi, t_green, 4), (np.pi / 2, -1.0, 0), (-np.pi / 2, -1.0, 0)]
     for heading, t_go, n_queue in approaches:
         main = t_go > 0
         for lane in range(lanes):
@@ -623,8 +645,9 @@ def _longtail() -> tuple[Scenario, ...]:
     add("highway_four_lanes", "highway", "Four lanes each way, mixed traffic.", lanes=4, density=0.025)
     add("highway_two_lanes_bus", "highway", "Two-lane road with coaches and motorcycles.", lanes=2,
         mix={"vehicle.bus.rigid": 0.3, "vehicle.car": 0.5, "vehicle.motorcycle": 0.2})
-    add("highway_emergency_vehicles", "highway", "Police cars and an ambulance in fast traffic.",
-        mix={"vehicle.emergency.police": 0.25, "vehicle.emergency.ambulance": 0.15, "vehicle.car": 0.6})
+    add("highway_emergency_vehicles", "highway", "Police cars, an ambulance, a breakdown on the shoulder.",
+        mix={"vehicle.emergency.police": 0.25, "vehicle.emergency.ambulance": 0.15, "vehicle.car": 0.6},
+        breakdown=True)
     add("highway_slow_jam", "highway", "Slow congested traffic.", ego_speed=8.0, density=0.06, lane_change=0.3)
     # Urban (9)
     add("urban_busy_sidewalks", "urban", "Crowded sidewalks, parked cars both sides.", peds=40)
@@ -632,20 +655,22 @@ def _longtail() -> tuple[Scenario, ...]:
     add("urban_two_jaywalkers", "urban", "Two jaywalkers in succession.", jaywalkers=2)
     add("urban_cyclists", "urban", "Many cyclists and motorcycles in the curb lane.", cyclists=8)
     add("urban_bus_stop", "urban", "A bus stops ahead of the ego.", bus=True, jaywalkers=0)
-    add("urban_two_lane_avenue", "urban", "A wide avenue with two lanes each way.", lanes=2, peds=30)
-    add("urban_quiet_street", "urban", "A quiet residential street.", peds=8, parked=0.3, jaywalkers=0, cyclists=1)
+    add("urban_two_lane_avenue", "urban", "A wide avenue with two lanes each way, roadworks.", lanes=2, peds=30,
+        roadworks=True)
+    add("urban_quiet_street", "urban", "A quiet residential street with small roadworks.", peds=8, parked=0.3,
+        jaywalkers=0, cyclists=1, roadworks=True)
     add("urban_no_trees_canyon", "urban", "Street canyon without trees.", trees=False, peds=20)
     add("urban_fully_parked", "urban", "Every curb spot taken.", parked=0.95, peds=16)
     # Intersection (9)
     add("intersection_straight", "intersection", "Red light, then straight through.", ego_turn="straight")
     add("intersection_left_turn", "intersection", "Unprotected left turn.", ego_turn="left")
     add("intersection_right_turn", "intersection", "Right turn past a crosswalk.", ego_turn="right")
-    add("intersection_busy_crosswalks", "intersection", "Many pedestrians on the crosswalks.", peds=50)
-    add("intersection_dense_cross_traffic", "intersection", "Dense cross traffic.", cross_density=0.09)
+    add("intersection_busy_crosswalks", "intersection", "Many pedestrians on the crosswalks.", peds=70)
+    add("intersection_dense_cross_traffic", "intersection", "Dense cross traffic.", cross_density=0.1)
     add("intersection_long_red", "intersection", "A long red phase.", red_for=6.0)
     add("intersection_short_red", "intersection", "Green shortly after arrival.", red_for=1.5)
-    add("intersection_quiet", "intersection", "A quiet junction.", peds=10, cross_density=0.02)
-    add("intersection_left_busy", "intersection", "Left turn with many pedestrians.", ego_turn="left", peds=45)
+    add("intersection_quiet", "intersection", "A quiet junction.", peds=15, cross_density=0.03)
+    add("intersection_left_busy", "intersection", "Left turn with many pedestrians.", ego_turn="left", peds=65)
     # Construction (8)
     add("construction_left_lane_closed", "construction", "Left lane closed, 40 km/h.", closed_lane=0, limit_kmh=40)
     add("construction_right_lane_closed", "construction", "Right lane closed, 50 km/h.", closed_lane=1, limit_kmh=50)
@@ -694,14 +719,15 @@ def train_scenario(index: int, rng: np.random.Generator) -> Scenario:
     p: dict = {}
     if family == "highway":
         p = dict(lanes=int(rng.integers(2, 5)), ego_speed=float(rng.uniform(18, 30)), density=float(rng.uniform(0.01, 0.04)),
-                 lane_change=float(rng.uniform(0, 0.5)), brake=bool(rng.random() < 0.25), ego_lane=int(rng.integers(0, 3)))
+                 lane_change=float(rng.uniform(0, 0.5)), brake=bool(rng.random() < 0.25), ego_lane=int(rng.integers(0, 3)),
+                 breakdown=bool(rng.random() < 0.3))
     elif family == "urban":
         p = dict(lanes=int(rng.integers(1, 3)), ego_speed=float(rng.uniform(6, 12)), peds=int(rng.integers(6, 40)),
                  parked=float(rng.uniform(0.2, 0.9)), jaywalkers=int(rng.integers(0, 3)), cyclists=int(rng.integers(0, 7)),
-                 bus=bool(rng.random() < 0.5), trees=bool(rng.random() < 0.7))
+                 bus=bool(rng.random() < 0.5), trees=bool(rng.random() < 0.7), roadworks=bool(rng.random() < 0.4))
     elif family == "intersection":
         p = dict(ego_turn=str(rng.choice(["straight", "left", "right"])), red_for=float(rng.uniform(1.0, 6.0)),
-                 cross_density=float(rng.uniform(0.02, 0.09)), peds=int(rng.integers(10, 50)))
+                 cross_density=float(rng.uniform(0.03, 0.1)), peds=int(rng.integers(15, 70)))
     elif family == "construction":
         p = dict(closed_lane=int(rng.integers(0, 2)), limit_kmh=float(rng.choice([30, 40, 50, 60])),
                  ego_speed=float(rng.uniform(12, 22)), zone_length=float(rng.uniform(60, 180)),
