@@ -284,6 +284,14 @@ def test_missing_and_broken_tables(tmp_path):
     (root / "v1.0-mini" / "scene.json").write_text(json.dumps(scenes))
     frames = NuScenesFrames(root, "v1.0-mini")  # the devkit does not check scene → log
     assert len(frames) == 2
+    maps = json.loads((root / "v1.0-mini" / "map.json").read_text())
+    (root / "v1.0-mini" / "map.json").write_text(json.dumps([{k: v for k, v in maps[0].items() if k != "log_tokens"}]))
+    with pytest.raises(DataError, match="could not open .*log_tokens not in map table"):
+        NuScenesFrames(root, "v1.0-mini")
+    (root / "v1.0-mini" / "map.json").write_text("[]")
+    with pytest.raises(DataError, match="unexpected layout: IndexError"):
+        NuScenesFrames(root, "v1.0-mini")
+    (root / "v1.0-mini" / "map.json").write_text(json.dumps(maps))
     rows = json.loads((root / "v1.0-mini" / "sample_annotation.json").read_text())
     rows[0]["instance_token"] = "ghost"
     (root / "v1.0-mini" / "sample_annotation.json").write_text(json.dumps(rows))

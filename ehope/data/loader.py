@@ -69,8 +69,10 @@ def open_nuscenes(dataroot: str | os.PathLike, version: str = "v1.0-ehope", verb
         raise DataError(f"nuScenes dataroot {root} rejected by the devkit: {err}") from None
     except KeyError as err:
         raise DataError(f"nuScenes tables in {table_root} are inconsistent: token {err} is referenced but missing") from None
-    except (TypeError, AttributeError) as err:
-        raise DataError(f"nuScenes tables in {table_root} have an unexpected layout: {err}") from None
+    except (TypeError, AttributeError, IndexError) as err:
+        raise DataError(f"nuScenes tables in {table_root} have an unexpected layout: {type(err).__name__}: {err}") from None
+    except Exception as err:  # the devkit raises bare Exception for e.g. a map table without log_tokens
+        raise DataError(f"nuscenes-devkit could not open {table_root}: {err}") from None
 
 
 def _find_broken_table(table_root: Path) -> str:
