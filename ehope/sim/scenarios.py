@@ -561,7 +561,9 @@ def occlusion(rng, frames, dt, case: str = "parked_car_behind_truck", occluder_s
             b.agents[-1].role = "hidden_target"
         else:
             b.sign(tx, 2 * LANE_W + 1.5, np.pi, "sign-speed-limit", plate=1.0)
-            b.rules.append(RuleZone("speed_limit", 30.0, np.array([tx, 0.0]), np.array([tx + 400.0, 0.0]),
+            # A repeater sign: the limit is already in force where the ego waits, so it must be
+            # remembered while the sign is hidden.
+            b.rules.append(RuleZone("speed_limit", 30.0, np.array([tx - 60.0, 0.0]), np.array([tx + 400.0, 0.0]),
                                     "sign-speed-limit"))
         # The truck's front enters the target's shadow about 1 s in: the shadow on the truck's
         # lane is the target's extent scaled by the ratio of lateral distances from the sensor.
