@@ -303,6 +303,40 @@ def test_occlusion_intervals_from_counts():
     assert (o.hidden_frames, o.duration_s, o.last_visible_sample, o.reappear_sample) == (2, 0.2, "a", "d")
 
 
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(-1, 3), min_size=1, max_size=40))
+def test_occlusion_intervals_are_bounded_runs_of_zeros(col):
+    counts = np.array(col)[:, None]
+    ts = [100_000 * i for i in range(len(col))]
+    out = occlusion_intervals(counts, ts, [str(i) for i in range(len(col))], "s", ["i"], ["car"])
+    hidden = 0
+    for o in out:
+        i, j = ts.index(o.start_timestamp), ts.index(o.reappear_timestamp)
+        assert col[i - 1] >= 1 and col[j] >= 1 and all(c == 0 for c in col[i:j])
+        assert o.hidden_frames == j - i and o.duration_s == pytest.approx(0.1 * (j - i))
+        hidden += j - i
+    # Every bounded run of zeros is found exactly once.
+    s = "".join("v" if c >= 1 else ("0" if c == 0 else "x") for c in col)
+    import re
+    assert len(out) == len(re.findall(r"(?<=v)0+(?=v)", s))
+
+
+def test_hidden_annotations_have_no_points_and_low_visibility(tiny_longtail):
+    from nuscenes import NuScenes
+
+    nusc = NuScenes(version=VERSION, dataroot=str(tiny_longtail), verbose=False)
+    side = load_side_table(tiny_longtail)
+    ev = side.events(5.0)[0]
+    sc = side.scene_of_sample(ev.last_visible_sample)
+    i0 = sc.timestamps.index(ev.start_timestamp)
+    for tok in sc.sample_tokens[i0:i0 + ev.hidden_frames]:
+        ann = next(nusc.get("sample_annotation", a) for a in nusc.get("sample", tok)["anns"]
+                   if nusc.get("sample_annotation", a)["instance_token"] == ev.instance_token)
+        assert ann["num_lidar_pts"] == 0 and ann["visibility_token"] == "1"
+    vis = {a["visibility_token"] for a in nusc.sample_annotation}
+    assert vis <= {"1", "2", "3", "4"} and "4" in vis
+
+
 def test_families_differ_in_agent_counts(tiny_dataroot):
     side = load_side_table(tiny_dataroot)
     per = {sc.family: float((sc.points_matrix() >= 0).sum(1).mean()) for sc in side.scenes}
