@@ -219,7 +219,10 @@ def test_find_peaks_recovers_planted_peaks():
     peaks = find_peaks(logits, 3)
     assert peaks.cells[0, :2].tolist() == [3 * 16 + 4, 10 * 16 + 12]  # (3, 5) is next to a stronger peak
     assert peaks.label[0, :2].tolist() == [0, 5]
-    assert peaks.score[0, 2] < 0.01  # the third slot is filler, below any threshold
+    assert peaks.is_peak[0, :2].all()
+    # One maximum in a 3x3 map: every other cell sees it, so the other slots are filler.
+    single = find_peaks(torch.tensor([[1.0, 2.0, 1.0], [2.0, 5.0, 2.0], [1.0, 2.0, 1.0]]).expand(1, 10, 3, 3), 5)
+    assert single.cells[0, 0] == 4 and single.is_peak[0].tolist() == [True, False, False, False, False]
 
 
 def test_boxes_from_tensors_nms_per_class_and_threshold():

@@ -58,7 +58,7 @@ class AgentEncoder(nn.Module):
         code = code.float()
         tokens = self.embed(torch.cat([feats, code.to(feats.dtype), scores.to(feats.dtype)], dim=-1))
         boxes = decode_codes(code, peaks.cells, self.config)
-        mask = peaks.score >= max(self.config.agents.min_score, 0.0)
+        mask = peaks.is_peak & (peaks.score >= self.config.agents.min_score)
         return Agents(tokens, boxes[..., :2], scores, mask, peaks.cells, code, boxes)
 
 

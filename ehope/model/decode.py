@@ -24,6 +24,7 @@ class Peaks:
     scores: torch.Tensor  # (B, K, num_classes) sigmoid class scores at the cell
     score: torch.Tensor  # (B, K) best class score
     label: torch.Tensor  # (B, K) long
+    is_peak: torch.Tensor  # (B, K) bool; False for filler slots when the map has fewer than K maxima
 
 
 def find_peaks(heatmap_logits: torch.Tensor, k: int) -> Peaks:
@@ -34,10 +35,10 @@ def find_peaks(heatmap_logits: torch.Tensor, k: int) -> Peaks:
     # Non-peaks go below zero so a map with fewer than k peaks still fills k slots (masked later).
     peak_score = torch.where(best == local_max, best, best - 1.0).flatten(1)
     k = min(k, peak_score.shape[1])
-    _, cells = peak_score.topk(k, dim=1)
+    top, cells = peak_score.topk(k, dim=1)
     scores = gather_cells(prob, cells)  # (B, K, C)
     score, label = scores.max(dim=-1)
-    return Peaks(cells, scores, score, label)
+    return Peaks(cells, scores, score, label, top >= 0)
 
 
 def decode_codes(code: torch.Tensor, cells: torch.Tensor, config: EHopeConfig) -> torch.Tensor:
