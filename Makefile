@@ -18,7 +18,8 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ehope demo --out runs/demo
+	# runs/demo is the demo's own output folder: each run refreshes it.
+	$(BIN)/ehope demo --out runs/demo --force
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -p no:cacheprovider tests
