@@ -82,15 +82,20 @@ def frame_from_dataroot(dataroot: str, version: str) -> np.ndarray:
     return best
 
 
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
+def median_ms(fn, repeats: int, warmup: int = 3, clock=time.perf_counter) -> float:
     for _ in range(warmup):
         fn()
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        times.append(time.perf_counter() - t0)
+        times.append(clock() - t0)
     return 1e3 * statistics.median(times)
+
+
+def cpu_ms(fn, repeats: int) -> float:
+    """Median process CPU time: on a shared machine it leaves out the time spent waiting for a core."""
+    return median_ms(fn, repeats, warmup=1, clock=time.process_time)
 
 
 class _Capture(LIDMonitor):
@@ -163,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
         mon = _Capture(cfg)
         est = mon.estimate(pts, stem=stem)
         total = median_ms(lambda: mon.estimate(pts, stem=stem), args.repeats)
+        total_cpu = cpu_ms(lambda: mon.estimate(pts, stem=stem), args.repeats)
         rows = mon.rows
         ours_twonn = TwoNN(discard_fraction=cfg.discard_fraction, device=args.device)
         ours = median_ms(lambda: ours_twonn.fit(rows), args.repeats)
@@ -172,13 +178,13 @@ def run(args: argparse.Namespace) -> int:
         target = 10.0 if name.startswith("xyz") else 15.0
         r = {
             "case": name, "rows": int(rows.shape[0]), "dims": int(rows.shape[1]), "d_hat": est.d_hat,
-            "monitor_ms": round(total, 3), "target_ms": target, "twonn_ms": round(ours, 3), "skdim_ms": round(sk, 3),
+            "monitor_ms": round(total, 3), "monitor_cpu_ms": round(total_cpu, 3), "target_ms": target, "twonn_ms": round(ours, 3), "skdim_ms": round(sk, 3),
             "speedup_vs_skdim": round(sk / ours, 2), "speedup_monitor_vs_skdim": round(sk / total, 2),
             "same_estimate": bool(abs(ours_value - sk_value) < 1e-6), "abs_diff_vs_skdim": float(abs(ours_value - sk_value)),
         }
         results.append(r)
-        print(f"{name:10s} rows {r['rows']:5d}×{r['dims']:<3d} d̂ {est.d_hat:6.3f} | monitor {total:7.2f} ms "
-              f"(target ≤ {target:.0f}) | TwoNN {ours:7.2f} ms vs skdim {sk:8.2f} ms → {sk / ours:5.1f}× "
+        print(f"{name:10s} rows {r['rows']:5d}×{r['dims']:<3d} d̂ {est.d_hat:6.3f} | monitor {total:7.2f} ms wall, "
+              f"{total_cpu:6.2f} ms CPU (target ≤ {target:.0f}) | TwoNN {ours:7.2f} ms vs skdim {sk:8.2f} ms → {sk / ours:5.1f}× "
               f"(monitor incl. features {sk / total:5.1f}×) | same estimate: {r['same_estimate']}")
 
     frame_ms = None

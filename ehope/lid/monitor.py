@@ -36,8 +36,8 @@ class LIDConfig:
     estimator: str = "fit"  # fit: Facco's linear fit (discarding the top ratios); mle: (N−1)/Σ log μ
     discard_fraction: float = 0.1
     voxel_size: float = 0.2  # metres, de-duplication/voxelisation for xyz and xyzt
-    point_budget: int = 8192  # rows kept for xyz/xyzt after voxelisation (KD-tree cost is ~linear)
-    embedding_budget: int = 1536  # rows kept for pillar_rp/stem (brute-force cost is quadratic)
+    point_budget: int = 6144  # rows kept for xyz/xyzt after voxelisation (KD-tree cost is ~linear)
+    embedding_budget: int = 1024  # rows kept for pillar_rp/stem (brute-force cost is quadratic)
     time_speed: float = 10.0  # m/s: time lag (s) × this = the 4th xyzt coordinate in metres
     density_norm: str = "none"  # none | range_strata
     range_bands: tuple[float, ...] = (10.0, 20.0, 30.0, 50.0)  # inner band edges, metres

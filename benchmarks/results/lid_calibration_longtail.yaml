@@ -1,0 +1,49 @@
+lid:
+  feature_space: pillar_rp
+  estimator: fit
+  discard_fraction: 0.1
+  voxel_size: 0.2
+  point_budget: 6144
+  embedding_budget: 1024
+  time_speed: 10.0
+  density_norm: none
+  range_bands:
+  - 10.0
+  - 20.0
+  - 30.0
+  - 50.0
+  max_range: null
+  pillar_size: 0.5
+  pillar_range: 51.2
+  rp_dim: 32
+  rp_seed: 0
+  intensity_scale: 0.00392156862745098
+  seed: 0
+  device: cpu
+router:
+  centers:
+  - 3.9074251251630754
+  - 4.116295237932575
+  - 4.347616004532324
+  beta: 1.0
+  beta_start: 0.5
+  beta_end: 10.0
+  anneal: exp
+thresholds:
+  tau1: 4.011860181547825
+  tau2: 4.23195562123245
+calibration:
+  target_shares:
+  - 0.4
+  - 0.35
+  - 0.25
+  achieved_shares:
+  - 0.4
+  - 0.35
+  - 0.25
+  n_frames: 1000
+  n_invalid: 0
+  dataroot: /tmp/lt20
+  version: v1.0-ehope
+  split: longtail
+  sweeps: 1
