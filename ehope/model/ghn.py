@@ -160,7 +160,7 @@ class GrassmannRound(nn.Module):
         table = torch.cat([torch.arange(n_agents, device=ut.device).unsqueeze(1), neighbors], dim=1)
         valid = table >= 0
         width = table.shape[1]
-        w_nb = wt[table.clamp_min(0)].reshape(n_agents, width * k, n)
+        w_nb = wt.index_select(0, table.clamp_min(0).reshape(-1)).reshape(n_agents, width * k, n)
         weight = (valid.to(ut.dtype) / valid.sum(dim=1, keepdim=True).to(ut.dtype)).repeat_interleave(k, dim=1)
         gram = (w_nb @ ut.transpose(1, 2)) * weight.unsqueeze(-1)  # padded slots weigh 0
         _add(tally, "message", 4 * n * width * k * k * n_agents)
@@ -186,10 +186,11 @@ class GrassmannRound(nn.Module):
         _add(tally, "phi", 2 * n * n * k * rows)
         return ut @ self.A.t()  # W_jᵀ = U_jᵀ A_tᵀ: one (rows·k × n) @ (n × n) GEMM
 
-    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
+    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int], perm: torch.Tensor | None = None) -> torch.Tensor:
         """One round on all rows ``ut``. ``graph`` is a neighbour table (pairwise) or the
-        [(m, E_m)] blocks of the size-sorted row order (hyperedges); singletons (m = 1) have
-        no neighbour and keep U (Eq. 3 with an empty sum)."""
+        [(m, E_m)] blocks of the size-sorted row order ``ut[perm]`` (hyperedges); the output
+        is in that order. Singletons (m = 1) have no neighbour and keep U (Eq. 3 with an
+        empty sum)."""
         if isinstance(graph, torch.Tensor):
             if ut.shape[0] == 0:
                 return ut
@@ -200,15 +201,18 @@ class GrassmannRound(nn.Module):
         # Blocks are also cut into tiles of about ``tile_rows`` agents (whole hyperedges):
         # a tile's bases (tile_rows·n·k floats) stay in cache through all the steps of the
         # round, where a whole-frame pass would stream them from memory a dozen times.
+        if perm is None:
+            perm = torch.arange(ut.shape[0], device=ut.device)
+        # Each tile gathers its own rows, so the reordering costs no extra pass over memory.
         pieces, row = [], 0
         for m, count in graph:
             if m == 1:
-                pieces.append(ut[row : row + count])
+                pieces.append(ut.index_select(0, perm[row : row + count]))
                 row += count
                 continue
             step = max(1, self.tile_rows // m) * m
             for start in range(row, row + m * count, step):
-                block = ut[start : min(start + step, row + m * count)]
+                block = ut.index_select(0, perm[start : min(start + step, row + m * count)])
                 yt = self.hyperedge_messages(block, self._phi(block, tally), m, tally)
                 pieces.append(self._step(block, yt, eta, retraction, tally))
             row += m * count
@@ -238,7 +242,7 @@ class _Flattened:
         b, l, c = features.shape
         self.shape = (b, l, c)
         self.index = mask.reshape(-1).nonzero().squeeze(1)
-        self.x = features.reshape(b * l, c)[self.index]
+        self.x = features.reshape(b * l, c).index_select(0, self.index)
         self.pos = positions.reshape(b * l, 2)[self.index].to(features.dtype)
         self.frame = torch.div(self.index, l, rounding_mode="floor")
         if not bool(torch.isfinite(self.pos).all()):
@@ -309,7 +313,7 @@ class GrassmannHypergraphNet(nn.Module):
             neighbors = torch.where(neighbors >= 0, remap[neighbors.clamp_min(0)], -1)[current]
             # Compute only as many neighbour slots as the densest agent needs.
             neighbors = neighbors[:, : int((neighbors >= 0).sum(dim=1).max()) if current.numel() else 0]
-            ut = ut[current]
+            ut = ut.index_select(0, current)
         side = c.eps_s / math.sqrt(2.0)
         for t in range(rounds):
             if neighbors is not None:
@@ -328,8 +332,8 @@ class GrassmannHypergraphNet(nn.Module):
             _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
             stats.sizes.append(edges.size_histogram())
             perm, buckets = edges.size_sorted()
-            ut, current = ut[perm], current[perm]
-            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally)
+            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm)
+            current = current[perm]
         r_final = self._probe_energy(ut, tally)
         if neighbors is not None:
             r_final = r0.index_copy(0, current, r_final)

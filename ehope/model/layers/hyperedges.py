@@ -147,7 +147,9 @@ def build_hyperedges(
             if rest.numel() == 0:
                 break
             checked += int(rest.numel())
-            overlap = subspace_overlap(bases[anchor[~is_anchor]].transpose(1, 2), bases[rest].transpose(1, 2))
+            anchor_rows = bases.index_select(0, anchor[~is_anchor])
+            rest_rows = bases.index_select(0, rest)
+            overlap = subspace_overlap(anchor_rows.transpose(1, 2), rest_rows.transpose(1, 2))
             join = overlap >= min_overlap
             settled[rest[join]] = True
             # Those who fail form a new group per cell and get a fresh anchor next pass.
