@@ -280,9 +280,11 @@ class _Log:
         self.writer = None
         if not enabled:
             return
-        if resume_step is not None and self.path.exists():
-            # Drop entries written after the checkpoint we resume from: they will be redone.
-            keep = [ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= resume_step]
+        if self.path.exists():
+            # A fresh run starts a fresh log; a resumed one drops the entries written after
+            # its checkpoint (they will be redone).
+            keep = [] if resume_step is None else [
+                ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= resume_step]
             self.path.write_text("".join(k + "\n" for k in keep))
         if tensorboard:
             try:

@@ -181,3 +181,10 @@ def test_bad_config_is_a_clear_error(tmp_path):
         if torch.cuda.is_available():
             raise ConfigError("CUDA present; nothing to check")
         train(_fresh_model(), ToyDataset(), _cfg(tmp_path, device="cuda"), collate_fn=toy_collate)
+
+
+def test_fresh_run_into_same_folder_starts_a_fresh_log(tmp_path):
+    for _ in range(2):
+        train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=3), collate_fn=toy_collate)
+    steps = [json.loads(ln)["step"] for ln in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3]
