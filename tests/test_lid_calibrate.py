@@ -82,6 +82,8 @@ def test_calibration_file_roundtrip_and_no_overwrite(tmp_path, suffix):
     cal = calibrate(_frames(), LIDConfig(feature_space="xyz"), (0.5, 0.25, 0.25), progress=False,
                     source={"dataroot": "x", "split": "y"})
     assert cal.n_frames == 12 and cal.n_invalid == 0 and cal.tau1 < cal.tau2
+    gap = min(np.diff(cal.router.centers))
+    assert math.isclose(cal.router.beta_start * gap, 1.0) and math.isclose(cal.router.beta_end * gap, 20.0)
     path = save_calibration(cal, tmp_path / f"lid{suffix}")
     back = load_calibration(path)
     assert back.lid == cal.lid and back.router == cal.router and back.tau1 == cal.tau1 and back.source["split"] == "y"

@@ -83,6 +83,16 @@ def thresholds_from_shares(d_hat: np.ndarray, shares=(0.4, 0.35, 0.25)) -> tuple
     return tau1, tau2, (2 * tau1 - c2, c2, 2 * tau2 - c2)
 
 
+def router_config_for(centers: tuple[float, float, float]) -> RouterConfig:
+    """Router settings scaled to the d̂ spread: β is in 1/units of d̂, so it must follow the gap.
+
+    With g the smallest gap between centres, β runs from 1/g (a frame halfway between two
+    centres weighs them equally and the third by e^{-1}-ish: soft) to 20/g (near one-hot).
+    """
+    gap = max(min(centers[1] - centers[0], centers[2] - centers[1]), 1e-6)
+    return RouterConfig(centers=centers, beta=1.0 / gap, beta_start=1.0 / gap, beta_end=20.0 / gap)
+
+
 def route_shares(d_hat: np.ndarray, valid: np.ndarray, tau1: float, tau2: float) -> tuple[float, float, float]:
     d = np.asarray(d_hat, dtype=np.float64)
     ok = np.asarray(valid, dtype=bool) & np.isfinite(d)
@@ -119,7 +129,7 @@ def calibrate(frames, config: LIDConfig, shares=(0.4, 0.35, 0.25), progress: boo
     d_hat, valid = estimate_frames(frames, LIDMonitor(config), progress, desc="calibrate")
     tau1, tau2, centers = thresholds_from_shares(d_hat[valid], shares)
     return LIDCalibration(
-        lid=config, router=RouterConfig(centers=centers), tau1=tau1, tau2=tau2,
+        lid=config, router=router_config_for(centers), tau1=tau1, tau2=tau2,
         target_shares=tuple(shares), achieved_shares=route_shares(d_hat, valid, tau1, tau2),
         n_frames=len(frames), n_invalid=int((~valid).sum()), source=dict(source or {}),
     )
