@@ -192,6 +192,11 @@ class RayCaster:
             tg = depth[g]
             refl[g] = ground_reflectivity(self.dx[g] * tg, self.dy[g] * tg)
 
+        # Wet asphalt reflects the pulse away (fewer, darker ground returns); snow cover is bright.
+        if weather.kind in ("rain", "snow") and weather.intensity > 0:
+            g = hit == -1
+            factor = 1 - 0.5 * weather.intensity if weather.kind == "rain" else 1 + 2.0 * weather.intensity
+            refl[g] = np.clip(refl[g] * factor, 0.0, 0.9)
         alpha = weather.extinction()
         keep = (hit != -3) & (depth <= limit) & (depth >= cfg.min_range)
         survive = np.exp(-2 * alpha * depth) if alpha > 0 else 1.0
