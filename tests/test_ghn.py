@@ -255,7 +255,7 @@ def test_overfits_a_small_interaction_task():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.7 * first
+    assert float(loss.detach()) < 0.7 * first
 
 
 def test_all_masked_and_bad_inputs():
@@ -283,3 +283,14 @@ def test_config_validation():
         GHNConfig(retraction="svd")
     with pytest.raises(ConfigError, match="eps_s"):
         GHNConfig(eps_s=0.0)
+
+
+def test_inference_path_equals_training_path():
+    """Without autograd the tiles write into one preallocated output; same numbers."""
+    net = small_ghn()
+    features, positions, mask = scene(l=60, side=20.0)
+    for route in range(3):
+        with_grad = net(features, positions, mask, route)
+        with torch.no_grad():
+            without = net(features, positions, mask, route)
+        assert torch.equal(with_grad.detach(), without)

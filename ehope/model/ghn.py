@@ -167,8 +167,8 @@ class GrassmannRound(nn.Module):
         _add(tally, "scale", width * k * k * n_agents)
         return gram.transpose(1, 2) @ w_nb
 
-    def _step(self, ut, yt, eta, retraction: str, tally: dict[str, int]) -> torch.Tensor:
-        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt``."""
+    def _step(self, ut, yt, eta, retraction: str, tally: dict[str, int], out: torch.Tensor | None = None) -> torch.Tensor:
+        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt`` (into ``out`` if given)."""
         rows, k, n = ut.shape
         # Ψ = (I − UUᵀ)Y, in rows Ψᵀ = Yᵀ − (YᵀU)Uᵀ; then Ū = U + ηΨ (fused ops, one pass each).
         psi = torch.baddbmm(yt, yt @ ut.transpose(1, 2), ut, alpha=-1.0)
@@ -177,9 +177,10 @@ class GrassmannRound(nn.Module):
         _add(tally, "update", 2 * n * k * rows)
         if retraction == "cholesky":
             _add(tally, "retraction", cholesky_qr_flops(n, k) * rows)
-            return cholesky_qr_rows(u_bar)
+            return cholesky_qr_rows(u_bar, out=out)
         _add(tally, "retraction", householder_qr_flops(n, k) * rows)
-        return qr_rows(u_bar)
+        q = qr_rows(u_bar)
+        return q if out is None else out.copy_(q)
 
     def _phi(self, ut, tally: dict[str, int]) -> torch.Tensor:
         rows, k, n = ut.shape
@@ -204,18 +205,26 @@ class GrassmannRound(nn.Module):
         if perm is None:
             perm = torch.arange(ut.shape[0], device=ut.device)
         # Each tile gathers its own rows, so the reordering costs no extra pass over memory.
+        # Without autograd, tiles write straight into the output (no concatenation pass).
+        out = None if torch.is_grad_enabled() else torch.empty_like(ut)
         pieces, row = [], 0
         for m, count in graph:
             if m == 1:
-                pieces.append(ut.index_select(0, perm[row : row + count]))
+                if out is None:
+                    pieces.append(ut.index_select(0, perm[row : row + count]))
+                else:
+                    torch.index_select(ut, 0, perm[row : row + count], out=out[row : row + count])
                 row += count
                 continue
             step = max(1, self.tile_rows // m) * m
             for start in range(row, row + m * count, step):
-                block = ut.index_select(0, perm[start : min(start + step, row + m * count)])
+                stop = min(start + step, row + m * count)
+                block = ut.index_select(0, perm[start:stop])
                 yt = self.hyperedge_messages(block, self._phi(block, tally), m, tally)
-                pieces.append(self._step(block, yt, eta, retraction, tally))
+                pieces.append(self._step(block, yt, eta, retraction, tally, out=None if out is None else out[start:stop]))
             row += m * count
+        if out is not None:
+            return out
         return torch.cat(pieces) if len(pieces) > 1 else pieces[0]
 
 
@@ -278,7 +287,7 @@ class GrassmannHypergraphNet(nn.Module):
         p, n = self.probes.shape
         k = ut.shape[1]
         _add(tally, "readout", (2 * p * n * k + 2 * p * k) * ut.shape[0])
-        return (ut @ self.probes.t()).square().sum(dim=1)
+        return torch.linalg.vector_norm(ut @ self.probes.t(), dim=1).square()
 
     def forward(self, features: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, route: int) -> torch.Tensor:
         c = self.config

@@ -40,15 +40,21 @@ def qr_rows(xt: torch.Tensor) -> torch.Tensor:
     return qr_retraction(xt.transpose(-2, -1)).transpose(-2, -1)
 
 
-def cholesky_qr_rows(xt: torch.Tensor) -> torch.Tensor:
+def cholesky_qr_rows(xt: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """``cholesky_qr`` for bases stored as rows: xt = xᵀ (..., k, n) → Qᵀ = L⁻¹xᵀ, where
-    xᵀx = LLᵀ (L = Rᵀ lower, positive diagonal)."""
+    xᵀx = LLᵀ (L = Rᵀ lower, positive diagonal). ``out`` (row-contiguous, no autograd)
+    receives the result in place, e.g. a slice of a preallocated output."""
     gram = xt @ xt.transpose(-2, -1)
     lower, info = torch.linalg.cholesky_ex(gram)
     if bool((info != 0).any()):
-        return qr_rows(xt)
+        q = qr_rows(xt)
+        return q if out is None else out.copy_(q)
     # Solved as Q = x R⁻¹ on the column view of the same memory: LAPACK wants column-major
     # operands, so this form needs no transposing copies and returns row-contiguous Qᵀ.
+    if out is not None:
+        torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False,
+                                      out=out.transpose(-2, -1))
+        return out
     return torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False).transpose(-2, -1)
 
 
@@ -73,7 +79,7 @@ def subspace_overlap(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     (d_p = ‖UUᵀ − VVᵀ‖_F / √(2k)).
     """
     k = u.shape[-1]
-    return (u.transpose(-2, -1) @ v).square().sum(dim=(-2, -1)) / k
+    return torch.linalg.matrix_norm(u.transpose(-2, -1) @ v).square() / k
 
 
 def projection_distance(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

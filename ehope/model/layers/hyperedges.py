@@ -150,7 +150,7 @@ def build_hyperedges(
             anchor_rows = bases.index_select(0, anchor[~is_anchor])
             rest_rows = bases.index_select(0, rest)
             overlap = subspace_overlap(anchor_rows.transpose(1, 2), rest_rows.transpose(1, 2))
-            join = overlap >= min_overlap
+            join = overlap >= min_overlap - 1e-6  # rounding: k = n gives overlap 1 − O(ε)
             settled[rest[join]] = True
             # Those who fail form a new group per cell and get a fresh anchor next pass.
             group[rest[~join]] += num_groups
