@@ -101,10 +101,12 @@ def test_calibration_file_roundtrip_and_no_overwrite(tmp_path, suffix):
 
 @pytest.fixture(scope="module")
 def mini_longtail(tmp_path_factory):
-    """Highway, intersection and construction scenes, 2 frames each, a coarse sensor."""
+    """Highway, intersection, construction and weather scenes, 4 frames each, a coarse sensor."""
     sim = pytest.importorskip("ehope.sim")
     root = tmp_path_factory.mktemp("lid_longtail")
-    sim.generate_dataset(root, "longtail", scenes=27, frames=2, seed=0, progress=False,
+    scenarios = ("highway_light_traffic", "intersection_straight", "construction_left_lane_closed",
+                 "weather_light_rain_highway")
+    sim.generate_dataset(root, "longtail", frames=4, seed=0, progress=False, scenarios=scenarios,
                          lidar=sim.LidarConfig(beams=8, azimuth_steps=360))
     return root
 
@@ -114,7 +116,7 @@ def test_commands_end_to_end(mini_longtail, tmp_path, capsys):
     args = [str(mini_longtail), "--split", "longtail", "--sweeps", "2", "--no-progress"]
     assert main(["calibrate", *args, "--out", str(out), "--target-shares", "0.4,0.35,0.25"]) == 0
     cal = load_calibration(out)
-    assert cal.n_frames == 54 and cal.tau1 < cal.tau2
+    assert cal.n_frames == 16 and cal.tau1 < cal.tau2
     assert main(["calibrate", *args, "--out", str(out)]) == 2  # exists, no --force
     assert "already exists" in capsys.readouterr().err
     lid_out = tmp_path / "lid"
@@ -123,8 +125,8 @@ def test_commands_end_to_end(mini_longtail, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "AUROC" in text and "best LID signal" in text
     csv_rows = (lid_out / "frames.csv").read_text().splitlines()
-    assert len(csv_rows) == 55 and csv_rows[0].startswith("sample_token,scene_name,frame_index,family")
-    assert {"highway", "intersection", "construction"} <= {r.split(",")[3] for r in csv_rows[1:]}
+    assert len(csv_rows) == 17 and csv_rows[0].startswith("sample_token,scene_name,frame_index,family")
+    assert {"highway", "intersection", "construction", "weather"} == {r.split(",")[3] for r in csv_rows[1:]}
     assert (lid_out / "families.png").stat().st_size > 1000
     sep = (lid_out / "separation.csv").read_text().splitlines()
     assert len(sep) == 1 + 7 + 4 and any(r.startswith("d_stem,lid,") for r in sep)
