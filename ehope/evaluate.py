@@ -128,10 +128,14 @@ def reset_model_episode(model) -> None:
 
 @torch.no_grad()
 def run_inference(model, frames, route: int | None = None, trackers: dict | None = None, warmup: int = 3,
-                  progress: bool = True, max_frames: int | None = None) -> InferenceRun:
-    """Run ``model`` frame by frame over ``frames`` (a ``NuScenesFrames``), scene by scene."""
+                  progress: bool = True, max_frames: int | None = None, scenes: list[str] | None = None) -> InferenceRun:
+    """Run ``model`` frame by frame over ``frames`` (a ``NuScenesFrames``), scene by scene.
+
+    ``scenes`` restricts the run to those scenes (a shard of a parallel evaluation).
+    """
     trackers = trackers or {}
-    order = [i for name in frames.scene_names() for i in frames.frames_of_scene(name)]
+    names = frames.scene_names() if scenes is None else [n for n in frames.scene_names() if n in set(scenes)]
+    order = [i for name in names for i in frames.frames_of_scene(name)]
     if max_frames is not None:
         order = order[:max_frames]
     bar = None
@@ -267,6 +271,37 @@ class EvalOptions:
     sweeps: int | None = None  # None: what the checkpoint was trained with
     force: bool = False
     progress: bool = True
+    workers: int = 1  # CPU processes, each running whole scenes with 1 thread (latency then shares the CPU)
+
+
+def _shard_worker(opts: EvalOptions, scenes: list[str]) -> InferenceRun:
+    """One process of a parallel evaluation: its own model, data and trackers, whole scenes."""
+    from ehope.data import NuScenesFrames
+
+    torch.set_num_threads(1)
+    model, _, meta = load_model(opts.checkpoint, opts.config, opts.device, opts.routing)
+    frames = NuScenesFrames(opts.dataroot, version=opts.version, split=opts.split,
+                            sweeps=opts.sweeps or data_sweeps(meta), with_annotations=False)
+    return run_inference(model, frames, opts.route, make_trackers(opts.trackers, opts.device), opts.warmup,
+                         progress=False, scenes=scenes)
+
+
+def _parallel_inference(opts: EvalOptions, scene_names: list[str]) -> InferenceRun:
+    """Scenes dealt round-robin to ``opts.workers`` processes; results merged in scene order."""
+    import multiprocessing as mp
+
+    shards = [scene_names[i::opts.workers] for i in range(opts.workers)]
+    with mp.get_context("spawn").Pool(opts.workers) as pool:
+        parts = pool.starmap(_shard_worker, [(opts, shard) for shard in shards if shard])
+    order = {name: k for k, name in enumerate(scene_names)}
+    records = sorted((r for p in parts for r in p.records), key=lambda r: (order[r.scene_name], r.frame_index))
+    merged = InferenceRun({}, records, {name: {} for name in opts.trackers}, {name: [] for name in opts.trackers})
+    for p in parts:
+        merged.detections.update(p.detections)
+        for name in opts.trackers:
+            merged.tracks[name].update(p.tracks[name])
+            merged.tracker_time_s[name].extend(p.tracker_time_s[name])
+    return merged
 
 
 def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dict:
@@ -283,8 +318,11 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
     frames = NuScenesFrames(opts.dataroot, version=opts.version, split=opts.split, sweeps=sweeps, with_annotations=True)
     if len(frames) == 0:
         raise DataError(f"split {opts.split!r} of {opts.dataroot} has no frames")
-    trackers = make_trackers(opts.trackers, opts.device)
-    run = run_inference(model, frames, opts.route, trackers, opts.warmup, opts.progress, opts.max_frames)
+    if opts.workers > 1 and opts.max_frames is None and opts.device == "cpu":
+        run = _parallel_inference(opts, frames.scene_names())
+    else:
+        trackers = make_trackers(opts.trackers, opts.device)
+        run = run_inference(model, frames, opts.route, trackers, opts.warmup, opts.progress, opts.max_frames)
 
     detections = run.detections
     if opts.max_frames is not None:
@@ -319,7 +357,8 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         "frames": len(run.records),
         "sweeps": sweeps,
         "device": str(opts.device),
-        "threads": torch.get_num_threads(),
+        "threads": 1 if opts.workers > 1 else torch.get_num_threads(),
+        "workers": opts.workers,
         "cpu": platform.processor() or platform.machine(),
         "torch": torch.__version__,
         "trained_step": meta.step if meta is not None else None,
@@ -373,7 +412,8 @@ def format_metrics(m: dict) -> str:
     det = m["detection"]
     lines = [
         f"{m['config_name']} ({m['interaction']}, routing {m['routing_mode']}, memory {'on' if m['memory'] else 'off'}) "
-        f"on {m['split']}: {m['frames']} frames; {m['device']}, {m['threads']} thread(s)",
+        f"on {m['split']}: {m['frames']} frames; {m['device']}, {m['threads']} thread(s)"
+        + (f" x {m['workers']} processes" if m.get("workers", 1) > 1 else ""),
         f"mAP {_f(m['map'], 1, 100)}  NDS {_f(m['nds'], 1, 100)}  LT-mAP {_f(m['lt_map'], 1, 100)}  "
         f"(present classes: mAP {_f(det.get('map_present'), 1, 100)}, NDS {_f(det.get('nds_present'), 1, 100)})",
         f"GFLOPs/frame (mean) {_f(m['gflops_per_frame_mean'], 2)}  latency median {_f(m['latency_ms_median'], 1)} ms",
@@ -422,6 +462,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=3, help="frames excluded from latency medians (default: %(default)s)")
     p.add_argument("--max-frames", type=int, default=None, help="run only the first N frames (others count as empty predictions)")
     p.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps per frame (default: as trained)")
+    p.add_argument("--workers", type=int, default=1, help="CPU processes sharing the scenes, 1 thread each (latency medians then share the CPU; default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
 
@@ -432,7 +473,7 @@ def options_from_args(args) -> EvalOptions:
         checkpoint=args.checkpoint, config=args.config, dataroot=args.dataroot, version=args.version, split=args.split,
         out=args.out, device=args.device, threads=args.threads, route=args.route, routing=args.routing,
         trackers=trackers, warmup=args.warmup, max_frames=args.max_frames, sweeps=args.sweeps, force=args.force,
-        progress=not args.no_progress,
+        progress=not args.no_progress, workers=args.workers,
     )
 
 

@@ -161,3 +161,18 @@ def test_reproduce_quick_two_rows(tmp_path):
         from ehope.reproduce import parse_rows
 
         parse_rows("adaptive,bogus")
+
+
+def test_parallel_eval_equals_serial(world, checkpoint, tmp_path):
+    """Scenes dealt to 2 processes give the same detections, routes and tracks as one process."""
+    from ehope.evaluate import EvalOptions, evaluate
+
+    kw = dict(checkpoint=str(checkpoint), dataroot=str(world[0]), split="synth_train", trackers=("hope",),
+              progress=False)
+    one = evaluate(EvalOptions(out=str(tmp_path / "one"), **kw))
+    two = evaluate(EvalOptions(out=str(tmp_path / "two"), workers=2, **kw))
+    assert len({f["scene_name"] for f in one["per_frame"]}) == 2
+    key = lambda m: [(f["sample_token"], f["route"], f["num_detections"]) for f in m["per_frame"]]  # noqa: E731
+    assert key(one) == key(two)
+    assert one["map"] == two["map"] and one["nds"] == two["nds"]
+    assert one["occlusion"] == two["occlusion"] and two["workers"] == 2
