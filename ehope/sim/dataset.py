@@ -29,9 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ehope.data.side_table import (
-    OcclusionInterval, Rule, SceneSide, SideTable, occlusion_intervals, write_side_table,
-)
+from ehope.data.side_table import Rule, SceneSide, SideTable, occlusion_intervals, write_side_table
 from ehope.errors import ConfigError
 from ehope.geometry import yaw_to_quaternion
 from ehope.io import OutputExistsError, atomic_write_bytes, atomic_write_json, check_writable, read_json

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ehope.sim.world import (
-    AgentTrack, Path, RuleZone, SceneSpec, Structure, boxes_overlap, build_path, drive,
-    sample_size, static_track, track_on_path, trailer_behind,
+    AgentTrack, Path, RuleZone, SceneSpec, Structure, boxes_overlap, build_path, drive, static_track,
+    track_on_path, trailer_behind,
 )
 
 FAMILIES: tuple[str, ...] = ("highway", "urban", "intersection", "construction", "weather", "occlusion")
@@ -60,8 +60,8 @@ class SceneBuilder:
                 if any(boxes_overlap(m, o) for o in others):
                     return False
         base = len(self.agents)
-        for j, m in enumerate(members):
-            if m.attached_to == -2:  # placeholder: attach to the first member
+        for m in members:
+            if m.attached_to == -2:  # a trailer in the group: hitched to the group's first member
                 m.attached_to = base
             self.agents.append(m)
         return True
