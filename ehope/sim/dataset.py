@@ -246,7 +246,6 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
     ego_g, ego_gyaw = _to_global(theta, offset, spec.ego_xy, spec.ego_yaw)
     agent_g = [_to_global(theta, offset, a.xy, a.yaw) for a in spec.agents]
     attrs = [a.attributes(dt) for a in spec.agents]
-    vel = [np.gradient(g[0], dt, axis=0) if spec.frames > 1 else np.zeros((1, 2)) for g in agent_g]
     inst_tok = [token(suite, seed, plan.name, "instance", k) for k in range(len(spec.agents))]
     cat_of = [a.category for a in spec.agents]
 

@@ -200,8 +200,6 @@ class RayCaster:
         alpha = weather.extinction()
         keep = (hit != -3) & (depth <= limit) & (depth >= cfg.min_range)
         survive = np.exp(-2 * alpha * depth) if alpha > 0 else 1.0
-        # Weak, far returns fall under the detection threshold first: the survival of a
-        # return falls with range and with low reflectivity.
         lamb = np.where(refl > 0.9, 0.85 + 0.15 * cos_inc, 0.25 + 0.75 * cos_inc)
         # A return is lost when the pulse is scattered on the way (extinction), at random
         # (drop-outs), or when a dark surface far away returns too little light.

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# nuScenes categories we emit, with (w, l, h) mean size, size jitter (fraction),
-# LiDAR reflectivity and whether the class has a motion attribute family.
+# nuScenes categories we emit: (w, l, h) mean size in metres, size jitter (a fraction,
+# 1 sigma per axis) and LiDAR reflectivity (construction workers' vests and cones are bright).
 CATEGORY_SPECS: dict[str, tuple[tuple[float, float, float], float, float]] = {
     "vehicle.car": ((1.9, 4.6, 1.7), 0.08, 0.45),
     "vehicle.emergency.police": ((2.0, 5.0, 1.6), 0.03, 0.6),
@@ -149,13 +149,13 @@ class AgentTrack:
     role: str = ""  # scenario role, e.g. "occluder", "hidden_target", "lead"
     attached_to: int = -1  # a trailer's tractor (index into the scene's agents)
 
-    def speed(self, dt: float) -> np.ndarray:
-        v = np.gradient(self.xy, dt, axis=0) if len(self.xy) > 1 else np.zeros_like(self.xy)
-        return v
+    def velocity(self, dt: float) -> np.ndarray:
+        """(T, 2) velocity in m/s by central differences."""
+        return np.gradient(self.xy, dt, axis=0) if len(self.xy) > 1 else np.zeros_like(self.xy)
 
     def attributes(self, dt: float) -> list[str]:
         """The nuScenes attribute name per frame ('' for cones and barriers)."""
-        speed = np.hypot(*self.speed(dt).T)
+        speed = np.hypot(*self.velocity(dt).T)
         moving = speed > 0.3
         cat = self.category
         if cat.startswith("human.pedestrian"):
