@@ -399,3 +399,5 @@ def test_cli_simulate(tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert main(args + ["--force"]) == 0
     assert main(["simulate", "--out", str(tmp_path / "x"), "--frames", "1"]) == 2
+    assert main(["simulate", "--out", str(tmp_path / "y"), "--scenario", "no_such_scenario"]) == 2
+    assert "no_such_scenario" in capsys.readouterr().err

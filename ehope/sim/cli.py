@@ -14,6 +14,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "train: randomised scenes from the same families (splits synth_train/synth_val)")
     parser.add_argument("--scenes", type=int, default=None,
                         help="number of scenes (longtail: the first N scenarios, default 50; train: default 60)")
+    parser.add_argument("--scenario", action="append", default=None, metavar="NAME",
+                        help="long-tail scenario to render by name (repeatable; e.g. occlusion_car_behind_bus); "
+                             "instead of --scenes")
     parser.add_argument("--frames", type=int, default=100, help="frames per scene at 10 Hz (default 100)")
     parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same bytes")
     parser.add_argument("--out", required=True, help="dataroot folder to write (nuScenes layout, version v1.0-ehope)")
@@ -29,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     lidar = LidarConfig(beams=args.beams, azimuth_steps=args.azimuth_steps, max_range=args.range)
     start = time.perf_counter()
     out = generate_dataset(args.out, args.suite, scenes=args.scenes, frames=args.frames, seed=args.seed,
-                           force=args.force, lidar=lidar, progress=not args.no_progress)
+                           force=args.force, lidar=lidar, progress=not args.no_progress, scenarios=args.scenario)
     print(f"wrote {out} (suite {args.suite}, {time.perf_counter() - start:.1f} s); "
           f"load with NuScenes(version='v1.0-ehope', dataroot='{out}')")
     return 0
