@@ -14,6 +14,7 @@ import csv
 import io
 import json
 import math
+import os
 import platform
 import statistics
 import time
@@ -240,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
     paths = {ext: out / f"{args.name}.{ext}" for ext in ("csv", "json", "png")}
     for path in paths.values():
         check_writable(path, args.force)
+    load_before = _load()
     rows = run_sweep(args)
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=list(asdict(rows[0]).keys()))
@@ -248,7 +250,8 @@ def run(args: argparse.Namespace) -> int:
         writer.writerow(asdict(row))
     atomic_write_text(paths["csv"], buf.getvalue())
     machine = f"{platform.processor() or platform.machine()}, torch {torch.__version__}, CPU"
-    summary = {"machine": machine, "dim": args.dim, "density": args.density, "repeats": args.repeats,
+    summary = {"machine": machine, "cpus": os.cpu_count(), "load_average_before_after": [load_before, _load()],
+               "dim": args.dim, "density": args.density, "repeats": args.repeats,
                "command": "ehope bench scaling " + " ".join(_argv(args)), **summarise(rows)}
     atomic_write_json(paths["json"], summary, indent=2)
     plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
@@ -266,10 +269,20 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load() -> float | None:
+    """1-minute load average: a shared CPU makes every figure here noisy; record how busy."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
+
+
 def _argv(args) -> list[str]:
     parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes),
              "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--dim", str(args.dim),
-             "--density", str(args.density), "--name", args.name]
+             "--density", str(args.density), "--max-seconds", str(args.max_seconds), "--name", args.name]
+    if not args.qr_route:
+        parts += ["--qr-route"]
     if args.transformer_max_agents is not None:
         parts += ["--transformer-max-agents", str(args.transformer_max_agents)]
     return parts
