@@ -193,3 +193,29 @@ def test_low_reliability_keeps_rules_out_of_memory():
     for t in range(30):
         mon.update(sign_points([20.0, 5.0, 2.0]), Boxes.empty(), np.eye(4), noise=8.0)
     assert mon.update(with_intensity(np.zeros((0, 3))), Boxes.empty(), np.eye(4), noise=8.0) == []
+
+
+def test_hope_reidentifies_a_car_that_kept_pace_behind_a_bus():
+    # The car closes at -3 m/s, vanishes behind a bus that paces the ego, then (unseen)
+    # matches the ego's speed: the constant-velocity guess ends 18 m off, the occluder
+    # hypothesis ("it kept its place behind the bus") finds it again.
+    hope, kalman = HOPETracker(), KalmanTracker()
+    ids = {"hope": [], "kalman": []}
+    rel = np.array([31.0, -7.0])
+    for t in range(100):
+        ts = 0.1 * t
+        pose = make_transform([10.0 * ts, 0.0, 0.0], yaw=0.0)
+        if t < 20:
+            rel = rel + [-0.3, 0.0]
+        bus = Boxes([[15.0, -4.5, 1.6]], [[2.5, 12.0, 3.2]], [0.0], [CLASS_INDEX["bus"]], [[10.0, 0.0]], [0.9])
+        hidden = 20 <= t < 80
+        cars = Boxes.empty() if hidden else Boxes([[rel[0], rel[1], 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR],
+                                                  [[10.0 - (3.0 if t < 20 else 0.0), 0.0]], [0.9])
+        det = Boxes(np.r_[bus.center, cars.center], np.r_[bus.size, cars.size], np.r_[bus.yaw, cars.yaw],
+                    np.r_[bus.label, cars.label], np.r_[bus.velocity, cars.velocity], np.r_[bus.score, cars.score])
+        for name, tr in (("hope", hope), ("kalman", kalman)):
+            out = tr.update(det, pose, ts)
+            car = (out.boxes.label == CAR) & ~out.held
+            ids[name].append(int(out.boxes.track_id[car][0]) if car.any() else None)
+    assert ids["hope"][19] is not None and ids["hope"][19] == ids["hope"][80]
+    assert ids["kalman"][19] != ids["kalman"][80]

@@ -115,6 +115,31 @@ def rss_stream(num_agents: int, config: MemoryConfig, frames: int, device, progr
             "trace": samples}
 
 
+def noise_by_weather(dataroot: str, version: str = "v1.0-ehope", split: str = "longtail", every: int = 10) -> list[dict]:
+    """Isolated-return share and Eq. 4 reliability per scene, with the side table's weather label.
+
+    The check behind ``NoiseConfig``'s calibration: r_t must fall in rain / fog / snow.
+    """
+    from ehope.data import NuScenesFrames
+    from ehope.data.side_table import load_side_table
+    from ehope.model.memory import ContextualGate, isolated_share, sensor_noise
+
+    side = load_side_table(dataroot)
+    frames = NuScenesFrames(dataroot, version=version, split=split, with_annotations=False)
+    rows = []
+    for name in frames.scene_names():
+        idx = frames.frames_of_scene(name)[::every]
+        sc = side.scene_of_sample(frames.ref(idx[0]).sample_token)
+        pts = [frames[i].points for i in idx]
+        share = [isolated_share(p) for p in pts]
+        rel = [float(ContextualGate.reliability(sensor_noise(p))) for p in pts]
+        rows.append({"scene": name, "scenario": sc.scenario, "weather": sc.weather,
+                     "sim_noise_level": float(np.mean([side.noise_at(frames.ref(i).sample_token) for i in idx])),
+                     "isolated_share": float(np.mean(share)), "reliability": float(np.mean(rel)),
+                     "reliability_min": float(np.min(rel)), "reliability_max": float(np.max(rel))})
+    return rows
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--agents", type=int, nargs="+", default=[64, 384], help="agent counts L to time (default 64 384)")
     parser.add_argument("--frames", type=int, default=100, help="timed frames per L after the buffer is full (default 100)")
@@ -124,6 +149,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--out", default="benchmarks/results/memory.json", help="result JSON (a CSV is written beside it)")
+    parser.add_argument("--noise-dataroot", default=None,
+                        help="also report the isolated-return share and reliability r_t per scene of this long-tail dataroot")
     parser.add_argument("--force", action="store_true", help="overwrite existing results")
 
 
@@ -148,6 +175,16 @@ def run(args: argparse.Namespace) -> int:
               f"{s['rss_after_warmup_mib']:.1f}, end {s['rss_end_mib']:.1f}, max {s['rss_max_mib']:.1f} "
               f"(growth after warm-up {s['growth_after_warmup_mib']:+.1f} MiB; {s['tracks_end']} live tracks)")
         result["rss"] = s
+    if args.noise_dataroot:
+        rows_n = noise_by_weather(args.noise_dataroot)
+        by = {}
+        for r in rows_n:
+            by.setdefault(r["weather"], []).append(r)
+        for w, rs in sorted(by.items()):
+            print(f"weather {w:6s} scenes {len(rs):2d}  isolated share {np.mean([r['isolated_share'] for r in rs]):.4f}  "
+                  f"r_t mean {np.mean([r['reliability'] for r in rs]):.3f} "
+                  f"[{min(r['reliability_min'] for r in rs):.3f}, {max(r['reliability_max'] for r in rs):.3f}]")
+        result["noise"] = rows_n
     atomic_write_text(out, json.dumps(result, indent=2))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))

@@ -105,7 +105,7 @@ def find_signs(points: np.ndarray, config: RuleConfig) -> np.ndarray:
 
 
 def find_closure(detections, config: RuleConfig) -> np.ndarray | None:
-    """Ego-frame (x, y) of the nearest end of a barrier/cone line, or None."""
+    """Ego-frame (x, y) of the barriers/cones of the nearest closure line (K, 2), or None."""
     if detections is None or len(detections) == 0:
         return None
     kinds = (CLASS_INDEX["barrier"], CLASS_INDEX["traffic_cone"])
@@ -114,8 +114,7 @@ def find_closure(detections, config: RuleConfig) -> np.ndarray | None:
         return None
     for idx in _clusters(xy, config.closure_stretch / 2):
         if len(idx) >= config.closure_min_objects:
-            group = xy[idx]
-            return group[np.argmin(np.hypot(group[:, 0], group[:, 1]))]
+            return xy[idx]
     return None
 
 
@@ -178,9 +177,11 @@ class RuleMonitor:
         if len(signs):
             near = signs[np.argmin(np.hypot(signs[:, 0], signs[:, 1]))]
             rules.append(Rule("speed_limit", cfg.default_speed_limit, to_global(near), "observed"))
-        closure = find_closure(detections, cfg)
-        if closure is not None:
-            rules.append(Rule("lane_closure", 1.0 if closure[1] >= 0 else -1.0, to_global(closure), "observed"))
+        line = find_closure(detections, cfg)
+        if line is not None:
+            near = line[np.argmin(np.hypot(line[:, 0], line[:, 1]))]
+            side = 1.0 if np.median(line[:, 1]) >= 0 else -1.0  # where the line stands, not its nearest cone
+            rules.append(Rule("lane_closure", side, to_global(near), "observed"))
         return rules
 
     def update(self, points: np.ndarray | None, detections, ego_to_global: np.ndarray, noise: float = -10.0) -> list[Rule]:

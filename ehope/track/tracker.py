@@ -17,6 +17,11 @@ Three trackers share one interface and one motion model so the comparison is fai
     object may be hidden. If rays pass *through* its predicted box to hit things behind
     it (visible free space) for a few frames, the object is gone and the track ends. A
     larger max age alone cannot tell "hidden" from "gone"; this test can;
+  - a held track that the constant-velocity prediction carries out of every shadow is
+    moved back to the nearest one (an unseen object must be behind something);
+  - when a track is lost, the observed track in front of it (its occluder) is noted;
+    re-identification also tries "it kept its place relative to the occluder" (a car
+    behind a bus that keeps pace with the ego), besides the constant-velocity prediction;
   - held tracks are re-identified in a second association stage whose gate grows with
     the time held (the motion prediction gets less certain) and whose cost adds a shape
     term and an *LTM recall* term: a Titans :class:`NeuralMemory` is written, through the
@@ -109,6 +114,9 @@ class TrackerConfig:
     shape_weight: float = 0.5
     memory_weight: float = 0.5
     free_space_frames: int = 3  # frames of visible free space that end a held track
+    shadow_bin: float = np.deg2rad(0.5)  # azimuth resolution of the shadow map
+    shadow_search: float = np.deg2rad(15.0)  # how far a held track may be moved to stay hidden
+    shadow_velocity_gain: float = 0.5
     sensor_xyz: tuple[float, float, float] = (0.94, 0.0, 1.84)  # LiDAR in the ego frame
     code_dim: int = 32
 
@@ -128,6 +136,8 @@ class Track:
     held: bool = False
     free_frames: int = 0
     descriptor: np.ndarray | None = None
+    occluder: int = -1  # id of the track that hid this one when it was lost (HOPE)
+    occluder_offset: np.ndarray | None = None  # global offset from that occluder at that moment
 
 
 class _Tracker:
@@ -175,6 +185,7 @@ class _Tracker:
         t.last_seen = now
         t.held = False
         t.free_frames = 0
+        t.occluder, t.occluder_offset = -1, None
 
     def _birth(self, det: Boxes, j: int, now: float) -> Track:
         vel = det.velocity[j]
@@ -340,6 +351,18 @@ class HOPETracker(_Tracker):
         labels = np.array([t.label for t in tracks])
         gate = np.minimum(_DIST[labels] + cfg.gate_growth * t_held, np.maximum(cfg.gate_max, _DIST[labels]))
         d, valid = self._distance_cost(tracks, det, idx, gate)
+        # Second motion hypothesis: the object kept its place relative to what hid it (a car
+        # behind a bus that keeps pace). Re-identification accepts either hypothesis.
+        by_id = {t.id: t for t in self.tracks}
+        for i, t in enumerate(tracks):
+            occ = by_id.get(t.occluder)
+            if occ is None or t.occluder_offset is None:
+                continue
+            alt = occ.state[:2] + t.occluder_offset
+            d_alt = np.linalg.norm(det.center[idx, :2] - alt, axis=-1)
+            same = det.label[idx] == t.label
+            d[i] = np.minimum(d[i], d_alt)
+            valid[i] = same & (d[i] <= gate[i])
         sizes = np.array([t.size for t in tracks])
         shape = np.abs(np.log(np.clip(sizes[:, None], 0.05, None) / np.clip(det.size[idx][None], 0.05, None))).sum(-1)
         with torch.no_grad():
@@ -348,6 +371,75 @@ class HOPETracker(_Tracker):
             sim = (codes @ recalled.T).cpu().numpy()
         cost = d / gate[:, None] + cfg.shape_weight * shape + cfg.memory_weight * (1 - sim)
         return cost, valid
+
+    def _remember_occluder(self, t: Track, observed: list[Track], ego_to_global) -> None:
+        """The observed track nearer the sensor whose silhouette covers ``t`` (if any)."""
+        sx, sy, _ = self.config.sensor_xyz
+        inv = invert_transform(ego_to_global)
+
+        def polar(track):
+            c = inv[:2, :2] @ track.state[:2] + inv[:2, 3] - (sx, sy)
+            r = float(np.hypot(*c))
+            return r, float(np.arctan2(c[1], c[0])), float(np.arctan2(max(track.size[0], track.size[1]) / 2, max(r, 1e-3)))
+
+        r_h, a_h, w_h = polar(t)
+        best, best_gap = None, np.inf
+        for o in observed:
+            r_o, a_o, w_o = polar(o)
+            gap = abs(float(wrap_angle(a_o - a_h)))
+            if r_o < r_h and gap < w_o + w_h and gap < best_gap:
+                best, best_gap = o, gap
+        t.occluder = -1 if best is None else best.id
+        t.occluder_offset = None if best is None else t.state[:2] - best.state[:2]
+
+    def _keep_in_shadow(self, tracks: list[Track], ego_to_global, points, dt: float) -> None:
+        """Move held tracks that drifted out of every shadow back into the nearest one.
+
+        An object that is not detected and has no returns is hidden, so it lies behind
+        something. When the constant-velocity prediction carries a held track into a
+        sector where the sensor sees past it, the track is rotated about the sensor (same
+        range) to the nearest azimuth where returns stop in front of it, within
+        ``shadow_search`` radians, and its velocity is nudged by that shift: a car hidden
+        behind a bus that keeps pace with the ego follows the bus's shadow.
+        """
+        cfg = self.config
+        if points is None or len(points) == 0 or not tracks or dt <= 0:
+            return
+        sx, sy, _ = cfg.sensor_xyz
+        xyz = np.asarray(points, np.float64)[:, :3]
+        band = (xyz[:, 2] > 0.3) & (xyz[:, 2] < 2.5)
+        rel = xyz[band, :2] - (sx, sy)
+        bins = int(round(2 * np.pi / cfg.shadow_bin))
+        b = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / cfg.shadow_bin).astype(int) % bins
+        first = np.full(bins, np.inf)
+        np.minimum.at(first, b, np.hypot(rel[:, 0], rel[:, 1]))  # nearest return per azimuth bin
+        inv = invert_transform(ego_to_global)
+        for t in tracks:
+            c = inv[:2, :2] @ t.state[:2] + inv[:2, 3] - (sx, sy)
+            r = float(np.hypot(*c))
+            if r < 1.0:
+                continue
+            az = np.arctan2(c[1], c[0])
+            half = max(1, int(np.arctan2(max(t.size[0], t.size[1]) / 2, r) / cfg.shadow_bin))
+            near = r - max(t.size[0], t.size[1]) / 2 - 0.3
+
+            def hidden(center_bin):
+                idx = np.arange(center_bin - half, center_bin + half + 1) % bins
+                return np.mean(first[idx] < near) >= 0.5
+
+            k0 = int((az + np.pi) / cfg.shadow_bin) % bins
+            if hidden(k0):
+                continue
+            steps = int(cfg.shadow_search / cfg.shadow_bin)
+            shift = next((d for m in range(1, steps + 1) for d in (m, -m) if hidden(k0 + d)), None)
+            if shift is None:
+                continue
+            new_az = az + shift * cfg.shadow_bin
+            new_ego = np.array([sx + r * np.cos(new_az), sy + r * np.sin(new_az)])
+            new_global = ego_to_global[:2, :2] @ new_ego + ego_to_global[:2, 3]
+            step = new_global - t.state[:2]
+            t.state[:2] = new_global
+            t.state[2:] += cfg.shadow_velocity_gain * step / dt
 
     def _visible_empty(self, tracks: list[Track], ego_to_global, points) -> np.ndarray:
         """Per track: do rays pass through its predicted box (free space) with no return inside?"""
@@ -411,6 +503,7 @@ class HOPETracker(_Tracker):
         matched_ids = {t.id for t in matched}
         survivors = []
         lost = [t for t in self.tracks if t.id not in matched_ids]
+        self._keep_in_shadow([t for t in lost if t.hits >= cfg.confirm_hits], ego_to_global, points, dt)
         empty = self._visible_empty([t for t in lost if t.hits >= cfg.confirm_hits], ego_to_global, points)
         empty_of = dict(zip([t.id for t in lost if t.hits >= cfg.confirm_hits], empty))
         ego_xy = ego_to_global[:2, 3]
@@ -423,6 +516,8 @@ class HOPETracker(_Tracker):
                 if missing <= cfg.max_age + 1e-6:
                     survivors.append(t)
                 continue
+            if not t.held:
+                self._remember_occluder(t, matched, ego_to_global)
             t.held = True
             t.free_frames = t.free_frames + 1 if empty_of.get(t.id, False) else 0
             far = np.hypot(*(t.state[:2] - ego_xy)) > cfg.hold_range
