@@ -88,6 +88,19 @@ def test_xyzt_uses_time_lag_as_a_fourth_axis():
     assert xyzt.valid and xyzt.d_hat != xyz.d_hat
 
 
+@pytest.mark.parametrize("space", ["xyz", "pillar_rp"])
+def test_stacked_sweeps_do_not_change_single_sweep_spaces(space):
+    pts = lidar_like(seed=4)
+    older = pts.copy()
+    older[:, 1] += 0.7
+    older[:, 4] = 0.1
+    mon = LIDMonitor(LIDConfig(feature_space=space))
+    assert mon.estimate(np.concatenate([pts, older])).d_hat == mon.estimate(pts).d_hat
+    assert mon.estimate(torch.from_numpy(pts)).d_hat == mon.estimate(pts).d_hat  # tensors accepted
+    allsweeps = LIDMonitor(LIDConfig(feature_space=space, newest_sweep_only=False))
+    assert allsweeps.estimate(np.concatenate([pts, older])).d_hat != mon.estimate(pts).d_hat
+
+
 def test_pillar_rp_descriptor_is_fixed_and_order_invariant():
     pts = lidar_like(seed=2)
     w = F.random_projection_weights(9, 16, seed=0)

@@ -39,6 +39,7 @@ class LIDConfig:
     point_budget: int = 6144  # rows kept for xyz/xyzt after voxelisation (KD-tree cost is ~linear)
     embedding_budget: int = 1024  # rows kept for pillar_rp/stem (brute-force cost is quadratic)
     time_speed: float = 10.0  # m/s: time lag (s) × this = the 4th xyzt coordinate in metres
+    newest_sweep_only: bool = True  # xyz/pillar_rp: use only the newest sweep of a stacked cloud (xyzt uses all)
     density_norm: str = "none"  # none | range_strata
     range_bands: tuple[float, ...] = (10.0, 20.0, 30.0, 50.0)  # inner band edges, metres
     max_range: float | None = None  # drop points beyond this horizontal range (None: keep all)
@@ -136,6 +137,8 @@ class LIDMonitor:
         c = self.config
         space = "stem" if stem is not None else c.feature_space
         notes: list[str] = []
+        if isinstance(points, torch.Tensor):
+            points = points.detach().cpu().numpy()
         points = np.asarray(points)
         if points.ndim != 2 or points.shape[1] < (5 if space == "xyzt" else 3):
             need = "5 columns (x, y, z, intensity, time lag)" if space == "xyzt" else "at least 3 columns"
@@ -150,6 +153,12 @@ class LIDMonitor:
                 points = points[finite]
             if space == "pillar_rp" and points.shape[1] < 4:
                 points = np.concatenate([points[:, :3], np.zeros((len(points), 1))], axis=1)
+            if c.newest_sweep_only and space != "xyzt" and points.shape[1] >= 5 and len(points):
+                # d̂ must not depend on how many sweeps the loader stacked, or thresholds
+                # calibrated with one setting would be wrong under another.
+                lag = points[:, 4]
+                if np.isfinite(lag).any():
+                    points = points[lag <= np.nanmin(lag) + 1e-3]
             if c.max_range is not None:
                 points = points[np.hypot(points[:, 0], points[:, 1]) <= c.max_range]
         rng = np.random.default_rng(c.seed)
