@@ -282,12 +282,14 @@ class GrassmannHypergraphNet(nn.Module):
         self.readout = nn.ModuleList(nn.Linear(c.probes, c.dim, bias=False) for _ in c.routes)
         self.last_stats: InteractionStats | None = None
 
-    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
-        """r_p = ‖U_iᵀq_p‖²: how much of probe p lies in the agent's subspace."""
+    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int], tile: int = 256) -> torch.Tensor:
+        """r_p = ‖U_iᵀq_p‖²: how much of probe p lies in the agent's subspace. Computed in
+        tiles: the (tile, k, P) projections stay in cache instead of an (N, k, P) tensor."""
         p, n = self.probes.shape
         k = ut.shape[1]
         _add(tally, "readout", (2 * p * n * k + 2 * p * k) * ut.shape[0])
-        return torch.linalg.vector_norm(ut @ self.probes.t(), dim=1).square()
+        out = [(chunk @ self.probes.t()).square().sum(dim=1) for chunk in ut.split(tile)]
+        return torch.cat(out) if len(out) > 1 else (out[0] if out else ut.new_zeros(0, p))
 
     def forward(self, features: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, route: int) -> torch.Tensor:
         c = self.config

@@ -90,6 +90,17 @@ def _sort_by(groups: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
     return order[torch.argsort(groups[order], stable=True)]
 
 
+def _tiled_overlap(bases: torch.Tensor, first: torch.Tensor, second: torch.Tensor, tile: int = 256) -> torch.Tensor:
+    """subspace_overlap of row-stored bases[first[i]] and bases[second[i]], gathered a
+    cache-sized tile at a time (the gathered copies never travel to main memory)."""
+    out = []
+    for start in range(0, first.numel(), tile):
+        a = bases.index_select(0, first[start : start + tile]).transpose(1, 2)
+        b = bases.index_select(0, second[start : start + tile]).transpose(1, 2)
+        out.append(subspace_overlap(a, b))
+    return torch.cat(out) if out else bases.new_zeros(0)
+
+
 def build_hyperedges(
     positions: torch.Tensor,
     batch: torch.Tensor,
@@ -147,9 +158,7 @@ def build_hyperedges(
             if rest.numel() == 0:
                 break
             checked += int(rest.numel())
-            anchor_rows = bases.index_select(0, anchor[~is_anchor])
-            rest_rows = bases.index_select(0, rest)
-            overlap = subspace_overlap(anchor_rows.transpose(1, 2), rest_rows.transpose(1, 2))
+            overlap = _tiled_overlap(bases, anchor[~is_anchor], rest)
             join = overlap >= min_overlap - 1e-6  # rounding: k = n gives overlap 1 − O(ε)
             settled[rest[join]] = True
             # Those who fail form a new group per cell and get a fresh anchor next pass.
