@@ -131,4 +131,9 @@ def test_commands_end_to_end(mini_longtail, tmp_path, capsys):
     sep = (lid_out / "separation.csv").read_text().splitlines()
     assert len(sep) == 1 + 7 + 4 and any(r.startswith("d_stem,lid,") for r in sep)
     assert main(["lid", *args, "--out", str(lid_out)]) == 2  # non-empty output folder, no --force
+    assert main(["lid", *args, "--out", str(lid_out), "--force", "--spaces", "pillar_rp", "--stride", "2"]) == 0
+    assert len((lid_out / "frames.csv").read_text().splitlines()) == 9
+    assert [r.split(",")[0] for r in (lid_out / "separation.csv").read_text().splitlines()[1:3]] == \
+        ["d_pillar_rp", "d_pillar_rp_dn"]
+    assert main(["lid", *args, "--out", str(lid_out), "--force", "--spaces", "rgb"]) == 2
     assert main(["calibrate", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c.yaml")]) == 2

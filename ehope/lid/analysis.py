@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import rankdata, spearmanr
 
-from ehope.errors import DataError
+from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_bytes, atomic_write_text, check_writable
 from ehope.lid.calibrate import add_lid_options, key_sweep, load_calibration, open_frames, thresholds_from_shares, parse_shares
 from ehope.lid.features import occupied_pillars
@@ -96,7 +96,8 @@ class Separation:
     n_invalid: int
 
 
-def measure_frames(frames, families: dict[str, str], progress: bool = True, seed: int = 0, stem_fn=None) -> list[dict]:
+def measure_frames(frames, families: dict[str, str], progress: bool = True, seed: int = 0, stem_fn=None,
+                   spaces: tuple[str, ...] = SPACES) -> list[dict]:
     """One record per frame: family, baselines and d̂ in every space × density setting.
 
     ``stem_fn`` (points → (P, C) embeddings, e.g. a detector's ``pillars.embed``) adds a
@@ -104,7 +105,7 @@ def measure_frames(frames, families: dict[str, str], progress: bool = True, seed
     """
     from tqdm import tqdm
 
-    monitors = {(s, n): LIDMonitor(LIDConfig(feature_space=s, density_norm=n)) for s in SPACES for n in NORMS}
+    monitors = {(s, n): LIDMonitor(LIDConfig(feature_space=s, density_norm=n)) for s in spaces for n in NORMS}
     stem_monitor = LIDMonitor(LIDConfig(feature_space="stem"))
     rng = np.random.default_rng(seed)
     rows = []
@@ -132,9 +133,7 @@ def separation_table(rows: list[dict], simple=SIMPLE_FAMILIES, complex_=COMPLEX_
     scene = np.array([r.get("scene_name", str(i)) for i, r in enumerate(rows)])
     is_pos, is_neg = np.isin(fam, complex_), np.isin(fam, simple)
     points = np.array([r["n_points"] for r in rows], float)
-    signals = [(column(s, n), "lid") for s in SPACES for n in NORMS]
-    if rows and "d_stem" in rows[0]:
-        signals.append(("d_stem", "lid"))
+    signals = [(k, "lid") for k in (rows[0] if rows else {}) if k.startswith("d_")]
     signals += [("n_points", "baseline"), ("occupied_pillars", "baseline"), ("n_agents", "baseline"),
                 ("random", "baseline")]
     table = []
@@ -181,10 +180,11 @@ def draw_families(rows: list[dict], thresholds: dict[str, tuple[float, float]], 
 
     present = [f for f in FAMILY_ORDER if any(r["family"] == f for r in rows)]
     present += sorted({r["family"] for r in rows} - set(present))
-    fig, axes = plt.subplots(1, len(SPACES), figsize=(4.2 * len(SPACES), 3.8), squeeze=False)
+    spaces = [s for s in SPACES if rows and column(s, norm) in rows[0]]
+    fig, axes = plt.subplots(1, max(1, len(spaces)), figsize=(4.2 * max(1, len(spaces)), 3.8), squeeze=False)
     colours = {"highway": "#4c9be8", "urban": "#7fbf7f", "intersection": "#f2a541", "construction": "#e8704c",
                "weather": "#9a7fd1", "occlusion": "#999999"}
-    for ax, space in zip(axes[0], SPACES):
+    for ax, space in zip(axes[0], spaces):
         col = column(space, norm)
         means, errs = [], []
         for f in present:
@@ -222,19 +222,24 @@ def frames_csv(rows: list[dict]) -> str:
     return buf.getvalue()
 
 
-def stem_embedder(config_path: str, checkpoint: str | None):
-    """points → the detector's pillar-encoder embeddings (the ``stem`` feature space)."""
+def stem_embedder(config_path: str | None, checkpoint: str | None):
+    """points → the detector's pillar-encoder embeddings (the ``stem`` feature space).
+
+    With a checkpoint the model comes from ``ehope.evaluate.load_model`` (its stored config
+    unless ``config_path`` overrides it); without one, an untrained, seeded model of ``config_path``.
+    """
     import torch
 
-    from ehope.model.config import load_config
-    from ehope.model.detector import EnhancedHOPE
-
-    torch.manual_seed(0)
-    model = EnhancedHOPE(load_config(config_path)).eval()
     if checkpoint:
-        from ehope.checkpoint import load_weights
+        from ehope.evaluate import load_model
 
-        load_weights(checkpoint, model)
+        model = load_model(checkpoint, config_path)[0]
+    else:
+        from ehope.model.config import load_config
+        from ehope.model.detector import EnhancedHOPE
+
+        torch.manual_seed(0)
+        model = EnhancedHOPE(load_config(config_path)).eval()
 
     def embed(points: np.ndarray):
         with torch.no_grad():
@@ -252,10 +257,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--target-shares", default="0.4,0.35,0.25",
                         help="shallow,medium,deep shares that place the drawn thresholds (default: 0.4,0.35,0.25)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default: 0)")
+    parser.add_argument("--spaces", default=",".join(SPACES),
+                        help=f"feature spaces to measure, comma-separated (default: {','.join(SPACES)})")
     parser.add_argument("--stem-config", default=None,
                         help="detector config (configs/*.yaml): also measure d̂ of its pillar-encoder embeddings (d_stem)")
     parser.add_argument("--stem-checkpoint", default=None,
-                        help="weights for --stem-config (default: the untrained, seeded encoder)")
+                        help="trained detector checkpoint (NAME.safetensors; its stored config unless --stem-config): "
+                             "measure d̂ of its pillar-encoder embeddings")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -268,8 +276,12 @@ def run(args: argparse.Namespace) -> int:
         families = load_side_table(args.dataroot).sample_families()
     except (DataError, FileNotFoundError) as err:
         raise DataError(f"ehope lid needs the simulator's side table for scene families: {err}") from None
-    rows = measure_frames(frames, families, progress=not args.no_progress, seed=args.seed,
-                          stem_fn=stem_embedder(args.stem_config, args.stem_checkpoint) if args.stem_config else None)
+    spaces = tuple(s.strip() for s in args.spaces.split(",") if s.strip())
+    if not spaces or not set(spaces) <= set(SPACES):
+        raise ConfigError(f"--spaces: choose from {','.join(SPACES)}, got {args.spaces!r}")
+    rows = measure_frames(frames, families, progress=not args.no_progress, seed=args.seed, spaces=spaces,
+                          stem_fn=stem_embedder(args.stem_config, args.stem_checkpoint)
+                          if (args.stem_config or args.stem_checkpoint) else None)
     n_simple = sum(r["family"] in SIMPLE_FAMILIES for r in rows)
     n_complex = sum(r["family"] in COMPLEX_FAMILIES for r in rows)
     if n_simple == 0 or n_complex == 0:
@@ -278,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
     norm = args.density_norm or LIDConfig().density_norm
     thresholds = {}
     cal = load_calibration(args.calibration) if args.calibration else None
-    for space in SPACES:
+    for space in spaces:
         if cal is not None and cal.lid.feature_space == space and cal.lid.density_norm == norm:
             thresholds[space] = (cal.tau1, cal.tau2)
         else:
@@ -301,13 +313,13 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     fam_means = {}
     for f in FAMILY_ORDER:
-        for space in SPACES:
+        for space in spaces:
             x = np.array([r[column(space, norm)] for r in rows if r["family"] == f], float)
             if len(x):
                 fam_means.setdefault(f, {})[space] = float(np.nanmean(x)) if np.isfinite(x).any() else math.nan
-    print("mean d̂ per family (" + ", ".join(SPACES) + f"; density_norm={norm}):")
+    print("mean d̂ per family (" + ", ".join(spaces) + f"; density_norm={norm}):")
     for f, m in fam_means.items():
-        print(f"  {f:13s} " + "  ".join(f"{m.get(s, math.nan):6.2f}" for s in SPACES))
+        print(f"  {f:13s} " + "  ".join(f"{m.get(s, math.nan):6.2f}" for s in spaces))
     best = best_lid(table)
     baselines = [t for t in table if t.kind == "baseline" and t.signal != "random"]
     top_base = max(baselines, key=lambda t: t.auroc if math.isfinite(t.auroc) else -1)

@@ -179,6 +179,7 @@ def add_lid_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sweeps", type=int, default=3, help="LiDAR sweeps stacked per frame; xyzt uses them all, "
                         "the other spaces only the newest (default: 3)")
     parser.add_argument("--max-frames", type=int, default=None, help="use only the first N frames (quick runs)")
+    parser.add_argument("--stride", type=int, default=1, help="use every K-th frame (quick runs over all scenes)")
     parser.add_argument("--density-norm", choices=DENSITY_NORMS, default=None,
                         help="density normalisation (default: the LIDConfig default)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -193,24 +194,25 @@ def open_frames(args: argparse.Namespace):
     frames = NuScenesFrames(args.dataroot, args.version, args.split, sweeps=args.sweeps)
     if len(frames) == 0:
         raise DataError(f"{args.dataroot}: split {args.split!r} has no frames")
+    if args.stride < 1:
+        raise ConfigError(f"--stride must be ≥ 1, got {args.stride}")
+    index = list(range(0, len(frames), args.stride))
     if args.max_frames is not None:
-        frames = _Head(frames, args.max_frames)
-    return frames
+        index = index[: max(0, args.max_frames)]
+    return frames if len(index) == len(frames) else _Subset(frames, index)
 
 
-class _Head:
-    """The first n frames of a sequence (keeps ``NuScenesFrames`` lazy)."""
+class _Subset:
+    """Some frames of a sequence, by index (keeps ``NuScenesFrames`` lazy)."""
 
-    def __init__(self, frames, n: int):
-        self.frames, self.n = frames, max(0, min(int(n), len(frames)))
+    def __init__(self, frames, index: list[int]):
+        self.frames, self.index = frames, index
 
     def __len__(self) -> int:
-        return self.n
+        return len(self.index)
 
     def __getitem__(self, i: int):
-        if not 0 <= i < self.n:
-            raise IndexError(i)
-        return self.frames[i]
+        return self.frames[self.index[i]]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
