@@ -35,7 +35,7 @@ from ehope.geometry import yaw_to_quaternion
 from ehope.io import OutputExistsError, atomic_write_bytes, atomic_write_json, check_writable, read_json
 from ehope.sim.lidar import BoxSet, LidarConfig, RayCaster, Weather
 from ehope.sim.scenarios import LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario
-from ehope.sim.world import CATEGORY_SPECS, STRUCTURE_SPECS, SceneSpec
+from ehope.sim.world import CATEGORY_SPECS, STRUCTURE_SPECS, SceneSpec, shape_parts
 
 VERSION = "v1.0-ehope"
 CHANNEL = "LIDAR_TOP"
@@ -150,9 +150,20 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
     visibility levels, per-structure-name point counts, noise level)."""
     agents = spec.agents
     n_agents = len(agents)
-    a_size = np.array([a.size for a in agents]).reshape(n_agents, 3)
-    a_z = np.array([a.z for a in agents]).reshape(n_agents)
-    a_refl = np.array([a.reflectivity for a in agents]).reshape(n_agents)
+    # Part boxes (shapes) of every agent, as offsets in its own frame.
+    owner, p_dx, p_z, p_size, p_refl = [], [], [], [], []
+    for i, a in enumerate(agents):
+        w, l, h = a.size
+        z_bottom = a.z - h / 2
+        for fx, z0, z1, fl, fw in shape_parts(a):
+            owner.append(i)
+            p_dx.append(fx * l)
+            p_z.append(z_bottom + h * (z0 + z1) / 2)
+            p_size.append((w * fw, l * fl, h * (z1 - z0)))
+            p_refl.append(a.reflectivity)
+    owner = np.array(owner, np.int64)
+    p_dx, p_z, p_refl = np.array(p_dx), np.array(p_z), np.array(p_refl)
+    p_size = np.array(p_size).reshape(len(owner), 3)
     st = spec.structures
     s_center = np.array([x.center for x in st]).reshape(len(st), 3)
     s_size = np.array([x.size for x in st]).reshape(len(st), 3)
@@ -181,27 +192,32 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
             ayaw = np.zeros(0)
             d_ego = np.zeros(0)
             near = np.zeros(0, np.int64)
-        dx, dy = axy[near, 0] - lx, axy[near, 1] - ly
-        c_agents = np.stack([dx * cl + dy * sl, -dx * sl + dy * cl, a_z[near] - h], -1).reshape(-1, 3)
+        # The part boxes of the near agents (grouped by agent, consecutive).
+        is_near = np.zeros(n_agents, bool)
+        is_near[near] = True
+        parts = np.flatnonzero(is_near[owner]) if n_agents else np.zeros(0, np.int64)
+        po = owner[parts]
+        pyaw = ayaw[po]
+        px = axy[po, 0] + p_dx[parts] * np.cos(pyaw) - lx
+        py = axy[po, 1] + p_dx[parts] * np.sin(pyaw) - ly
+        c_parts = np.stack([px * cl + py * sl, -px * sl + py * cl, p_z[parts] - h], -1).reshape(-1, 3)
         sdx, sdy = s_center[:, 0] - lx, s_center[:, 1] - ly
         s_near = np.flatnonzero(np.hypot(sdx, sdy) - s_radius < reach)
         c_struct = np.stack([sdx[s_near] * cl + sdy[s_near] * sl, -sdx[s_near] * sl + sdy[s_near] * cl,
                              s_center[s_near, 2] - h], -1).reshape(-1, 3)
+        n_p = len(parts)
         boxes = BoxSet(
-            center=np.concatenate([c_agents, c_struct]),
-            size=np.concatenate([a_size[near], s_size[s_near]]),
-            yaw=np.concatenate([ayaw[near] - lyaw, s_yaw[s_near] - lyaw]),
-            reflectivity=np.concatenate([a_refl[near], s_refl[s_near]]),
-            roughness=np.concatenate([np.zeros(len(near)), s_rough[s_near]]),
+            center=np.concatenate([c_parts, c_struct]),
+            size=np.concatenate([p_size[parts], s_size[s_near]]),
+            yaw=np.concatenate([pyaw - lyaw, s_yaw[s_near] - lyaw]),
+            reflectivity=np.concatenate([p_refl[parts], s_refl[s_near]]),
+            roughness=np.concatenate([np.zeros(n_p), s_rough[s_near]]),
+            group=np.concatenate([po, n_agents + np.arange(len(s_near))]),
         )
         weather = Weather(spec.weather_kind, float(spec.weather_intensity[f]))
         sweep = caster.cast(boxes, rng, weather, _ground_paint(spec, (lx, ly, lyaw)))
-        counts = np.zeros(n_agents, np.int64)
-        rays = np.zeros(n_agents, np.int64)
-        nearest = np.zeros(n_agents, np.int64)
-        counts[near] = sweep.box_points[: len(near)]
-        rays[near] = sweep.box_rays[: len(near)]
-        nearest[near] = sweep.box_nearest[: len(near)]
+        per_agent = lambda v: np.bincount(po, weights=v[:n_p], minlength=n_agents).astype(np.int64)
+        counts, nearest, rays = per_agent(sweep.box_points), per_agent(sweep.box_nearest), per_agent(sweep.box_rays)
         annotated = np.flatnonzero(d_ego <= ANNOTATION_RANGE)
         vis_frac = np.where(rays > 0, nearest / np.maximum(rays, 1), 0.0)
         vis = np.digitize(vis_frac, [0.4, 0.6, 0.8]) + 1  # 1..4 as nuScenes' visibility tokens
@@ -209,7 +225,7 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
         where = {int(i): j for j, i in enumerate(s_near)}
         for name, i in named.items():
             j = where.get(i)
-            s_counts[name] = int(sweep.box_points[len(near) + j]) if j is not None else 0
+            s_counts[name] = int(sweep.box_points[n_p + j]) if j is not None else 0
         yield sweep.points, annotated, counts, vis, s_counts, weather.noise_level()
 
 

@@ -110,11 +110,14 @@ class BoxSet:
     yaw: np.ndarray  # (N,)
     reflectivity: np.ndarray  # (N,) in [0, 1]; > 0.9 = retroreflective
     roughness: np.ndarray = field(default=None)  # (N,) extra range noise (m), e.g. vegetation
+    group: np.ndarray = field(default=None)  # (N,) int; consecutive boxes of one group are parts of one object
 
     def __post_init__(self) -> None:
         n = len(self.center)
         if self.roughness is None:
             self.roughness = np.zeros(n)
+        if self.group is None:
+            self.group = np.arange(n)
 
 
 @dataclass
@@ -124,7 +127,8 @@ class Sweep:
     points: np.ndarray  # (P, 5) float32: x, y, z, intensity 0-255, ring index
     hit_box: np.ndarray  # (P,) int: index into the BoxSet, -1 ground, -2 weather particle
     box_points: np.ndarray  # (N,) int: returned points per box
-    box_rays: np.ndarray  # (N,) int: rays that would hit the box were nothing in front (its unoccluded footprint)
+    box_rays: np.ndarray  # (N,) int: rays that would hit the box were nothing in front (its unoccluded
+    # footprint); for parts of a group, only the rays no earlier part claimed (sum = the union)
     box_nearest: np.ndarray  # (N,) int: rays on which the box is the nearest surface (before drop-outs)
 
 
@@ -159,6 +163,7 @@ class RayCaster:
         cos_inc = np.abs(self.dz).copy()  # ground normal is +z
         n = len(boxes.center)
         box_rays = np.zeros(n, np.int64)
+        stamp = np.full(B * A, -1, np.int64)
         limit = cfg.max_range
         for k in range(n):
             block = self._footprint(boxes.center[k], boxes.size[k], boxes.yaw[k], limit)
@@ -168,9 +173,14 @@ class RayCaster:
             ix = np.ix_(rows, cols)
             t, cosk = self._slab(ix, boxes.center[k], boxes.size[k], boxes.yaw[k])
             valid = np.isfinite(t)
-            box_rays[k] = int(valid.sum())
-            if not box_rays[k]:
+            if not valid.any():
                 continue
+            # The unoccluded footprint of an object made of parts is the union of its parts'
+            # rays: count only rays no earlier part of the same group has claimed.
+            flat = (rows[:, None] * A + cols[None, :])[valid]
+            g = boxes.group[k]
+            box_rays[k] = int((stamp[flat] != g).sum())
+            stamp[flat] = g
             closer = t < depth[ix]
             if not closer.any():
                 continue
@@ -178,8 +188,8 @@ class RayCaster:
             hit[ix] = np.where(closer, k, hit[ix])
             cos_inc[ix] = np.where(closer, cosk, cos_inc[ix])
 
-        flat = hit.ravel()
-        nearest = np.bincount(flat[flat >= 0], minlength=n)[:n] if n else np.zeros(0, np.int64)
+        hits = hit.ravel()
+        nearest = np.bincount(hits[hits >= 0], minlength=n)[:n] if n else np.zeros(0, np.int64)
         # Reflectivity per ray, then the returns that survive.
         ray_ring = np.broadcast_to(np.arange(B)[:, None], (B, A))
         refl = np.full((B, A), 0.1)

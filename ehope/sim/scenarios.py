@@ -697,7 +697,7 @@ def _longtail() -> tuple[Scenario, ...]:
     add("occlusion_parked_car_truck", "occlusion", "A parked car hidden by a passing truck and trailer.",
         case="parked_car_behind_truck", occluder_speed=3.2)
     add("occlusion_parked_car_truck_solo", "occlusion", "A parked car hidden by a slow rigid truck.",
-        case="parked_car_behind_truck", occluder_speed=1.4, trailer=False)
+        case="parked_car_behind_truck", occluder_speed=1.3, trailer=False)
     add("occlusion_sign_truck_slow", "occlusion", "A speed-limit sign hidden by a slow truck and trailer.",
         case="sign_behind_truck", occluder_speed=2.6)
     add("occlusion_sign_truck", "occlusion", "A speed-limit sign hidden by a passing truck and trailer.",

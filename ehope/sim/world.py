@@ -44,6 +44,27 @@ STRUCTURE_SPECS: dict[str, tuple[float, float]] = {
 }
 
 
+# Shapes: an agent is cast as a few boxes inside its annotation box, so the points trace a
+# bonnet and cabin, a cab and cargo body, a rider on a bike, a trailer's raised floor.
+# Each part: (centre offset along the heading as a fraction of l, z bottom and top as
+# fractions of h, length and width fractions). Categories not listed are one solid box.
+SHAPES: dict[str, tuple[tuple[float, float, float, float, float], ...]] = {
+    "vehicle.car": ((0.0, 0.0, 0.55, 1.0, 1.0), (-0.08, 0.55, 1.0, 0.55, 0.9)),
+    "vehicle.emergency.police": ((0.0, 0.0, 0.55, 1.0, 1.0), (-0.08, 0.55, 1.0, 0.55, 0.9)),
+    "vehicle.truck": ((0.37, 0.0, 1.0, 0.26, 1.0), (-0.13, 0.15, 0.9, 0.72, 1.0)),
+    "vehicle.trailer": ((0.0, 0.18, 1.0, 1.0, 1.0),),
+    "vehicle.motorcycle": ((0.0, 0.0, 0.55, 1.0, 0.5), (-0.1, 0.55, 1.0, 0.4, 1.0)),
+    "vehicle.bicycle": ((0.0, 0.0, 0.55, 1.0, 0.4), (-0.1, 0.55, 1.0, 0.35, 1.0)),
+}
+
+
+def shape_parts(track: "AgentTrack") -> tuple[tuple[float, float, float, float, float], ...]:
+    """The part boxes of an agent (see ``SHAPES``); riderless bicycles are a single low frame."""
+    if track.category in ("vehicle.bicycle", "vehicle.motorcycle") and not track.ridden:
+        return ((0.0, 0.0, 0.8, 1.0, 0.4),)
+    return SHAPES.get(track.category, ((0.0, 0.0, 1.0, 1.0, 1.0),))
+
+
 def sample_size(category: str, rng: np.random.Generator) -> np.ndarray:
     mean, jitter, _ = CATEGORY_SPECS[category]
     return np.asarray(mean) * (1 + jitter * np.clip(rng.standard_normal(3), -2, 2))
