@@ -401,3 +401,25 @@ def test_cli_simulate(tmp_path, capsys):
     assert main(["simulate", "--out", str(tmp_path / "x"), "--frames", "1"]) == 2
     assert main(["simulate", "--out", str(tmp_path / "y"), "--scenario", "no_such_scenario"]) == 2
     assert "no_such_scenario" in capsys.readouterr().err
+
+
+def test_vehicle_shapes_and_visibility():
+    """A car is cast as body + cabin: high points only over the cabin; unoccluded = visibility 4."""
+    from ehope.sim.dataset import render_scene
+    from ehope.sim.world import SceneSpec, static_track
+
+    rng = np.random.default_rng(0)
+    car = static_track("vehicle.car", (9.0, 6.0), 0.0, 1, rng, size=(1.9, 4.6, 1.6))
+    hidden = static_track("vehicle.car", (30.0, 20.0), np.pi / 4, 1, rng, size=(1.9, 4.6, 1.6))
+    wall = static_track("vehicle.bus.rigid", (20.0, 13.0), np.arctan2(20 - 0, 30 - 0.94), 1, rng,
+                        size=(2.9, 12.0, 3.4))  # a bus between the sensor and the second car
+    spec = SceneSpec("s", "t", "t", "", 1, 0.1, np.zeros((1, 2)), np.zeros(1), [car, hidden, wall], [])
+    lidar = LidarConfig(beams=64, azimuth_steps=2000, dropout=0.0, range_noise=0.0)
+    pts, _, counts, vis, _, _ = next(render_scene(spec, lidar, RayCaster(lidar), rng))
+    xyz = pts[:, :3] @ lidar.lidar_to_ego()[:3, :3].T + lidar.lidar_to_ego()[:3, 3]
+    on_car = (np.abs(xyz[:, 0] - 9.0) < 2.35) & (np.abs(xyz[:, 1] - 6.0) < 1.0) & (xyz[:, 2] > 1e-3)  # not ground
+    high = on_car & (xyz[:, 2] > 0.6 * 1.6)
+    cabin_lo, cabin_hi = 9.0 - 0.08 * 4.6 - 0.275 * 4.6, 9.0 - 0.08 * 4.6 + 0.275 * 4.6
+    assert high.sum() > 20 and np.all((xyz[high, 0] > cabin_lo - 0.05) & (xyz[high, 0] < cabin_hi + 0.05))
+    assert abs(int(counts[0]) - int(on_car.sum())) <= 0.01 * counts[0]  # a few hits at z = 0 look like ground
+    assert vis[0] == 4 and counts[1] == 0 and vis[1] == 1
