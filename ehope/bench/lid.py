@@ -203,7 +203,8 @@ def run(args: argparse.Namespace) -> int:
     meta = {"points": int(len(pts)), "threads": args.threads, "device": args.device, "torch": torch.__version__,
             "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
             "source": args.dataroot or "synthetic_scan", "detector_frame_ms": frame_ms,
-            "note": "measured on a shared CPU; medians are noisy"}
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            "note": "measured on a shared CPU; medians are noisy (CPU-time medians less so)"}
     atomic_write_text(out, json.dumps({"meta": meta, "results": results}, indent=2) + "\n")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(results[0].keys()), lineterminator="\n")
