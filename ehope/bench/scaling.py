@@ -162,6 +162,35 @@ def run_sweep(args) -> list[Row]:
     return rows
 
 
+def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k: int = 32) -> list[dict]:
+    """The retraction alone on the same tangent updates Ū = U + ηΨ, Householder QR (with the
+    sign fix) and Cholesky-QR timed alternately (so both see the same machine load)."""
+    from ehope.model.layers.grassmann import cholesky_qr_rows, qr_rows
+
+    out = []
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        for agents in agents_list:
+            g = torch.Generator().manual_seed(agents)
+            ut = qr_rows(torch.randn(agents, k, n, generator=g))
+            y = torch.randn(agents, k, n, generator=g)
+            u_bar = ut + 0.5 * (y - (y @ ut.transpose(1, 2)) @ ut)
+            times = {"qr": [], "cholesky": []}
+            with torch.no_grad():
+                for _ in range(repeats):
+                    for name, fn in (("qr", qr_rows), ("cholesky", cholesky_qr_rows)):
+                        t0 = time.perf_counter()
+                        fn(u_bar)
+                        times[name].append(time.perf_counter() - t0)
+            qr_ms, chol_ms = (1e3 * statistics.median(times[key]) for key in ("qr", "cholesky"))
+            out.append({"agents": agents, "n": n, "k": k, "threads": threads, "householder_qr_ms": round(qr_ms, 3),
+                        "cholesky_qr_ms": round(chol_ms, 3), "qr_over_cholesky": round(qr_ms / chol_ms, 3)})
+    finally:
+        torch.set_num_threads(old)
+    return out
+
+
 def summarise(rows: list[Row]) -> dict:
     """Growth ratios, speed-ups of the deep GHN over the equal-depth Transformer, targets."""
     t = {(r.model, r.route, r.threads, r.agents): r.median_ms for r in rows}
@@ -253,6 +282,8 @@ def run(args: argparse.Namespace) -> int:
     summary = {"machine": machine, "cpus": os.cpu_count(), "load_average_before_after": [load_before, _load()],
                "dim": args.dim, "density": args.density, "repeats": args.repeats,
                "command": "ehope bench scaling " + " ".join(_argv(args)), **summarise(rows)}
+    summary["retraction_micro"] = [item for threads in args.threads
+                                   for item in retraction_micro(sorted({min(a, 16384) for a in args.agents}), threads)]
     atomic_write_json(paths["json"], summary, indent=2)
     plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
     print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'peak MB':>8} {'FLOPs/agent/round':>18}")
@@ -265,6 +296,10 @@ def run(args: argparse.Namespace) -> int:
     for item in summary.get("retraction", []):
         print(f"Householder QR / Cholesky-QR GHN latency, route {item['route']}, L={item['agents']}, "
               f"{item['threads']} thr: {item['qr_over_cholesky']}")
+    for item in summary["retraction_micro"]:
+        print(f"retraction alone, {item['agents']} agents (n={item['n']}, k={item['k']}), {item['threads']} thr: "
+              f"Householder QR {item['householder_qr_ms']} ms, Cholesky-QR {item['cholesky_qr_ms']} ms "
+              f"({item['qr_over_cholesky']}×)")
     print(f"wrote {paths['csv']}, {paths['json']}, {paths['png']}")
     return 0
 
