@@ -146,6 +146,7 @@ def test_standard_errors():
         (np.array([[0.0, 0], [np.inf, 1], [2, 2], [3, 3]]), "NaN/inf"),
         (np.zeros(5), "shape"),
         (np.mgrid[0:4, 0:4].reshape(2, -1).T.astype(float), "lattice"),
+        (np.array([[0.0], [1e-320], [1.0], [3.0]]), "float precision"),
     ],
 )
 def test_degenerate_inputs_give_a_reason(X, why):

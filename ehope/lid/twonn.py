@@ -184,7 +184,10 @@ class TwoNN:
         if not (r1 > 0).all():
             return TwoNNResult.invalid("zero nearest-neighbour distance between distinct points "
                                        "(coordinates beyond float precision)", n, n_input)
-        mu = r2 / r1
+        with np.errstate(over="ignore"):
+            mu = r2 / r1
+        if not np.isfinite(mu).all():
+            return TwoNNResult.invalid("a neighbour-distance ratio overflows (r1 below float precision)", n, n_input)
         d_mle, d_fit = estimates_from_ratios(mu, self.discard_fraction)
         if not (math.isfinite(d_mle) and math.isfinite(d_fit)):
             return TwoNNResult.invalid("every neighbour-distance ratio is 1 (a regular lattice); "
