@@ -36,7 +36,10 @@ DEEP = 2
 class RouterConfig:
     """Eq. 1 settings: initial centres (shallow, medium, deep) and the β schedule."""
 
-    centers: tuple[float, float, float] = (3.0, 8.5, 14.0)  # the paper's d̂ scale until calibrated
+    # `ehope calibrate` on the long-tail suite for the default pillar_rp space (40/35/25 %
+    # shares; benchmarks/results/lid_calibration_longtail.yaml). The paper's scale (3 … 14)
+    # would send every frame of ours to the shallow path. Recalibrate for other data.
+    centers: tuple[float, float, float] = (3.9, 4.14, 4.39)
     beta: float = 1.0  # current temperature (set by the schedule during training)
     beta_start: float = 0.5
     beta_end: float = 10.0
