@@ -271,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
 
     out = check_writable(args.out, args.force)
     shares = parse_shares(args.target_shares)
+    if args.sweeps is None:
+        args.sweeps = 3
     frames = open_frames(args)
     try:
         families = load_side_table(args.dataroot).sample_families()

@@ -171,13 +171,13 @@ def router_from_calibration(path: str | Path) -> tuple[LIDMonitor, LIDRouter]:
 
 
 # --- CLI ------------------------------------------------------------------------------
-def add_lid_options(parser: argparse.ArgumentParser) -> None:
+def add_lid_options(parser: argparse.ArgumentParser, sweeps_help: str = "") -> None:
     """Options shared by ``ehope calibrate`` and ``ehope lid``."""
     parser.add_argument("dataroot", help="nuScenes-schema dataroot (real nuScenes or `ehope simulate` output)")
     parser.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default: v1.0-ehope)")
     parser.add_argument("--split", default=None, help="split name (splits.json or a devkit split); default: all scenes")
-    parser.add_argument("--sweeps", type=int, default=3, help="LiDAR sweeps stacked per frame; xyzt uses them all, "
-                        "the other spaces only the newest (default: 3)")
+    parser.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps stacked per frame; xyzt uses them all, "
+                        "the other spaces only the newest " + (sweeps_help or "(default: 3)"))
     parser.add_argument("--max-frames", type=int, default=None, help="use only the first N frames (quick runs)")
     parser.add_argument("--stride", type=int, default=1, help="use every K-th frame (quick runs over all scenes)")
     parser.add_argument("--density-norm", choices=DENSITY_NORMS, default=None,
@@ -216,7 +216,7 @@ class _Subset:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_lid_options(parser)
+    add_lid_options(parser, "(default: 3 for xyzt, else 1)")
     parser.add_argument("--feature-space", choices=[s for s in FEATURE_SPACES if s != "stem"], default=None,
                         help="feature space of the monitor (default: the LIDConfig default)")
     parser.add_argument("--target-shares", default="0.4,0.35,0.25",
@@ -237,8 +237,10 @@ def lid_config_from_args(args: argparse.Namespace, feature_space: str | None = N
 def run(args: argparse.Namespace) -> int:
     shares = parse_shares(args.target_shares)
     check_writable(args.out, args.force)  # fail before the long part, not after
-    frames = open_frames(args)
     config = lid_config_from_args(args)
+    if args.sweeps is None:
+        args.sweeps = 3 if config.feature_space == "xyzt" else 1
+    frames = open_frames(args)
     source = {"dataroot": str(args.dataroot), "version": args.version, "split": args.split, "sweeps": args.sweeps}
     cal = calibrate(frames, config, shares, progress=not args.no_progress, source=source)
     path = save_calibration(cal, args.out, args.force)
