@@ -125,6 +125,9 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     c = generate_dataset(tmp_path / "c", "train", seed=4, **kw)
     assert _digest(a) == _digest(b)
     assert _digest(a) != _digest(c)
+    lt = dict(frames=3, lidar=TINY, progress=False, scenarios=["weather_snow_urban"])
+    assert _digest(generate_dataset(tmp_path / "d", "longtail", **lt)) == _digest(
+        generate_dataset(tmp_path / "e", "longtail", **lt))
 
 
 def test_all_tables_and_layout(tiny_dataroot):
