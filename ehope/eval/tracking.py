@@ -100,24 +100,33 @@ def load_detection_file(path, nusc) -> dict[str, Boxes]:
     return out
 
 
-def run_tracking(frames, tracker_kind: str, detections: str | dict = "noisy-gt", noise: NoisyGTConfig | None = None,
-                 scenes: list[str] | None = None, use_points: bool = True, device="cpu", progress: bool = True):
+def run_tracking(frames, tracker_kind: str | list[str], detections: str | dict = "noisy-gt",
+                 noise: NoisyGTConfig | None = None, scenes: list[str] | None = None, use_points: bool = True,
+                 device="cpu", progress: bool = True):
     """Track every scene of ``frames`` (an ``NuScenesFrames``); sample token → TrackedFrame.
 
-    ``detections`` is ``"noisy-gt"`` or a dict sample token → ego-frame Boxes.
+    ``detections`` is ``"noisy-gt"`` or a dict sample token → ego-frame Boxes. With a list
+    of tracker kinds, all of them run in one pass over the frames on the *same* detections
+    and the result is a dict kind → (sample token → TrackedFrame). The noisy-GT stream is
+    seeded per scene name, so any subset of scenes sees the same detections.
     """
+    import zlib
+
     from tqdm import tqdm
 
     from ehope.track import make_tracker
 
-    tracker = make_tracker(tracker_kind, device=device)
+    kinds = [tracker_kind] if isinstance(tracker_kind, str) else list(tracker_kind)
+    trackers = {k: make_tracker(k, device=device) for k in kinds}
     names = frames.scene_names() if scenes is None else scenes
     total = sum(len(frames.frames_of_scene(n)) for n in names)
-    out = {}
-    bar = tqdm(total=total, desc=f"track {tracker_kind}", disable=not progress, leave=False)
-    for si, name in enumerate(names):
-        tracker.reset()
-        rng = np.random.default_rng([(noise or NoisyGTConfig()).seed, si])  # same noise for every tracker
+    out = {k: {} for k in kinds}
+    bar = tqdm(total=total, desc=f"track {'+'.join(kinds)}", disable=not progress, leave=False)
+    seed = (noise or NoisyGTConfig()).seed
+    for name in names:
+        for t in trackers.values():
+            t.reset()
+        rng = np.random.default_rng([seed, zlib.crc32(name.encode())])
         for i in frames.frames_of_scene(name):
             f = frames[i]
             if detections == "noisy-gt":
@@ -127,10 +136,11 @@ def run_tracking(frames, tracker_kind: str, detections: str | dict = "noisy-gt",
             else:
                 det = detections.get(f.sample_token, Boxes.empty())
             pts = f.points[f.points[:, 4] == 0] if use_points else None  # key sweep only
-            out[f.sample_token] = tracker.update(det, f.ego_to_global, f.timestamp / 1e6, pts)
+            for k, t in trackers.items():
+                out[k][f.sample_token] = t.update(det, f.ego_to_global, f.timestamp / 1e6, pts)
             bar.update()
     bar.close()
-    return out
+    return out[kinds[0]] if isinstance(tracker_kind, str) else out
 
 
 def ego_pose(nusc, sample_token: str) -> np.ndarray:
@@ -228,8 +238,9 @@ def run(args: argparse.Namespace) -> int:
         dets = load_detection_file(args.detections, frames.nusc)
         print(f"detections: {args.detections} ({len(dets)} samples)")
     summary = {}
+    all_tracks = run_tracking(frames, kinds, dets, NoisyGTConfig(seed=args.seed), scenes, use_points=not args.no_points)
     for kind in kinds:
-        tracks = run_tracking(frames, kind, dets, NoisyGTConfig(seed=args.seed), scenes, use_points=not args.no_points)
+        tracks = all_tracks[kind]
         atomic_write_json(out / f"tracks_{kind}.json", {tok: tf.to_dict() for tok, tf in tracks.items()})
         report = occlusion_metrics(args.dataroot, tracks, args.version, scenes)
         summary[kind] = {"occlusion": report.to_dict()}

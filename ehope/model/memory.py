@@ -368,25 +368,30 @@ class ContextualGate(nn.Module):
 class NoiseConfig:
     """Maps the isolated-return share p to noise_t = (p − midpoint) / scale.
 
-    Defaults are calibrated on the embedded world (docs/memory.md): clear scenes sit below
-    the midpoint (noise < 0, r_t → 1), rain / fog / snow above it (noise > 0, r_t → 0).
+    A return is *isolated* when its nearest neighbour is farther than ``spacing_factor``
+    times the cloud's typical spacing at that range (the median of nearest-neighbour
+    distance / range), at least ``min_radius``: relative to the sensor's own resolution, so
+    the same setting holds for a 16-beam and a 32-beam LiDAR. Spurious rain / fog / snow
+    echoes float free of any surface and are isolated. ``midpoint`` and ``scale`` are
+    calibrated on the embedded world's long-tail suite (docs/memory.md): clear scenes lie
+    below the midpoint (noise < 0, r_t → 1), rain / fog / snow above it (r_t → 0).
     """
 
-    angular_radius: float = 0.03  # a return is isolated if no other return lies within range × this
-    min_radius: float = 0.3  # metres, floor of that radius near the sensor
-    max_points: int = 20000  # random subsample for speed
+    spacing_factor: float = 6.0
+    min_radius: float = 0.3  # metres
+    max_points: int = 20000  # random subsample of query points, for speed
     midpoint: float = 0.0045
     scale: float = 0.001
     seed: int = 0
 
 
 def isolated_share(points: np.ndarray, config: NoiseConfig | None = None) -> float:
-    """Share of returns with no neighbour within a range-proportional radius (0 for < 2 points)."""
+    """Share of returns with no neighbour within a resolution-relative radius (0 for < 3 points)."""
     from scipy.spatial import cKDTree
 
     config = config or NoiseConfig()
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
-    if len(xyz) < 2:
+    if len(xyz) < 3:
         return 0.0
     tree = cKDTree(xyz)  # neighbours are searched in the full cloud ...
     if len(xyz) > config.max_points:  # ... for a random subsample of query points
@@ -395,7 +400,9 @@ def isolated_share(points: np.ndarray, config: NoiseConfig | None = None) -> flo
     else:
         query = xyz
     dist, _ = tree.query(query, k=2)
-    radius = np.maximum(config.min_radius, np.linalg.norm(query, axis=1) * config.angular_radius)
+    rng_ = np.maximum(np.linalg.norm(query, axis=1), 1.0)
+    typical = float(np.median(dist[:, 1] / rng_))  # the sensor's angular spacing, measured
+    radius = np.maximum(config.min_radius, config.spacing_factor * typical * rng_)
     return float(np.mean(dist[:, 1] > radius))
 
 
