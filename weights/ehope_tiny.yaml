@@ -1,0 +1,88 @@
+# The config ehope_tiny.safetensors was trained with (copied from ehope_tiny.json).
+name: ehope_tiny
+pillars:
+  point_range:
+  - -51.2
+  - -51.2
+  - -3.0
+  - 51.2
+  - 51.2
+  - 5.0
+  pillar_size:
+  - 0.8
+  - 0.8
+  channels: 32
+  intensity_scale: 0.00392156862745098
+backbone:
+  channels:
+  - 32
+  - 64
+  - 128
+  strides:
+  - 2
+  - 2
+  - 2
+  blocks:
+  - - 1
+    - 1
+    - 1
+  - - 2
+    - 3
+    - 3
+  - - 3
+    - 5
+    - 5
+  neck_channels: 32
+  out_stride: 2
+  groups: 8
+head:
+  channels: 32
+  num_classes: 10
+  min_radius: 2
+  gaussian_overlap: 0.1
+  max_objects: 256
+  velocity: true
+agents:
+  num_agents: 128
+  dim: 64
+  min_score: 0.0
+  match_radius: 1.5
+  hidden: 128
+interaction:
+  kind: ghn
+  options: {}
+routing:
+  mode: lid
+  monitor: {}
+  router: {}
+  seed: 0
+decode:
+  score_threshold: 0.1
+  nms_radius:
+  - 4.0
+  - 6.0
+  - 8.0
+  - 8.0
+  - 6.0
+  - 0.5
+  - 1.0
+  - 1.0
+  - 0.5
+  - 1.0
+  max_detections: 200
+loss:
+  heatmap: 1.0
+  regression: 0.25
+  code_weights:
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 1.0
+  - 0.2
+  - 0.2
+  agent_class: 1.0
+  agent_box: 0.25
