@@ -17,8 +17,6 @@ Three trackers share one interface and one motion model so the comparison is fai
     object may be hidden. If rays pass *through* its predicted box to hit things behind
     it (visible free space) for a few frames, the object is gone and the track ends. A
     larger max age alone cannot tell "hidden" from "gone"; this test can;
-  - a held track that the constant-velocity prediction carries out of every shadow is
-    moved back to the nearest one (an unseen object must be behind something);
   - when a track is lost, the observed track in front of it (its occluder) is noted;
     re-identification also tries "it kept its place relative to the occluder" (a car
     behind a bus that keeps pace with the ego), besides the constant-velocity prediction;
@@ -111,12 +109,10 @@ class TrackerConfig:
     hold_range: float = 70.0  # metres: beyond this from the ego, held tracks end
     gate_growth: float = 0.6  # m per second held added to the re-identification gate ...
     gate_max: float = 12.0  # ... up to this
+    reid_min_score: float = 0.55  # detections below this score cannot revive a held track
     shape_weight: float = 0.5
     memory_weight: float = 0.5
     free_space_frames: int = 3  # frames of visible free space that end a held track
-    shadow_bin: float = np.deg2rad(0.5)  # azimuth resolution of the shadow map
-    shadow_search: float = np.deg2rad(15.0)  # how far a held track may be moved to stay hidden
-    shadow_velocity_gain: float = 0.5
     sensor_xyz: tuple[float, float, float] = (0.94, 0.0, 1.84)  # LiDAR in the ego frame
     code_dim: int = 32
 
@@ -148,6 +144,7 @@ class _Tracker:
     def __init__(self, config: TrackerConfig | None = None, device="cpu"):
         self.config = config or TrackerConfig()
         self.device = torch.device(device)
+        self.noise_config = NoiseConfig()  # Eq. 4's noise input, from the points of each frame
         self.rules = RuleMonitor(use_memory=self.uses_memory, device=self.device)
         self.reset()
 
@@ -225,8 +222,6 @@ class _Tracker:
         reported = self._associate(det, timestamp, dt, ego_to_global, points, noise)
         rules = self.rules.update(points, detections, ego_to_global, noise)
         return self._output(reported, ego_to_global, timestamp, rules)
-
-    noise_config = NoiseConfig()
 
     def _output(self, reported: list[tuple[Track, bool]], ego_to_global, timestamp, rules) -> TrackedFrame:
         if not reported:
@@ -392,55 +387,6 @@ class HOPETracker(_Tracker):
         t.occluder = -1 if best is None else best.id
         t.occluder_offset = None if best is None else t.state[:2] - best.state[:2]
 
-    def _keep_in_shadow(self, tracks: list[Track], ego_to_global, points, dt: float) -> None:
-        """Move held tracks that drifted out of every shadow back into the nearest one.
-
-        An object that is not detected and has no returns is hidden, so it lies behind
-        something. When the constant-velocity prediction carries a held track into a
-        sector where the sensor sees past it, the track is rotated about the sensor (same
-        range) to the nearest azimuth where returns stop in front of it, within
-        ``shadow_search`` radians, and its velocity is nudged by that shift: a car hidden
-        behind a bus that keeps pace with the ego follows the bus's shadow.
-        """
-        cfg = self.config
-        if points is None or len(points) == 0 or not tracks or dt <= 0:
-            return
-        sx, sy, _ = cfg.sensor_xyz
-        xyz = np.asarray(points, np.float64)[:, :3]
-        band = (xyz[:, 2] > 0.3) & (xyz[:, 2] < 2.5)
-        rel = xyz[band, :2] - (sx, sy)
-        bins = int(round(2 * np.pi / cfg.shadow_bin))
-        b = ((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) / cfg.shadow_bin).astype(int) % bins
-        first = np.full(bins, np.inf)
-        np.minimum.at(first, b, np.hypot(rel[:, 0], rel[:, 1]))  # nearest return per azimuth bin
-        inv = invert_transform(ego_to_global)
-        for t in tracks:
-            c = inv[:2, :2] @ t.state[:2] + inv[:2, 3] - (sx, sy)
-            r = float(np.hypot(*c))
-            if r < 1.0:
-                continue
-            az = np.arctan2(c[1], c[0])
-            half = max(1, int(np.arctan2(max(t.size[0], t.size[1]) / 2, r) / cfg.shadow_bin))
-            near = r - max(t.size[0], t.size[1]) / 2 - 0.3
-
-            def hidden(center_bin):
-                idx = np.arange(center_bin - half, center_bin + half + 1) % bins
-                return np.mean(first[idx] < near) >= 0.5
-
-            k0 = int((az + np.pi) / cfg.shadow_bin) % bins
-            if hidden(k0):
-                continue
-            steps = int(cfg.shadow_search / cfg.shadow_bin)
-            shift = next((d for m in range(1, steps + 1) for d in (m, -m) if hidden(k0 + d)), None)
-            if shift is None:
-                continue
-            new_az = az + shift * cfg.shadow_bin
-            new_ego = np.array([sx + r * np.cos(new_az), sy + r * np.sin(new_az)])
-            new_global = ego_to_global[:2, :2] @ new_ego + ego_to_global[:2, 3]
-            step = new_global - t.state[:2]
-            t.state[:2] = new_global
-            t.state[2:] += cfg.shadow_velocity_gain * step / dt
-
     def _visible_empty(self, tracks: list[Track], ego_to_global, points) -> np.ndarray:
         """Per track: do rays pass through its predicted box (free space) with no return inside?"""
         out = np.zeros(len(tracks), bool)
@@ -476,7 +422,9 @@ class HOPETracker(_Tracker):
         # Stage 1: tracks observed recently, standard gate.
         pairs = self._hungarian(active, det, all_idx, lambda tr, idx: self._distance_cost(tr, det, idx))
         taken = {j for _, j in pairs}
-        rest = np.array([j for j in all_idx if j not in taken], int)
+        # Only confident detections may revive a held track: a stray false positive inside
+        # the (growing) gate would otherwise capture it and throw its motion state off.
+        rest = np.array([j for j in all_idx if j not in taken and det.score[j] >= cfg.reid_min_score], int)
         # Stage 2: re-identify held tracks with the memory-aided cost and a growing gate.
         pairs += self._hungarian(held, det, rest, lambda tr, idx: self._reid_cost(tr, det, idx, now))
         matched = []
@@ -485,11 +433,16 @@ class HOPETracker(_Tracker):
             t.descriptor = j
             matched.append(t)
         taken = {j for _, j in pairs}
+        held_xy = np.array([t.state[:2] for t in held if t.id not in {m.id for m, _ in pairs}]).reshape(-1, 2)
         for j in all_idx:
-            if j not in taken and det.score[j] >= cfg.birth_score:
-                t = self._birth(det, j, now)
-                t.descriptor = j
-                matched.append(t)
+            if j in taken or det.score[j] < cfg.birth_score:
+                continue
+            if det.score[j] < cfg.reid_min_score and len(held_xy) and \
+                    np.min(np.hypot(*(held_xy - det.center[j, :2]).T)) < 2 * _DIST[det.label[j]]:
+                continue  # a weak detection where a held object may be reappearing: wait, do not start a new id
+            t = self._birth(det, j, now)
+            t.descriptor = j
+            matched.append(t)
         # Write "appearance → track code" for confirmed, observed tracks through the Eq. 4 gate.
         confirmed = [t for t in matched if t.hits >= cfg.confirm_hits]
         if confirmed:
@@ -503,7 +456,6 @@ class HOPETracker(_Tracker):
         matched_ids = {t.id for t in matched}
         survivors = []
         lost = [t for t in self.tracks if t.id not in matched_ids]
-        self._keep_in_shadow([t for t in lost if t.hits >= cfg.confirm_hits], ego_to_global, points, dt)
         empty = self._visible_empty([t for t in lost if t.hits >= cfg.confirm_hits], ego_to_global, points)
         empty_of = dict(zip([t.id for t in lost if t.hits >= cfg.confirm_hits], empty))
         ego_xy = ego_to_global[:2, 3]
