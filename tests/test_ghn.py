@@ -13,7 +13,9 @@ from ehope.model.interaction import make_interaction
 from ehope.model.layers.grassmann import (
     cholesky_qr,
     cholesky_qr2_rows,
+    cholesky_qr_polished_rows,
     orthonormality_error,
+    polish_rows,
     projection_distance,
     qr_retraction,
     subspace_overlap,
@@ -60,6 +62,57 @@ def test_cholesky_qr_is_householder_qr_with_sign_fix(n, k):
     q2 = cholesky_qr2_rows(raw.transpose(1, 2)).transpose(1, 2)
     assert orthonormality_error(q2) < 1e-5
     assert torch.allclose(q2, qr_retraction(raw), atol=1e-4)
+
+
+@pytest.mark.parametrize("n,k", [(16, 2), (64, 32), (64, 8)])
+def test_polished_first_orthonormalisation_spans_the_qr_subspace(n, k):
+    """The first orthonormalisation (one Cholesky-QR pass + one Newton–Schulz step) is an
+    orthonormal basis of span(x), the span of Householder QR's Q."""
+    torch.manual_seed(0)
+    raw = torch.randn(50, n, k) + 0.3  # a raw embedding: bias makes it moderately conditioned
+    q, polished = cholesky_qr_polished_rows(raw.transpose(1, 2))
+    q = q.transpose(1, 2)
+    assert polished
+    assert orthonormality_error(q) < 1e-5
+    # Same subspace: QR's basis has no component outside span(q) (linear in the error,
+    # unlike the projection distance, whose float32 floor is √ε ≈ 3e-4).
+    house = qr_retraction(raw)
+    assert (house - q @ (q.transpose(1, 2) @ house)).abs().max() < 1e-5
+    assert projection_distance(q, house).max() < 1e-3
+
+
+def test_polished_first_orthonormalisation_gradient_matches_householder():
+    """Differentiable, and its gradient for a basis-invariant loss (the read-out's probe
+    energies ‖Uᵀq‖²) equals the one through Householder QR."""
+    torch.manual_seed(0)
+    raw = torch.randn(20, 16, 4, dtype=torch.float64)
+    probes = torch.randn(16, 5, dtype=torch.float64)
+    grads = []
+    for method in ("polished", "householder"):
+        x = raw.clone().requires_grad_(True)
+        if method == "polished":
+            q, polished = cholesky_qr_polished_rows(x.transpose(1, 2))
+            q = q.transpose(1, 2)
+            assert polished
+        else:
+            q = qr_retraction(x)
+        (q.transpose(1, 2) @ probes).square().sum().backward()
+        grads.append(x.grad)
+    assert torch.allclose(grads[0], grads[1], atol=1e-6)
+
+
+@pytest.mark.parametrize("decades", [1.0, 2.5, 3.5])
+def test_polished_first_orthonormalisation_ill_conditioned(decades):
+    """Whichever path it takes (polish, or the CholeskyQR2 fallback), the result is
+    orthonormal with QR's span; the polish step refuses bases far from orthonormal."""
+    torch.manual_seed(0)
+    raw = torch.randn(10, 64, 32) @ torch.diag(torch.logspace(0, decades, 32))
+    q, _ = cholesky_qr_polished_rows(raw.transpose(1, 2))
+    q = q.transpose(1, 2)
+    assert orthonormality_error(q) < 1e-5
+    house = qr_retraction(raw)
+    assert (house - q @ (q.transpose(1, 2) @ house)).abs().max() < 1e-4
+    assert polish_rows(2.0 * q.transpose(1, 2)) is None  # ‖QᵀQ − I‖ = 3·√k ≫ tolerance
 
 
 def test_cholesky_qr_falls_back_for_rank_deficient_input():
@@ -294,3 +347,18 @@ def test_inference_path_equals_training_path():
         with torch.no_grad():
             without = net(features, positions, mask, route)
         assert torch.equal(with_grad.detach(), without)
+
+
+def test_workspace_reuse_does_not_leak_between_forwards():
+    """Inference reuses scratch buffers across forwards: results must not alias them."""
+    net = small_ghn()
+    f1, p1, m1 = scene(l=60, side=20.0, seed=1)
+    f2, p2, m2 = scene(l=50, side=15.0, seed=2)
+    with torch.no_grad():
+        first = net(f1, p1, m1, 2)
+        kept = first.clone()
+        second = net(f2, p2, m2, 2)
+        again = net(f1, p1, m1, 2)
+    assert torch.equal(first, kept)  # the second forward did not overwrite the first output
+    assert torch.equal(again, kept)  # and a repeat gives the same numbers
+    assert not torch.equal(second[:, :50], first[:, :50])

@@ -7,7 +7,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from ehope.errors import ConfigError
 from ehope.model.interaction import KINDS, make_interaction
-from ehope.model.layers.grassmann import cholesky_qr_flops, householder_qr_flops
+from ehope.model.layers.grassmann import cholesky_qr_flops, householder_qr_flops, polish_flops
 
 
 def test_make_interaction_every_kind_keeps_the_interface():
@@ -42,9 +42,11 @@ def test_make_interaction_errors_name_the_problem():
 
 
 def test_qr_flop_formulas():
-    # Householder with explicit Q: 4nk² − (4/3)k³; Cholesky-QR: 2nk² + k³/3 + nk².
+    # Householder with explicit Q: 4nk² − (4/3)k³; Cholesky-QR: 2nk² + k³/3 + nk²;
+    # Newton–Schulz polish: 4nk² + 2k² + 2nk.
     assert householder_qr_flops(64, 32) == 4 * 64 * 32 * 32 - 4 * 32 ** 3 // 3 == 218454
     assert cholesky_qr_flops(64, 32) == 2 * 64 * 1024 + 32768 // 3 + 64 * 1024 == 207530
+    assert polish_flops(64, 32) == 4 * 64 * 1024 + 2 * 1024 + 2 * 64 * 32 == 268288
 
 
 def test_ghn_flops_hand_computed():
@@ -53,18 +55,21 @@ def test_ghn_flops_hand_computed():
     net = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2)
     f = net.flops(3, 0, members=2)
     assert f["embed"] == (2 * 4 * 4 * 2 + 4 * 2) * 3 == 216
-    assert f["qr_init"] == 2 * (32 + 2 + 16) * 3 == 300  # CholeskyQR2: two Cholesky-QR passes
+    # One Cholesky-QR pass (2nk² + k³/3 + nk² = 50) and one Newton–Schulz polish step
+    # (Gram 2nk², error check 2k², 1.5·Qᵀ − 0.5·G·Qᵀ 2nk² + 2nk: 88).
+    assert f["qr_init"] == (32 + 2 + 16 + 32 + 8 + 32 + 16) * 3 == 414
     # The singleton (the third agent) has no neighbour: it skips the round (Ū = U).
     assert f["phi"] == 2 * 16 * 2 * 2 == 128
     assert f["group"] == (2 * 4 * 4 + 2 * 4) * 1 == 40  # one non-anchor checked
-    # size 2: m·k = 4 = n → projector form 4n²mk = 256 (+ 1/m on the n × n mean: 16)
+    # size 2: m·k = 4 = n → projector form 4n²mk = 256; η/m rides on A_t: √(η/m)·A_t once (n² = 16)
     assert f["message"] == 256
     assert f["scale"] == 16
-    assert f["tangent"] == (4 * 4 * 4 + 4 * 2) * 2 == 144
-    assert f["update"] == 2 * 4 * 2 * 2 == 32
+    # D = I − ηYᵀU (2nk² + k² per row) and D·Uᵀ (2nk² per row)
+    assert f["tangent"] == (4 * 4 * 4 + 4) * 2 == 136
+    assert f["update"] == 4 * 2 * 2 == 16  # + ηYᵀ in the second baddbmm
     assert f["retraction"] == 50 * 2 == 100
     assert f["readout"] == (32 + 8) * (3 + 3) + (4 + 16 + 4) * 3 == 312
-    assert f["total"] == 216 + 300 + 128 + 40 + 256 + 16 + 144 + 32 + 100 + 312 == 1544
+    assert f["total"] == 216 + 414 + 128 + 40 + 256 + 16 + 136 + 16 + 100 + 312 == 1634
     # Factored form: k = 1, m = 2 → m·k = 2 < n = 4: 4n(mk)² = 64 per hyperedge.
     thin = make_interaction("ghn", 4, n=4, routes=((1, 1),), h_max=2, probes=2).flops(4, 0, members=2)
     assert thin["message"] == 2 * 4 * 4 * 2 * 2 == 128
@@ -92,7 +97,10 @@ def test_attention_quadratic_ghn_linear():
     tf = make_interaction("transformer", 128)
     ghn = make_interaction("ghn", 128)
     assert tf.flops(2048, 2)["attention"] == 4 * tf.flops(1024, 2)["attention"]
-    assert ghn.flops(2048, 2)["total"] == 2 * ghn.flops(1024, 2)["total"]  # 1024 is a multiple of h_max
+    big, small = ghn.flops(2048, 2), ghn.flops(1024, 2)
+    # Linear in L (1024 is a multiple of h_max) apart from the per-round n² of √(η/m)·A_t.
+    assert big["scale"] == small["scale"] == 6 * 64 * 64
+    assert big["total"] - big["scale"] == 2 * (small["total"] - small["scale"])
 
 
 def _counted(route_k, n, c, p, rounds, agents, tally, final_rows):
@@ -102,7 +110,7 @@ def _counted(route_k, n, c, p, rounds, agents, tally, final_rows):
     k = route_k
     group_checked = tally.get("group", 0) // (2 * n * k * k + 2 * k * k)
     return (2 * c * n * k * agents  # embedding (addmm)
-            + 2 * 2 * n * k * k * agents  # CholeskyQR2 Gram matrices
+            + 3 * 2 * n * k * k * agents  # first orthonormalisation: Cholesky-QR Gram, polish Gram and product
             + 2 * p * n * k * (agents + final_rows) + 2 * p * c * agents  # probes (start, end) + read-out linear
             + 2 * n * k * k * group_checked  # Grassmann tests
             + tally["phi"] + tally["message"]

@@ -41,10 +41,11 @@ from torch import nn
 from ehope.errors import ConfigError
 from ehope.model.interaction import check_inputs
 from ehope.model.layers.grassmann import (
-    cholesky_qr2_rows,
     cholesky_qr_flops,
     cholesky_qr_rows,
     householder_qr_flops,
+    polish_flops,
+    cholesky_qr_polished_rows,
     qr_rows,
 )
 from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors
@@ -117,6 +118,38 @@ def _finish(tally: dict[str, int]) -> dict[str, int]:
     return tally
 
 
+class Workspace:
+    """Scratch tensors reused across tiles, rounds and forwards when autograd is off.
+
+    Why: every round allocates multi-MB temporaries (a tile's gathered bases, W, M_e, Ū,
+    Gram matrices, the round output). Fresh allocations of that size come from the OS as
+    new pages, and the page faults cost ~20 % of the deep path's CPU time at L = 4096
+    (system time, measured). ``get`` returns a view of a cached buffer of at least that
+    size, or None with autograd on (saved tensors must not be overwritten). Not safe for
+    two concurrent forwards of the same module; ``clear()`` frees the buffers."""
+
+    def __init__(self):
+        self._buffers: dict[str, torch.Tensor] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor | None:
+        if torch.is_grad_enabled():
+            return None
+        numel = math.prod(shape)
+        buf = self._buffers.get(name)
+        if buf is None or buf.numel() < numel or buf.dtype != like.dtype or buf.device != like.device:
+            grown = numel if buf is None or buf.dtype != like.dtype else max(numel, buf.numel() * 5 // 4)
+            buf = torch.empty(grown, dtype=like.dtype, device=like.device)
+            self._buffers[name] = buf
+        return buf[:numel].view(shape)
+
+    def clear(self) -> None:
+        self._buffers.clear()
+
+
+def _none_ws(name, shape, like):
+    return None
+
+
 class GrassmannRound(nn.Module):
     """One round of Eq. 2–3 with its own A_t (shared by every route that runs round t).
 
@@ -132,96 +165,119 @@ class GrassmannRound(nn.Module):
         self.A = nn.Parameter(torch.eye(n) + torch.randn(n, n) / (8.0 * math.sqrt(n)))
 
     @staticmethod
-    def hyperedge_messages(ut, wt, m: int, tally: dict[str, int]) -> torch.Tensor:
-        """(M_e U_i)ᵀ for the members of E hyperedges of m members, stored as consecutive
-        rows (``Hyperedges.size_sorted``): W_e and U_e are free (E, m·k, n) views."""
+    def hyperedge_messages(ut, wt, m: int, tally: dict[str, int], ws=_none_ws) -> torch.Tensor:
+        """η·(M_e U_i)ᵀ for the members of E hyperedges of m members, stored as consecutive
+        rows (``Hyperedges.size_sorted``): W_e and U_e are free (E, m·k, n) views. ``wt``
+        holds √(η/m)·W_jᵀ, so both forms below return η·Y without any scaling pass."""
         rows, k, n = ut.shape
         count = rows // m
-        w_e = wt.reshape(count, m * k, n)  # W_eᵀ
+        w_e = wt.reshape(count, m * k, n)  # √(η/m)·W_eᵀ
         u_e = ut.reshape(count, m * k, n)  # U_eᵀ
         flops, form = message_flops(n, k, m, count)
+        y_out = ws("y", (count, m * k, n), ut)
         if form == "factored":
-            # Y_e = W_e (W_eᵀ U_e) / m; the 1/m goes on the small (mk × mk) Gram.
-            gram = (w_e @ u_e.transpose(1, 2)) / m
-            y_e = gram.transpose(1, 2) @ w_e
-            _add(tally, "scale", count * (m * k) ** 2)
+            # ηY_e = (η/m)·W_e (W_eᵀ U_e) via the small (mk × mk) Gram.
+            gram = torch.bmm(w_e, u_e.transpose(1, 2), out=ws("mgram", (count, m * k, m * k), ut))
+            y_e = torch.bmm(gram.transpose(1, 2), w_e, out=y_out)
         else:
-            # Y_e = (W_e W_eᵀ / m) U_e with the n × n projector mean M_e formed once.
-            proj = (w_e.transpose(1, 2) @ w_e) / m
-            y_e = u_e @ proj
-            _add(tally, "scale", count * n * n)
+            # ηY_e = U_e (η/m)(W_e W_eᵀ) with the n × n projector mean M_e formed once.
+            proj = torch.bmm(w_e.transpose(1, 2), w_e, out=ws("proj", (count, n, n), ut))
+            y_e = torch.bmm(u_e, proj, out=y_out)
         _add(tally, "message", flops)
         return y_e.reshape(rows, k, n)
 
     @staticmethod
     def pairwise_messages(ut, wt, neighbors: torch.Tensor, tally: dict[str, int]) -> torch.Tensor:
-        """Mean over {i} ∪ N(i) of φ(U_j)U_i = W_j(W_jᵀU_i): one message per edge (ablation d)."""
+        """Mean over {i} ∪ N(i) of φ(U_j)U_i = W_j(W_jᵀU_i): one message per edge (ablation d).
+        ``wt`` holds √η·W_jᵀ, so this returns η·Y."""
         n_agents, k, n = ut.shape
         table = torch.cat([torch.arange(n_agents, device=ut.device).unsqueeze(1), neighbors], dim=1)
         valid = table >= 0
         width = table.shape[1]
-        w_nb = wt.index_select(0, table.clamp_min(0).reshape(-1)).reshape(n_agents, width * k, n)
+        w_nb = wt.reshape(n_agents, k * n).index_select(0, table.clamp_min(0).reshape(-1)).reshape(n_agents, width * k, n)
         weight = (valid.to(ut.dtype) / valid.sum(dim=1, keepdim=True).to(ut.dtype)).repeat_interleave(k, dim=1)
         gram = (w_nb @ ut.transpose(1, 2)) * weight.unsqueeze(-1)  # padded slots weigh 0
         _add(tally, "message", 4 * n * width * k * k * n_agents)
         _add(tally, "scale", width * k * k * n_agents)
         return gram.transpose(1, 2) @ w_nb
 
-    def _step(self, ut, yt, eta, retraction: str, tally: dict[str, int], out: torch.Tensor | None = None) -> torch.Tensor:
-        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt`` (into ``out`` if given)."""
+    def _step(self, ut, yt, retraction: str, tally: dict[str, int], out: torch.Tensor | None = None,
+              ws=_none_ws) -> torch.Tensor:
+        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt`` = η·Y (into ``out`` if given).
+
+        Ū = U + ηΨ with Ψ = (I − UUᵀ)Y is, in rows, Ūᵀ = ηYᵀ + (I − ηYᵀU)Uᵀ: two batched
+        matmuls (the k × k factor D and D·Uᵀ + ηYᵀ) and no elementwise pass over the bases."""
         rows, k, n = ut.shape
-        # Ψ = (I − UUᵀ)Y, in rows Ψᵀ = Yᵀ − (YᵀU)Uᵀ; then Ū = U + ηΨ (fused ops, one pass each).
-        psi = torch.baddbmm(yt, yt @ ut.transpose(1, 2), ut, alpha=-1.0)
-        u_bar = torch.addcmul(ut, psi, eta)
-        _add(tally, "tangent", (4 * n * k * k + n * k) * rows)
-        _add(tally, "update", 2 * n * k * rows)
+        eye = torch.eye(k, dtype=ut.dtype, device=ut.device)
+        d = torch.baddbmm(eye, yt, ut.transpose(1, 2), alpha=-1.0, out=ws("d", (rows, k, k), ut))  # I − ηYᵀU
+        u_bar = torch.baddbmm(yt, d, ut, out=ws("u_bar", (rows, k, n), ut))
+        _add(tally, "tangent", (4 * n * k * k + k * k) * rows)
+        _add(tally, "update", n * k * rows)
         if retraction == "cholesky":
             _add(tally, "retraction", cholesky_qr_flops(n, k) * rows)
-            return cholesky_qr_rows(u_bar, out=out)
+            return cholesky_qr_rows(u_bar, out=out, gram_out=ws("gram", (rows, k, k), ut))
         _add(tally, "retraction", householder_qr_flops(n, k) * rows)
         q = qr_rows(u_bar)
         return q if out is None else out.copy_(q)
 
-    def _phi(self, ut, tally: dict[str, int]) -> torch.Tensor:
+    def _scaled_a(self, scale, tally: dict[str, int]) -> torch.Tensor:
+        """(c·A_t)ᵀ for c = √(η/m): φ is quadratic in A_t, so the step size and the 1/|e| of
+        the mean ride on the n × n matrix instead of an extra pass over every message."""
+        n = self.A.shape[0]
+        _add(tally, "scale", n * n)
+        return (self.A * scale).t()
+
+    def _phi(self, ut, a_t, tally: dict[str, int], ws=_none_ws) -> torch.Tensor:
         rows, k, n = ut.shape
         _add(tally, "phi", 2 * n * n * k * rows)
-        return ut @ self.A.t()  # W_jᵀ = U_jᵀ A_tᵀ: one (rows·k × n) @ (n × n) GEMM
+        # W_jᵀ = U_jᵀ A_tᵀ: one (rows·k × n) @ (n × n) GEMM on the 2-D view (the 3-D
+        # broadcast matmul path is ~2× slower for this shape).
+        return torch.mm(ut.reshape(rows * k, n), a_t, out=ws("w", (rows * k, n), ut)).reshape(rows, k, n)
 
-    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int], perm: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int], perm: torch.Tensor | None = None,
+                ws=_none_ws, out_name: str = "round") -> torch.Tensor:
         """One round on all rows ``ut``. ``graph`` is a neighbour table (pairwise) or the
         [(m, E_m)] blocks of the size-sorted row order ``ut[perm]`` (hyperedges); the output
         is in that order. Singletons (m = 1) have no neighbour and keep U (Eq. 3 with an
-        empty sum)."""
+        empty sum). ``ws`` (``Workspace.get``) supplies scratch and the output buffer
+        ``out_name`` (which must not be the buffer holding ``ut``) when autograd is off."""
         if isinstance(graph, torch.Tensor):
             if ut.shape[0] == 0:
                 return ut
-            yt = self.pairwise_messages(ut, self._phi(ut, tally), graph, tally)
-            return self._step(ut, yt, eta, retraction, tally)
-        # Every block is independent: run the whole round block by block and concatenate
-        # once, instead of concatenating messages and bases separately.
-        # Blocks are also cut into tiles of about ``tile_rows`` agents (whole hyperedges):
-        # a tile's bases (tile_rows·n·k floats) stay in cache through all the steps of the
-        # round, where a whole-frame pass would stream them from memory a dozen times.
+            yt = self.pairwise_messages(ut, self._phi(ut, self._scaled_a(eta.sqrt(), tally), tally), graph, tally)
+            return self._step(ut, yt, retraction, tally)
+        rows, k, n = ut.shape
+        # Gathers go through the 2-D (rows, k·n) view: index_select copies whole rows there
+        # (~7× faster than on the 3-D tensor).
+        flat = ut.reshape(rows, k * n)
+        # Every block is independent: run the whole round block by block. Blocks are cut
+        # into tiles of about ``tile_rows`` agents (whole hyperedges) so that a tile's bases
+        # stay in cache through all the steps of the round.
         if perm is None:
-            perm = torch.arange(ut.shape[0], device=ut.device)
+            perm = torch.arange(rows, device=ut.device)
         # Each tile gathers its own rows, so the reordering costs no extra pass over memory.
         # Without autograd, tiles write straight into the output (no concatenation pass).
-        out = None if torch.is_grad_enabled() else torch.empty_like(ut)
+        out = None if torch.is_grad_enabled() else ws(out_name, tuple(ut.shape), ut)
+        if out is None and not torch.is_grad_enabled():
+            out = torch.empty_like(ut)
+        out_flat = None if out is None else out.view(rows, k * n)
         pieces, row = [], 0
         for m, count in graph:
             if m == 1:
                 if out is None:
-                    pieces.append(ut.index_select(0, perm[row : row + count]))
+                    pieces.append(flat.index_select(0, perm[row : row + count]).view(count, k, n))
                 else:
-                    torch.index_select(ut, 0, perm[row : row + count], out=out[row : row + count])
+                    torch.index_select(flat, 0, perm[row : row + count], out=out_flat[row : row + count])
                 row += count
                 continue
+            a_t = self._scaled_a((eta / m).sqrt(), tally)
             step = max(1, self.tile_rows // m) * m
             for start in range(row, row + m * count, step):
                 stop = min(start + step, row + m * count)
-                block = ut.index_select(0, perm[start:stop])
-                yt = self.hyperedge_messages(block, self._phi(block, tally), m, tally)
-                pieces.append(self._step(block, yt, eta, retraction, tally, out=None if out is None else out[start:stop]))
+                block_out = ws("block", (stop - start, k * n), ut)
+                block = torch.index_select(flat, 0, perm[start:stop], out=block_out).view(stop - start, k, n)
+                yt = self.hyperedge_messages(block, self._phi(block, a_t, tally, ws), m, tally, ws)
+                pieces.append(self._step(block, yt, retraction, tally, out=None if out is None else out[start:stop], ws=ws))
             row += m * count
         if out is not None:
             return out
@@ -237,9 +293,10 @@ class _AgentEmbedding(nn.Module):
         # A random full-rank offset keeps the map full rank even for all-zero features.
         self.bias = nn.Parameter(torch.randn(max_k, n) / math.sqrt(n))
 
-    def forward(self, x: torch.Tensor, k: int, tally: dict[str, int]) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, k: int, tally: dict[str, int], ws=_none_ws) -> torch.Tensor:
         _, n, dim = self.weight.shape
-        z = torch.addmm(self.bias[:k].reshape(k * n), x, self.weight[:k].reshape(k * n, dim).t())
+        z = torch.addmm(self.bias[:k].reshape(k * n), x, self.weight[:k].reshape(k * n, dim).t(),
+                        out=ws("z", (x.shape[0], k * n), x))
         _add(tally, "embed", (2 * dim * n * k + n * k) * x.shape[0])
         return z.reshape(-1, k, n)
 
@@ -264,8 +321,10 @@ class _Flattened:
 
 
 def init_flops(n: int, k: int, retraction: str) -> int:
-    """First orthonormalisation: Householder QR, or CholeskyQR2 (two Cholesky-QR passes)."""
-    return householder_qr_flops(n, k) if retraction == "qr" else 2 * cholesky_qr_flops(n, k)
+    """First orthonormalisation: Householder QR, or one Cholesky-QR pass and one
+    Newton–Schulz polish step (``cholesky_qr_polished_rows``; its rare fallback, a second
+    Cholesky-QR pass, costs cholesky_qr_flops − polish_flops more and is tallied as run)."""
+    return householder_qr_flops(n, k) if retraction == "qr" else cholesky_qr_flops(n, k) + polish_flops(n, k)
 
 
 class GrassmannHypergraphNet(nn.Module):
@@ -281,14 +340,22 @@ class GrassmannHypergraphNet(nn.Module):
         self.probes = nn.Parameter(torch.randn(c.probes, c.n) / math.sqrt(c.n))
         self.readout = nn.ModuleList(nn.Linear(c.probes, c.dim, bias=False) for _ in c.routes)
         self.last_stats: InteractionStats | None = None
+        self.workspace = Workspace()  # inference scratch (not state: never saved or moved)
 
-    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int], tile: int = 256) -> torch.Tensor:
-        """r_p = ‖U_iᵀq_p‖²: how much of probe p lies in the agent's subspace. Computed in
-        tiles: the (tile, k, P) projections stay in cache instead of an (N, k, P) tensor."""
+    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int], tile: int = 512) -> torch.Tensor:
+        """r_p = ‖U_iᵀq_p‖²: how much of probe p lies in the agent's subspace. One GEMM per
+        tile on the 2-D (tile·k, n) view; the (tile, k, P) projections stay in cache instead
+        of an (N, k, P) tensor."""
         p, n = self.probes.shape
-        k = ut.shape[1]
-        _add(tally, "readout", (2 * p * n * k + 2 * p * k) * ut.shape[0])
-        out = [(chunk @ self.probes.t()).square().sum(dim=1) for chunk in ut.split(tile)]
+        rows, k = ut.shape[0], ut.shape[1]
+        _add(tally, "readout", (2 * p * n * k + 2 * p * k) * rows)
+        probes_t = self.probes.t()
+        out = []
+        for chunk in ut.split(tile):
+            proj = torch.mm(chunk.reshape(-1, n), probes_t, out=self.workspace.get("probe", (chunk.shape[0] * k, p), ut))
+            # square().sum(1), not vector_norm(dim=1): the latter's strided reduction is ~10× slower.
+            proj = proj.square() if torch.is_grad_enabled() else proj.square_()
+            out.append(proj.reshape(-1, k, p).sum(dim=1))
         return torch.cat(out) if len(out) > 1 else (out[0] if out else ut.new_zeros(0, p))
 
     def forward(self, features: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor, route: int) -> torch.Tensor:
@@ -304,9 +371,14 @@ class GrassmannHypergraphNet(nn.Module):
         if n_agents == 0:
             self.last_stats = stats
             return features
-        z = self.embed(agents.x, k, tally)
-        ut = qr_rows(z) if c.retraction == "qr" else cholesky_qr2_rows(z)
-        _add(tally, "qr_init", init_flops(c.n, k, c.retraction) * n_agents)
+        z = self.embed(agents.x, k, tally, self.workspace.get)
+        if c.retraction == "qr":
+            ut = qr_rows(z)
+            _add(tally, "qr_init", init_flops(c.n, k, c.retraction) * n_agents)
+        else:
+            ut, polished = cholesky_qr_polished_rows(z, ws=self.workspace.get)  # falls back to CholeskyQR2 if needed
+            second = polish_flops(c.n, k) if polished else cholesky_qr_flops(c.n, k)
+            _add(tally, "qr_init", (cholesky_qr_flops(c.n, k) + second) * n_agents)
         r0 = self._probe_energy(ut, tally)
         eta = self.log_eta[route].exp()
         # ``current[row]`` is the agent held in ``ut[row]``: each round reorders the rows so
@@ -343,7 +415,8 @@ class GrassmannHypergraphNet(nn.Module):
             _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
             stats.sizes.append(edges.size_histogram())
             perm, buckets = edges.size_sorted()
-            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm)
+            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm,
+                                ws=self.workspace.get, out_name=f"round{t % 2}")
             current = current[perm]
         r_final = self._probe_energy(ut, tally)
         if neighbors is not None:
@@ -394,16 +467,15 @@ class GrassmannHypergraphNet(nn.Module):
                 _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))
                 for size, count in hist.items():
                     if size > 1:
-                        flops, form = message_flops(n, k, size, count)
-                        _add(tally, "message", flops)
-                        _add(tally, "scale", count * ((size * k) ** 2 if form == "factored" else n * n))
+                        _add(tally, "message", message_flops(n, k, size, count)[0])
+                        _add(tally, "scale", n * n)  # √(η/m)·A_t, once per hyperedge size
             elif active:
                 _add(tally, "message", 4 * n * c.h_max * k * k * active)
-                _add(tally, "scale", c.h_max * k * k * active)
+                _add(tally, "scale", c.h_max * k * k * active + n * n)
             if active:
                 _add(tally, "phi", 2 * n * n * k * active)
-                _add(tally, "tangent", (4 * n * k * k + n * k) * active)
-                _add(tally, "update", 2 * n * k * active)
+                _add(tally, "tangent", (4 * n * k * k + k * k) * active)
+                _add(tally, "update", n * k * active)
                 _add(tally, "retraction", retraction * active)
         final_probes = big_n if c.edges == "hyper" else active
         _add(tally, "readout", ((2 * c.probes * n * k + 2 * c.probes * k) * (big_n + final_probes)

@@ -90,14 +90,18 @@ def _sort_by(groups: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
     return order[torch.argsort(groups[order], stable=True)]
 
 
-def _tiled_overlap(bases: torch.Tensor, first: torch.Tensor, second: torch.Tensor, tile: int = 256) -> torch.Tensor:
+def _tiled_overlap(bases: torch.Tensor, first: torch.Tensor, second: torch.Tensor, tile: int = 512) -> torch.Tensor:
     """subspace_overlap of row-stored bases[first[i]] and bases[second[i]], gathered a
-    cache-sized tile at a time (the gathered copies never travel to main memory)."""
+    cache-sized tile at a time (the gathered copies never travel to main memory).
+    ‖U_aᵀU_i‖²_F / k, with rows U_aᵀ: one batched (k × n)(n × k) product per tile; the
+    gathers use the 2-D (N, k·n) view, where index_select copies whole rows."""
+    rows, k, n = bases.shape
+    flat = bases.reshape(rows, k * n)
     out = []
     for start in range(0, first.numel(), tile):
-        a = bases.index_select(0, first[start : start + tile]).transpose(1, 2)
-        b = bases.index_select(0, second[start : start + tile]).transpose(1, 2)
-        out.append(subspace_overlap(a, b))
+        a = flat.index_select(0, first[start : start + tile]).view(-1, k, n)
+        b = flat.index_select(0, second[start : start + tile]).view(-1, k, n)
+        out.append(torch.linalg.vector_norm((a @ b.transpose(1, 2)).reshape(a.shape[0], k * k), dim=1).square() / k)
     return torch.cat(out) if out else bases.new_zeros(0)
 
 
