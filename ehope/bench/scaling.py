@@ -47,6 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="stop repeating a configuration after this many seconds (at least one timed run)")
     parser.add_argument("--transformer-max-agents", type=int, default=None,
                         help="skip the Transformer above this L (it is O(L²); default: no limit)")
+    parser.add_argument("--compare-ref", default=None, metavar="GITREF",
+                        help="also time the deep GHN of an older commit (e.g. 1d59720) against this one, alternately, "
+                             "on the same weights and inputs, and check both give the same output")
+    parser.add_argument("--compare-agents", type=int, nargs="+", default=[1024, 4096, 16384],
+                        help="agent counts for --compare-ref (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed for weights, features and positions")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="output folder")
     parser.add_argument("--name", default="scaling", help="file name stem of the CSV/JSON/PNG outputs")
@@ -191,6 +196,74 @@ def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k
     return out
 
 
+def load_reference_ghn(ref: str):
+    """The GHN modules (ghn.py, layers/grassmann.py, layers/hyperedges.py) of git commit
+    ``ref``, imported as a private package so both versions live in one process."""
+    import importlib
+    import subprocess
+    import sys
+    import tempfile
+
+    from ehope.errors import ConfigError
+
+    root = Path(__file__).resolve().parents[2]
+    files = {"ghn": "ehope/model/ghn.py", "grassmann": "ehope/model/layers/grassmann.py",
+             "hyperedges": "ehope/model/layers/hyperedges.py"}
+    package = f"ghn_ref_{''.join(ch for ch in ref if ch.isalnum())}"
+    folder = Path(tempfile.mkdtemp(prefix="ehope_ghn_ref_")) / package
+    folder.mkdir()
+    (folder / "__init__.py").write_text("")
+    for name, path in files.items():
+        try:
+            text = subprocess.run(["git", "-C", str(root), "show", f"{ref}:{path}"], check=True,
+                                  capture_output=True, text=True).stdout
+        except (OSError, subprocess.CalledProcessError) as err:
+            raise ConfigError(f"--compare-ref {ref!r}: cannot read {path} from git ({err})") from err
+        text = text.replace("from ehope.model.layers.grassmann import", f"from {package}.grassmann import")
+        text = text.replace("from ehope.model.layers.hyperedges import", f"from {package}.hyperedges import")
+        (folder / f"{name}.py").write_text(text)
+    sys.path.insert(0, str(folder.parent))
+    try:
+        return importlib.import_module(f"{package}.ghn")
+    finally:
+        sys.path.remove(str(folder.parent))
+
+
+def compare_versions(ref: str, agents_list, dim: int, density: float, seed: int, repeats: int, route: int = 2) -> list[dict]:
+    """This commit's GHN vs commit ``ref``'s, same weights and inputs, 1 thread, timed
+    alternately (so both see the same machine load); medians and the largest output
+    difference."""
+    from ehope.model.ghn import GHNConfig
+    from ehope.model.interaction import make_interaction
+
+    old_module = load_reference_ghn(ref)
+    torch.manual_seed(seed)
+    new = make_interaction("ghn", dim).eval()
+    old = old_module.GrassmannHypergraphNet(GHNConfig(dim=dim)).eval()
+    old.load_state_dict(new.state_dict())
+    out = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for agents in agents_list:
+            features, positions, mask = _inputs(agents, dim, density, seed)
+            times = {"ref": [], "new": []}
+            with torch.no_grad():
+                diff = float((old(features, positions, mask, route) - new(features, positions, mask, route)).abs().max())
+                for _ in range(repeats):
+                    for name, model in (("ref", old), ("new", new)):
+                        t0 = time.perf_counter()
+                        model(features, positions, mask, route)
+                        times[name].append(time.perf_counter() - t0)
+            ref_ms, new_ms = (1e3 * statistics.median(times[key]) for key in ("ref", "new"))
+            out.append({"ref": ref, "route": route, "agents": agents, "threads": 1, "ref_ms": round(ref_ms, 2),
+                        "new_ms": round(new_ms, 2), "ref_over_new": round(ref_ms / new_ms, 3),
+                        "max_abs_output_difference": diff, "load_average": _load()})
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
 def summarise(rows: list[Row]) -> dict:
     """Growth ratios, speed-ups of the deep GHN over the equal-depth Transformer, targets."""
     t = {(r.model, r.route, r.threads, r.agents): r.median_ms for r in rows}
@@ -284,6 +357,9 @@ def run(args: argparse.Namespace) -> int:
                "command": "ehope bench scaling " + " ".join(_argv(args)), **summarise(rows)}
     summary["retraction_micro"] = [item for threads in args.threads
                                    for item in retraction_micro(sorted({min(a, 16384) for a in args.agents}), threads)]
+    if args.compare_ref:
+        summary["versions"] = compare_versions(args.compare_ref, args.compare_agents, args.dim, args.density, args.seed,
+                                               args.repeats)
     atomic_write_json(paths["json"], summary, indent=2)
     plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
     print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'peak MB':>8} {'FLOPs/agent/round':>18}")
@@ -300,6 +376,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"retraction alone, {item['agents']} agents (n={item['n']}, k={item['k']}), {item['threads']} thr: "
               f"Householder QR {item['householder_qr_ms']} ms, Cholesky-QR {item['cholesky_qr_ms']} ms "
               f"({item['qr_over_cholesky']}×)")
+    for item in summary.get("versions", []):
+        print(f"deep GHN, L={item['agents']}: commit {item['ref']} {item['ref_ms']} ms, this one {item['new_ms']} ms "
+              f"({item['ref_over_new']}× faster; outputs differ by ≤ {item['max_abs_output_difference']:.1e})")
     print(f"wrote {paths['csv']}, {paths['json']}, {paths['png']}")
     return 0
 
@@ -320,4 +399,6 @@ def _argv(args) -> list[str]:
         parts += ["--qr-route"]
     if args.transformer_max_agents is not None:
         parts += ["--transformer-max-agents", str(args.transformer_max_agents)]
+    if args.compare_ref:
+        parts += ["--compare-ref", args.compare_ref, "--compare-agents", *map(str, args.compare_agents)]
     return parts

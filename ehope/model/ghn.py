@@ -411,7 +411,8 @@ class GrassmannHypergraphNet(nn.Module):
             with torch.no_grad():
                 edges = build_hyperedges(agents.pos[current], agents.frame[current], c.eps_s, c.h_max,
                                          offset=offset, bases=ut.detach(),
-                                         min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes)
+                                         min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes,
+                                         workspace=self.workspace.get)
             _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
             stats.sizes.append(edges.size_histogram())
             perm, buckets = edges.size_sorted()

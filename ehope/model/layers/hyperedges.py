@@ -90,18 +90,26 @@ def _sort_by(groups: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
     return order[torch.argsort(groups[order], stable=True)]
 
 
-def _tiled_overlap(bases: torch.Tensor, first: torch.Tensor, second: torch.Tensor, tile: int = 512) -> torch.Tensor:
+def _no_scratch(name, shape, like):
+    return None
+
+
+def _tiled_overlap(bases: torch.Tensor, first: torch.Tensor, second: torch.Tensor, tile: int = 256,
+                   ws=_no_scratch) -> torch.Tensor:
     """subspace_overlap of row-stored bases[first[i]] and bases[second[i]], gathered a
     cache-sized tile at a time (the gathered copies never travel to main memory).
     ‖U_aᵀU_i‖²_F / k, with rows U_aᵀ: one batched (k × n)(n × k) product per tile; the
-    gathers use the 2-D (N, k·n) view, where index_select copies whole rows."""
+    gathers use the 2-D (N, k·n) view, where index_select copies whole rows. ``ws``
+    (``Workspace.get``) may supply reused scratch for the gathered tiles (no fresh pages)."""
     rows, k, n = bases.shape
     flat = bases.reshape(rows, k * n)
     out = []
     for start in range(0, first.numel(), tile):
-        a = flat.index_select(0, first[start : start + tile]).view(-1, k, n)
-        b = flat.index_select(0, second[start : start + tile]).view(-1, k, n)
-        out.append(torch.linalg.vector_norm((a @ b.transpose(1, 2)).reshape(a.shape[0], k * k), dim=1).square() / k)
+        count = min(tile, first.numel() - start)
+        a = torch.index_select(flat, 0, first[start : start + tile], out=ws("overlap_a", (count, k * n), bases))
+        b = torch.index_select(flat, 0, second[start : start + tile], out=ws("overlap_b", (count, k * n), bases))
+        prod = torch.bmm(a.view(count, k, n), b.view(count, k, n).transpose(1, 2), out=ws("overlap_ab", (count, k, k), bases))
+        out.append(torch.linalg.vector_norm(prod.reshape(count, k * k), dim=1).square() / k)
     return torch.cat(out) if out else bases.new_zeros(0)
 
 
@@ -114,12 +122,14 @@ def build_hyperedges(
     bases: torch.Tensor | None = None,
     min_overlap: float | None = None,
     passes: int = 2,
+    workspace=_no_scratch,
 ) -> Hyperedges:
     """Hyperedges of the agents with ``positions (N, 2)`` in frames ``batch (N,)``.
 
     ``offset`` shifts the grid (metres, both axes). With ``bases (N, k, n)`` (each
     agent's basis stored as rows, U_iᵀ) and ``min_overlap`` the Grassmann criterion is
-    applied; without, grouping is spatial only.
+    applied; without, grouping is spatial only. ``workspace(name, shape, like)`` may
+    supply reused scratch tensors for the Grassmann tests (inference only).
     """
     device = positions.device
     n_agents = positions.shape[0]
@@ -162,7 +172,7 @@ def build_hyperedges(
             if rest.numel() == 0:
                 break
             checked += int(rest.numel())
-            overlap = _tiled_overlap(bases, anchor[~is_anchor], rest)
+            overlap = _tiled_overlap(bases, anchor[~is_anchor], rest, ws=workspace)
             join = overlap >= min_overlap - 1e-6  # rounding: k = n gives overlap 1 − O(ε)
             settled[rest[join]] = True
             # Those who fail form a new group per cell and get a fresh anchor next pass.
