@@ -219,3 +219,17 @@ def test_hope_reidentifies_a_car_that_kept_pace_behind_a_bus():
             ids[name].append(int(out.boxes.track_id[car][0]) if car.any() else None)
     assert ids["hope"][19] is not None and ids["hope"][19] == ids["hope"][80]
     assert ids["kalman"][19] != ids["kalman"][80]
+
+
+def test_hope_state_is_bounded_by_live_tracks():
+    from ehope.track import TrackerConfig
+
+    tracker = HOPETracker(TrackerConfig(max_hold=1.0))
+    rng = np.random.default_rng(0)
+    for t in range(150):  # a fresh set of objects every 10 frames, no points: held tracks age out
+        k = t // 10
+        centers = np.c_[rng.normal(0, 0.05, (5, 2)) + np.arange(5)[:, None] * 8 + [0, 5 * k], np.full(5, 0.8)]
+        det = Boxes(centers, np.tile([1.9, 4.5, 1.6], (5, 1)), np.zeros(5), np.full(5, CAR), np.zeros((5, 2)), np.full(5, 0.9))
+        tracker.update(det, np.eye(4), 0.1 * t)
+    assert set(tracker.codes) <= {t.id for t in tracker.tracks}
+    assert tracker.next_id >= 70 and len(tracker.tracks) <= 15  # 75 objects seen, only the recent ones kept

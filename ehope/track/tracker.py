@@ -476,6 +476,8 @@ class HOPETracker(_Tracker):
             if missing <= cfg.max_hold and t.free_frames < cfg.free_space_frames and not far:
                 survivors.append(t)
         self.tracks = survivors
+        alive = {t.id for t in survivors}
+        self.codes = {i: c for i, c in self.codes.items() if i in alive}  # bounded by the live tracks
         reported = [(t, False) for t in matched] + [(t, True) for t in survivors if t.held]
         return reported
 
