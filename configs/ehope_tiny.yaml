@@ -24,6 +24,13 @@ interaction:
   kind: ghn
 routing:
   mode: lid
+  # Centres from `ehope calibrate data/train --split synth_train --stride 6` (target shares
+  # 0.40 / 0.35 / 0.25, no labels used); tau1 = 3.978, tau2 = 4.225 are their midpoints.
+  router:
+    centers: [3.857, 4.099, 4.351]
+    beta: 4.12
+    beta_start: 4.12
+    beta_end: 82.4
 decode:
   score_threshold: 0.1
   max_detections: 200
