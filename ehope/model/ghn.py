@@ -42,10 +42,10 @@ from ehope.errors import ConfigError
 from ehope.model.interaction import check_inputs
 from ehope.model.layers.grassmann import (
     cholesky_qr_flops,
+    cholesky_qr_polished_rows,
     cholesky_qr_rows,
     householder_qr_flops,
     polish_flops,
-    cholesky_qr_polished_rows,
     qr_rows,
 )
 from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors

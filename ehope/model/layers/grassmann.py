@@ -11,7 +11,9 @@ tangent space at U (UᵀΨ = 0), so ŪᵀŪ = I + η²ΨᵀΨ has every eigenval
 (``cholesky_qr``: R = chol(ŪᵀŪ), Q = Ū R⁻¹) is then numerically safe and returns exactly
 the Q factor of QR with a positive diagonal of R, i.e. the same basis as Householder QR with
 the sign fix (tested in tests/test_ghn.py; which one is faster is measured by
-``ehope bench scaling``).
+``ehope bench scaling``). The first orthonormalisation of the embedding is one Cholesky-QR
+pass plus one Newton–Schulz step (``cholesky_qr_polished_rows``): same span, orthonormal to
+working precision, and two matmuls instead of CholeskyQR2's second LAPACK pass.
 """
 from __future__ import annotations
 
