@@ -10,21 +10,35 @@ Steps, each a function of a ``DemoContext`` that records what it wrote:
 3. ``step_summary``  — the summary table (markdown + JSON) with occlusion events from the
    side table;
 4. ``step_pictures`` — a BEV PNG per scene family and one GIF around an occlusion of an
-   annotated object (the scripted occlusion case when present).
+   annotated object (the scripted occlusion case when present);
+5. ``step_evaluate``  — Enhanced HOPE (adaptive LID routing, memory) with the shipped
+   weights over every frame, scored by ``ehope.evaluate.evaluate`` (the code path of
+   ``ehope eval``, so the numbers agree): mAP, NDS, LT-mAP, Occ-Track / Occ-Recall for the
+   HOPE tracker and the greedy / Kalman baselines, GFLOPs and latency per route, route
+   shares; ``metrics.json`` and ``metrics.md``, the table printed;
+6. ``step_detection_pictures`` — per scene family, the BEV of one frame with the scored
+   detections over the ground truth, its route and d̂ in the title;
+7. ``step_lid_figure`` — mean d̂ per scene family with τ1, τ2 (``ehope.lid.analysis``'s
+   Figure-4 drawing, fed the d̂ the evaluation computed);
+8. ``step_scaling`` — a copy of the recorded GHN scaling benchmark figure (not re-measured).
 
-A later step (run the trained detector, score it with ``ehope.eval.detection``) is one more
-function appended to ``STEPS``. ``manifest.json`` lists outputs and step timings.
+The checkpoint is loaded first (``step_weights``), so missing or wrong weights fail in a
+second, before any data is generated. ``manifest.json`` lists outputs and step timings.
 """
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ehope.errors import ConfigError
-from ehope.io import OutputExistsError, atomic_write_json
+import numpy as np
+
+from ehope.io import OutputExistsError, atomic_write_json, atomic_write_text
+from ehope.structures import Boxes
 
 # One scripted long-tail scenario per scene family; the occlusion case is a parked car
 # hidden by a passing truck for more than 5 s (an Occ-Track event).
@@ -37,13 +51,17 @@ DEMO_SCENARIOS = (
     "occlusion_parked_car_truck",
 )
 GIF_FAMILY = "occlusion"
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_WEIGHTS = REPO / "weights" / "ehope_tiny.safetensors"
+SCALING_FIGURE = REPO / "benchmarks" / "results" / "scaling.png"
+TRACKERS = ("hope", "greedy", "kalman")  # the HOPE tracker and the Occ-Track baselines
 
 
 @dataclass
 class DemoConfig:
     out: Path = Path("runs/demo")
     scenarios: tuple[str, ...] = DEMO_SCENARIOS
-    frames: int = 100  # per scene, 10 s at 10 Hz: long enough for a >= 5 s occlusion
+    frames: int = 70  # per scene, 7 s at 10 Hz: the scripted occlusion (frames 8-62) ends inside it
     beams: int = 16  # reduced sensor: the demo has to run in about a minute on 2 cores
     azimuth_steps: int = 500
     seed: int = 0
@@ -51,11 +69,19 @@ class DemoConfig:
     gif_stride: int = 2  # every 2nd frame: 5 fps of scene time at 10 Hz, half the file size
     force: bool = False
     progress: bool = True
+    model: bool = True  # run the model steps (weights, evaluate, detection pictures, LID figure)
+    weights: Path = DEFAULT_WEIGHTS  # NAME.safetensors; NAME.json beside it holds the config
+    trackers: tuple[str, ...] = TRACKERS
+    threads: int | None = None  # torch CPU threads (None: torch's choice, stated in the table)
+    warmup: int = 3  # frames left out of the latency medians
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        self.weights = Path(self.weights)
         if self.frames < 2:
             raise ConfigError(f"demo: --frames must be at least 2, got {self.frames}")
+        if self.threads is not None and self.threads < 1:
+            raise ConfigError(f"demo: --threads must be at least 1, got {self.threads}")
 
 
 @dataclass
@@ -65,6 +91,8 @@ class DemoContext:
     version: str = "v1.0-ehope"
     split: str = "longtail"
     frames: object = None  # NuScenesFrames once loaded
+    model: object = None  # (model, model_config, meta) from ehope.evaluate.load_model
+    metrics: dict | None = None  # what ehope.evaluate.evaluate returned
     outputs: dict[str, str] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     facts: dict[str, object] = field(default_factory=dict)
@@ -183,12 +211,151 @@ def step_pictures(ctx: DemoContext) -> None:
     log(f"wrote {out} ({len(indices)} frames)")
 
 
+def step_weights(ctx: DemoContext) -> None:
+    """Load the shipped checkpoint first: missing or wrong weights are a one-line error now."""
+    from ehope.errors import CheckpointError
+    from ehope.evaluate import load_model
+
+    cfg = ctx.config
+    if not cfg.weights.is_file():
+        raise CheckpointError(f"demo: weights not found: {cfg.weights} (the repository ships "
+                              "weights/ehope_tiny.safetensors; pass --weights PATH)")
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    ctx.model = load_model(cfg.weights, device="cpu")
+    model, model_config, meta = ctx.model
+    if model_config.routing.mode != "lid" or model.router is None:
+        raise CheckpointError(f"demo: {cfg.weights} routes with {model_config.routing.mode!r}; the demo runs "
+                              "Enhanced HOPE with adaptive LID routing (routing.mode: lid)")
+    ctx.facts.update(weights=str(cfg.weights), config_name=model_config.name, trained_step=meta and meta.step,
+                     tau1=float(model.router.tau1), tau2=float(model.router.tau2),
+                     memory=getattr(model, "memory", None) is not None)
+    log(f"model {model_config.name} ({model_config.interaction.kind}, LID routing, τ1 {model.router.tau1:.2f}, "
+        f"τ2 {model.router.tau2:.2f}, memory {'on' if ctx.facts['memory'] else 'off'}) from {cfg.weights}")
+
+
+def step_evaluate(ctx: DemoContext) -> None:
+    """Score the model over the demo split with ``ehope.evaluate`` (the ``ehope eval`` path)."""
+    import torch
+
+    from ehope.evaluate import EvalOptions, evaluate, format_metrics
+
+    cfg = ctx.config
+    model, model_config, meta = ctx.model
+    opts = EvalOptions(checkpoint=str(cfg.weights), dataroot=str(ctx.dataroot), out=str(cfg.out),
+                       version=ctx.version, split=ctx.split, device="cpu", threads=cfg.threads,
+                       trackers=tuple(cfg.trackers), warmup=cfg.warmup, force=True, progress=cfg.progress)
+    log(f"Enhanced HOPE over {len(ctx.frames)} frames, one at a time (trackers: {', '.join(cfg.trackers)}) "
+        f"on cpu with {torch.get_num_threads()} thread(s)")
+    ctx.metrics = evaluate(opts, model, model_config, meta)
+    table = format_metrics(ctx.metrics)
+    head = (f"# Demo metrics: Enhanced HOPE ({model_config.name}, shipped weights) on the demo long-tail set\n\n"
+            f"Weights `{cfg.weights.name}` (step {ctx.facts.get('trained_step')}); data `{ctx.dataroot}` "
+            f"({cfg.beams}-beam LiDAR, {cfg.frames} frames per scene). Thresholds τ1 {ctx.facts['tau1']:.3f}, "
+            f"τ2 {ctx.facts['tau2']:.3f}. Latency is `model.predict` wall time on a machine that may be shared: "
+            "noisy. Same numbers as `ehope eval` on this data.\n\n")
+    md = cfg.out / "metrics.md"
+    atomic_write_text(md, head + "```\n" + table + "\n```\n")
+    ctx.outputs.update(metrics_json=str(cfg.out / "metrics.json"), metrics_md=str(md),
+                       detection=str(cfg.out / "detection"))
+    ctx.facts.update(map=ctx.metrics["map"], nds=ctx.metrics["nds"], lt_map=ctx.metrics["lt_map"],
+                     route_share={k: v["share"] for k, v in ctx.metrics["routes"].items()})
+    print(table, flush=True)
+
+
+def scored_detections(results_json: Path, frame) -> Boxes:
+    """The boxes the devkit scored for ``frame`` (its ``results_nusc.json``), back in the ego frame."""
+    from ehope.geometry import invert_transform, quaternion_to_yaw
+    from ehope.io import read_json
+    from ehope.structures import CLASS_INDEX
+
+    rows = read_json(results_json, "detection results")["results"].get(frame.sample_token, [])
+    if not rows:
+        return Boxes.empty()
+    boxes = Boxes(center=[r["translation"] for r in rows], size=[r["size"] for r in rows],
+                  yaw=quaternion_to_yaw(np.array([r["rotation"] for r in rows])),
+                  label=[CLASS_INDEX[r["detection_name"]] for r in rows], velocity=[r["velocity"] for r in rows],
+                  score=[r["detection_score"] for r in rows])
+    return boxes.transformed(invert_transform(frame.ego_to_global))
+
+
+def step_detection_pictures(ctx: DemoContext) -> None:
+    """Per family: the scored detections over the ground truth on the scene's middle frame."""
+    from ehope.data.side_table import load_side_table
+    from ehope.evaluate import ROUTE_NAMES
+    from ehope.viz import draw_bev, frame_title
+
+    cfg, frames = ctx.config, ctx.frames
+    family_of = {sc.scene_name: sc.family for sc in load_side_table(ctx.dataroot).scenes}
+    record_of = {r["sample_token"]: r for r in ctx.metrics["per_frame"]}
+    results = cfg.out / "detection" / "results_nusc.json"
+    pictures = cfg.out / "pictures"
+    pictures.mkdir(parents=True, exist_ok=True)
+    done = set()
+    for name in frames.scene_names():
+        family = family_of.get(name, "unknown")
+        if family in done:
+            continue
+        done.add(family)
+        indices = frames.frames_of_scene(name)
+        frame = frames[indices[len(indices) // 2]]
+        rec = record_of[frame.sample_token]
+        pred = scored_detections(results, frame)
+        shown = pred.subset(pred.score >= ctx.model[1].decode.score_threshold)
+        title = (f"{family}: route {ROUTE_NAMES[rec['route']]}, d̂ = {rec['d_hat']:.2f} "
+                 f"(τ1 {ctx.facts['tau1']:.2f}, τ2 {ctx.facts['tau2']:.2f}) · {len(shown)} detections\n"
+                 + frame_title(frame).split("\n")[0])
+        out = pictures / f"detections_{family}.png"
+        draw_bev(frame.points, frame.boxes, shown, title=title, out=out, force=True).clear()
+        ctx.outputs[f"detections_{family}"] = str(out)
+        log(f"wrote {out}")
+
+
+def step_lid_figure(ctx: DemoContext) -> None:
+    """Mean d̂ per family with τ1, τ2: ``ehope.lid.analysis.draw_families`` on the evaluation's d̂."""
+    from ehope.evaluate import sample_families
+    from ehope.lid.analysis import column, draw_families
+
+    model = ctx.model[0]
+    monitor = getattr(getattr(model, "monitor", None), "config", None)
+    space = getattr(monitor, "feature_space", "pillar_rp")
+    norm = getattr(monitor, "density_norm", "none")
+    family_of = sample_families(ctx.dataroot)
+    rows = [{"family": family_of.get(r["sample_token"], "unknown"), column(space, norm): r["d_hat"]}
+            for r in ctx.metrics["per_frame"] if r["d_hat"] is not None]
+    out = ctx.config.out / "pictures" / "lid_families.png"
+    draw_families(rows, {space: (ctx.facts["tau1"], ctx.facts["tau2"])}, norm, out=out,
+                  title="Router d̂ per family (τ1, τ2 dashed)")
+    ctx.outputs["lid_families"] = str(out)
+    log(f"wrote {out}")
+
+
+def step_scaling(ctx: DemoContext) -> None:
+    """Copy the recorded GHN scaling figure (``ehope bench scaling``); the demo does not re-measure it."""
+    out = ctx.config.out / "pictures" / "scaling.png"
+    if not SCALING_FIGURE.is_file():
+        log(f"no recorded scaling figure at {SCALING_FIGURE} (run `ehope bench scaling`); skipped")
+        return
+    shutil.copyfile(SCALING_FIGURE, out)
+    ctx.outputs["scaling"] = str(out)
+    log(f"copied the recorded benchmark figure {SCALING_FIGURE.relative_to(REPO)} -> {out} (not re-measured)")
+
+
 STEPS: list[tuple[str, Callable[[DemoContext], None]]] = [
+    ("weights", step_weights),
     ("dataset", step_dataset),
     ("load", step_load),
     ("summary", step_summary),
     ("pictures", step_pictures),
+    ("evaluate", step_evaluate),
+    ("detection_pictures", step_detection_pictures),
+    ("lid_figure", step_lid_figure),
+    ("scaling", step_scaling),
 ]
+MODEL_STEPS = {"weights", "evaluate", "detection_pictures", "lid_figure", "scaling"}
+
 
 
 def run_demo(config: DemoConfig) -> DemoContext:
@@ -200,13 +367,16 @@ def run_demo(config: DemoConfig) -> DemoContext:
     ctx = DemoContext(config)
     start = time.perf_counter()
     for name, step in STEPS:
+        if name in MODEL_STEPS and not config.model:
+            continue
         t0 = time.perf_counter()
         step(ctx)
         ctx.timings[name] = round(time.perf_counter() - t0, 2)
     ctx.timings["total"] = round(time.perf_counter() - start, 2)
-    atomic_write_json(manifest, {"config": {**asdict(config), "out": str(config.out)}, "outputs": ctx.outputs,
-                                 "timings_s": ctx.timings, "facts": ctx.facts}, indent=2)
-    log(f"done in {ctx.timings['total']:.0f} s: summary {ctx.outputs.get('summary_md')}, pictures in "
+    atomic_write_json(manifest, {"config": {**asdict(config), "out": str(config.out), "weights": str(config.weights)},
+                                 "outputs": ctx.outputs, "timings_s": ctx.timings, "facts": ctx.facts}, indent=2)
+    log(f"done in {ctx.timings['total']:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in ctx.timings.items() if k != 'total')}): "
+        f"summary {ctx.outputs.get('summary_md')}, metrics {ctx.outputs.get('metrics_md', '(not run)')}, pictures in "
         f"{config.out / 'pictures'}")
     return ctx
 
@@ -222,10 +392,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=DemoConfig.seed, help="simulator seed (default: %(default)s)")
     parser.add_argument("--force", action="store_true",
                         help="redo the summary and pictures in an --out that already has them (the data set is reused)")
+    parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
+                        help="model checkpoint NAME.safetensors, config in NAME.json (default: the shipped ehope_tiny)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch CPU threads for the model (default: torch's choice; stated in the table)")
+    parser.add_argument("--no-model", action="store_true",
+                        help="only the data set, summary and data pictures (no model, metrics or model pictures)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 def run(args) -> int:
     run_demo(DemoConfig(out=Path(args.out), frames=args.frames, beams=args.beams, seed=args.seed, force=args.force,
-                        progress=not args.no_progress))
+                        progress=not args.no_progress, model=not args.no_model, weights=Path(args.weights),
+                        threads=args.threads))
     return 0

@@ -1,42 +1,93 @@
-"""ehope demo end to end on a very small configuration."""
+"""ehope demo end to end on a very small configuration (the shipped weights on 2 x 12 frames)."""
 import json
+import math
 
 import pytest
 from PIL import Image
 
 from ehope.cli import main
-from ehope.demo import DemoConfig, run_demo
-from ehope.errors import ConfigError
+from ehope.demo import DEFAULT_WEIGHTS, DemoConfig, run_demo
+from ehope.errors import CheckpointError, ConfigError
 from ehope.io import OutputExistsError
 
-SMALL = dict(scenarios=("occlusion_parked_car_truck", "construction_left_lane_closed"), frames=20, beams=8,
-             azimuth_steps=120, gif_frames=8, gif_stride=2, progress=False)
+SMALL = dict(scenarios=("occlusion_parked_car_truck", "construction_left_lane_closed"), frames=12, beams=8,
+             azimuth_steps=120, gif_frames=8, gif_stride=2, progress=False, threads=1)
+FAMILIES = ("occlusion", "construction")
 
 
-def test_demo_writes_summary_pictures_and_manifest(tmp_path, capsys):
-    ctx = run_demo(DemoConfig(out=tmp_path / "demo", **SMALL))
+def test_demo_runs_the_model_and_writes_metrics_and_pictures(tmp_path, capsys):
     out = tmp_path / "demo"
+    ctx = run_demo(DemoConfig(out=out, **SMALL))
     manifest = json.loads((out / "manifest.json").read_text())
-    assert set(manifest["timings_s"]) == {"dataset", "load", "summary", "pictures", "total"}
-    assert manifest["facts"]["frames_loaded"] == 40
+    assert set(manifest["timings_s"]) == {"weights", "dataset", "load", "summary", "pictures", "evaluate",
+                                          "detection_pictures", "lid_figure", "scaling", "total"}
+    assert manifest["facts"]["frames_loaded"] == 24
     summary = json.loads((out / "summary.json").read_text())
     assert [g["name"] for g in summary["groups"]] == ["occlusion", "construction", "all"]
-    assert "| construction" in (out / "summary.md").read_text()
-    for family in ("occlusion", "construction"):
+
+    # Metrics: the ehope.evaluate dict, every frame run, one entry per tracker, routes adding up.
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"] == 24 and len(metrics["per_frame"]) == 24
+    assert metrics["routing_mode"] == "lid" and metrics["memory"] is True
+    for key in ("map", "nds"):
+        assert 0.0 <= metrics[key] <= 1.0
+    assert set(metrics["occlusion"]) == {"hope", "greedy", "kalman"}
+    routes = metrics["routes"]
+    assert set(routes) == {"shallow", "medium", "deep"}
+    assert math.isclose(sum(r["share"] for r in routes.values()), 1.0)
+    assert sum(r["frames"] for r in routes.values()) == 24
+    for r in routes.values():
+        if r["frames"]:
+            assert r["gflops_per_frame"] > 0 and math.isfinite(r["gflops_per_frame"])
+    assert all(math.isfinite(f["d_hat"]) and f["latency_s"] > 0 for f in metrics["per_frame"])
+    assert set(metrics["families"]) == set(FAMILIES)
+    assert metrics["device"] == "cpu" and metrics["threads"] == 1
+    md = (out / "metrics.md").read_text()
+    printed = capsys.readouterr().out
+    for text in ("mAP", "NDS", "LT-mAP", "Occ-Track", "Occ-Recall", "shallow", "GFLOPs", "cpu, 1 thread"):
+        assert text in md and text in printed
+    assert (out / "detection" / "results_nusc.json").is_file()
+
+    # Pictures: data BEVs, detection BEVs per family, the LID figure, the recorded scaling plot.
+    for family in FAMILIES:
         assert Image.open(out / "pictures" / f"bev_{family}.png").format == "PNG"
+        assert Image.open(out / "pictures" / f"detections_{family}.png").format == "PNG"
+    assert Image.open(out / "pictures" / "lid_families.png").format == "PNG"
+    assert ("scaling" in ctx.outputs) == (out / "pictures" / "scaling.png").is_file()
     with Image.open(ctx.outputs["gif"]) as gif:
         assert gif.n_frames == 4
-    # A second run refuses to overwrite; with force it reuses the data set.
+
+
+def test_demo_reruns_need_force_and_reuse_the_data_set(tmp_path, capsys):
+    out = tmp_path / "demo"
+    small = {**SMALL, "model": False}
+    run_demo(DemoConfig(out=out, **small))
+    assert not (out / "metrics.json").exists()
     with pytest.raises(OutputExistsError, match="pass --force"):
-        run_demo(DemoConfig(out=out, **SMALL))
+        run_demo(DemoConfig(out=out, **small))
     capsys.readouterr()
-    run_demo(DemoConfig(out=out, force=True, **SMALL))
+    run_demo(DemoConfig(out=out, force=True, **small))
     assert "reusing the data set" in capsys.readouterr().out
-    with pytest.raises(ConfigError, match="other settings: frames 20 \\(wanted 21\\)"):
-        run_demo(DemoConfig(out=out, force=True, **{**SMALL, "frames": 21}))
+    with pytest.raises(ConfigError, match="other settings: frames 12 \\(wanted 13\\)"):
+        run_demo(DemoConfig(out=out, force=True, **{**small, "frames": 13}))
 
 
-def test_demo_command_rejects_bad_arguments(tmp_path, capsys):
+def test_demo_fails_fast_on_missing_or_wrong_weights(tmp_path):
+    with pytest.raises(CheckpointError, match="weights not found"):
+        run_demo(DemoConfig(out=tmp_path / "a", weights=tmp_path / "nope.safetensors", **SMALL))
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"not a safetensors file")
+    (tmp_path / "bad.json").write_text(DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    with pytest.raises(CheckpointError, match="corrupt or not safetensors"):
+        run_demo(DemoConfig(out=tmp_path / "b", weights=bad, **SMALL))
+    # Checked before any data is generated.
+    assert not (tmp_path / "a" / "data").exists() and not (tmp_path / "b" / "data").exists()
+
+
+def test_demo_command_errors_are_one_line(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "d"), "--frames", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--frames must be at least 2" in err and len(err.splitlines()) == 1
+    assert main(["demo", "--out", str(tmp_path / "d"), "--weights", str(tmp_path / "x.safetensors")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "weights not found" in err and len(err.splitlines()) == 1
