@@ -130,7 +130,8 @@ def _ddp_worker(rank, world, port, out, result_dir):
 
 
 def test_detector_ddp_ranks_stay_identical(tmp_path):
-    """Soft and hard steps under DDP (ranks may pick different routes): weights stay in sync."""
+    """Soft and hard steps under DDP (ranks may pick different routes): weights stay in sync
+    on both ranks and equal a single process on the same global batch."""
     mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path / "ddp"), str(tmp_path)), nprocs=2, join=True)
     r0, r1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
     start = _model("lid").state_dict()
@@ -141,3 +142,16 @@ def test_detector_ddp_ranks_stay_identical(tmp_path):
     assert meta.step == 3
     for k, v in weights.items():
         assert torch.equal(v, r0[k]), f"checkpoint differs from the ranks on {k}"
+    # The loss normalisers are global-batch counts (ehope.model.losses.batch_count), so two
+    # ranks with one frame each follow one process with both frames per step.
+    torch.set_num_threads(1)
+    single = _model("lid")
+    train(single, FrameDataset(FRAMES), _cfg(tmp_path / "single", steps=3, batch_size=2, router_warmup=0.4),
+          collate_fn=collate_frames)
+    # Adam scales every step to about lr whatever the gradient's size, so float-level
+    # differences in the all-reduced sums show up on parameters whose gradient is nearly zero
+    # (the deep-only blocks): allow a quarter of one lr step there, and demand 1e-5 elsewhere.
+    diffs = {k: float((v - r0[k]).abs().max()) for k, v in single.state_dict().items() if v.is_floating_point()}
+    assert max(diffs.values()) < 0.25 * 2e-3, sorted(diffs.items(), key=lambda kv: -kv[1])[:5]
+    close = [d < 1e-5 for d in diffs.values()]
+    assert sum(close) >= 0.95 * len(close), sorted(diffs.items(), key=lambda kv: -kv[1])[:10]

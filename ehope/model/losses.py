@@ -2,7 +2,24 @@
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
+
+
+def batch_count(count: torch.Tensor) -> torch.Tensor:
+    """A loss normaliser (a count of positives) taken over the *global* batch, at least 1.
+
+    Under DistributedDataParallel gradients are averaged over ranks, so each rank divides
+    its summed loss by (global count / world size): the averaged gradient then equals one
+    process dividing the whole batch's sum by the whole batch's count. Without a process
+    group this is ``count.clamp(min=1)``.
+    """
+    count = count.detach().float()
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1 and torch.is_grad_enabled():
+        count = count.clone()
+        dist.all_reduce(count)
+        return count.clamp(min=1.0) / dist.get_world_size()
+    return count.clamp(min=1.0)
 
 
 def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
@@ -18,7 +35,7 @@ def focal_heatmap_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float 
     pos = target.eq(1).to(logits.dtype)
     pos_loss = -(log_p * (1 - p).pow(alpha) * pos).sum()
     neg_loss = -(log_1mp * p.pow(alpha) * (1 - target).pow(beta) * (1 - pos)).sum()
-    return (pos_loss + neg_loss) / pos.sum().clamp(min=1.0)
+    return (pos_loss + neg_loss) / batch_count(pos.sum())
 
 
 def masked_l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -29,7 +46,7 @@ def masked_l1_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
     pred, target = pred.float(), target.float()
     m = mask.to(pred.dtype).unsqueeze(-1)
     loss = ((pred - target).abs() * m * weights).sum()
-    return loss / mask.sum().clamp(min=1).to(pred.dtype)
+    return loss / batch_count(mask.sum()).to(pred.dtype)
 
 
 def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float = 2.0, normaliser=None) -> torch.Tensor:
@@ -41,7 +58,7 @@ def sigmoid_focal_loss(logits: torch.Tensor, target: torch.Tensor, gamma: float 
     loss = (ce * (1 - pt).pow(gamma)).sum()
     if normaliser is None:
         normaliser = target.sum()
-    return loss / torch.as_tensor(normaliser, dtype=logits.dtype).clamp(min=1.0)
+    return loss / batch_count(torch.as_tensor(normaliser, device=logits.device)).to(logits.dtype)
 
 
 def gather_cells(feature: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
