@@ -74,6 +74,7 @@ class DemoConfig:
     trackers: tuple[str, ...] = TRACKERS
     threads: int | None = None  # torch CPU threads (None: torch's choice, stated in the table)
     warmup: int = 3  # frames left out of the latency medians
+    picture_score: float = 0.3  # detections drawn in the BEV pictures (all of them are scored)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -303,9 +304,10 @@ def step_detection_pictures(ctx: DemoContext) -> None:
         frame = frames[indices[len(indices) // 2]]
         rec = record_of[frame.sample_token]
         pred = scored_detections(results, frame)
-        shown = pred.subset(pred.score >= ctx.model[1].decode.score_threshold)
+        shown = pred.subset(pred.score >= cfg.picture_score)
         title = (f"{family}: route {ROUTE_NAMES[rec['route']]}, d̂ = {rec['d_hat']:.2f} "
-                 f"(τ1 {ctx.facts['tau1']:.2f}, τ2 {ctx.facts['tau2']:.2f}) · {len(shown)} detections\n"
+                 f"(τ1 {ctx.facts['tau1']:.2f}, τ2 {ctx.facts['tau2']:.2f}) · {len(shown)} detections "
+                 f"with score ≥ {cfg.picture_score:g}\n"
                  + frame_title(frame).split("\n")[0])
         out = pictures / f"detections_{family}.png"
         draw_bev(frame.points, frame.boxes, shown, title=title, out=out, force=True).clear()
@@ -363,7 +365,7 @@ def run_demo(config: DemoConfig) -> DemoContext:
     manifest = config.out / "manifest.json"
     if manifest.exists() and not config.force:
         raise OutputExistsError(f"{config.out} already holds a demo run ({manifest.name}); pass --force to redo "
-                                "the summary and pictures (the data set is reused)")
+                                "the summary, metrics and pictures (the data set is reused)")
     ctx = DemoContext(config)
     start = time.perf_counter()
     for name, step in STEPS:
@@ -391,7 +393,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="LiDAR beams of the generated data set (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=DemoConfig.seed, help="simulator seed (default: %(default)s)")
     parser.add_argument("--force", action="store_true",
-                        help="redo the summary and pictures in an --out that already has them (the data set is reused)")
+                        help="redo the summary, metrics and pictures in an --out that already has them (the data set is reused)")
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
                         help="model checkpoint NAME.safetensors, config in NAME.json (default: the shipped ehope_tiny)")
     parser.add_argument("--threads", type=int, default=None,

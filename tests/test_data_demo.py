@@ -48,6 +48,14 @@ def test_demo_runs_the_model_and_writes_metrics_and_pictures(tmp_path, capsys):
         assert text in md and text in printed
     assert (out / "detection" / "results_nusc.json").is_file()
 
+    # The same numbers as `ehope eval` with the same weights on the same data.
+    assert main(["eval", "--checkpoint", str(DEFAULT_WEIGHTS), "--dataroot", str(out / "data"), "--out",
+                 str(tmp_path / "eval"), "--threads", "1", "--no-progress"]) == 0
+    again = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    for key in ("map", "nds", "lt_map", "occlusion", "gflops_per_frame_mean"):
+        assert again[key] == metrics[key], key
+    assert [(f["route"], f["d_hat"]) for f in again["per_frame"]] == [(f["route"], f["d_hat"]) for f in metrics["per_frame"]]
+
     # Pictures: data BEVs, detection BEVs per family, the LID figure, the recorded scaling plot.
     for family in FAMILIES:
         assert Image.open(out / "pictures" / f"bev_{family}.png").format == "PNG"
