@@ -73,6 +73,10 @@ class DemoConfig:
     weights: Path = DEFAULT_WEIGHTS  # NAME.safetensors; NAME.json beside it holds the config
     trackers: tuple[str, ...] = TRACKERS
     threads: int | None = None  # torch CPU threads (None: torch's choice, stated in the table)
+    # Scenes dealt to N processes of 1 thread each (ehope eval --workers): on a 2-core machine
+    # this halves the model pass, and on a loaded one it avoids intra-op threads stalling on
+    # each other (we measured per-frame medians of 0.4-1.5 s with 2 threads under load).
+    workers: int = 2
     warmup: int = 3  # frames left out of the latency medians
     picture_score: float = 0.3  # detections drawn in the BEV pictures (all of them are scored)
 
@@ -83,6 +87,8 @@ class DemoConfig:
             raise ConfigError(f"demo: --frames must be at least 2, got {self.frames}")
         if self.threads is not None and self.threads < 1:
             raise ConfigError(f"demo: --threads must be at least 1, got {self.threads}")
+        if self.workers < 1:
+            raise ConfigError(f"demo: --workers must be at least 1, got {self.workers}")
 
 
 @dataclass
@@ -247,9 +253,12 @@ def step_evaluate(ctx: DemoContext) -> None:
     model, model_config, meta = ctx.model
     opts = EvalOptions(checkpoint=str(cfg.weights), dataroot=str(ctx.dataroot), out=str(cfg.out),
                        version=ctx.version, split=ctx.split, device="cpu", threads=cfg.threads,
-                       trackers=tuple(cfg.trackers), warmup=cfg.warmup, force=True, progress=cfg.progress)
-    log(f"Enhanced HOPE over {len(ctx.frames)} frames, one at a time (trackers: {', '.join(cfg.trackers)}) "
-        f"on cpu with {torch.get_num_threads()} thread(s)")
+                       trackers=tuple(cfg.trackers), warmup=cfg.warmup, force=True, progress=cfg.progress,
+                       workers=cfg.workers)
+    where = (f"{cfg.workers} processes x 1 thread (no progress bar; latency then shares the CPU)"
+             if cfg.workers > 1 else f"{torch.get_num_threads()} thread(s)")
+    log(f"Enhanced HOPE over {len(ctx.frames)} frames, one at a time in scene order (trackers: "
+        f"{', '.join(cfg.trackers)}) on cpu, {where}")
     ctx.metrics = evaluate(opts, model, model_config, meta)
     table = format_metrics(ctx.metrics)
     head = (f"# Demo metrics: Enhanced HOPE ({model_config.name}, shipped weights) on the demo long-tail set\n\n"
@@ -398,6 +407,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model checkpoint NAME.safetensors, config in NAME.json (default: the shipped ehope_tiny)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch CPU threads for the model (default: torch's choice; stated in the table)")
+    parser.add_argument("--workers", type=int, default=DemoConfig.workers,
+                        help="processes sharing the scenes, 1 thread each, as in ehope eval (default: %(default)s)")
     parser.add_argument("--no-model", action="store_true",
                         help="only the data set, summary and data pictures (no model, metrics or model pictures)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -406,5 +417,5 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     run_demo(DemoConfig(out=Path(args.out), frames=args.frames, beams=args.beams, seed=args.seed, force=args.force,
                         progress=not args.no_progress, model=not args.no_model, weights=Path(args.weights),
-                        threads=args.threads))
+                        threads=args.threads, workers=args.workers))
     return 0

@@ -11,7 +11,7 @@ from ehope.errors import CheckpointError, ConfigError
 from ehope.io import OutputExistsError
 
 SMALL = dict(scenarios=("occlusion_parked_car_truck", "construction_left_lane_closed"), frames=12, beams=8,
-             azimuth_steps=120, gif_frames=8, gif_stride=2, progress=False, threads=1)
+             azimuth_steps=120, gif_frames=8, gif_stride=2, progress=False, threads=1, workers=1)
 FAMILIES = ("occlusion", "construction")
 
 
