@@ -4,7 +4,7 @@ Steps, each a function of a ``DemoContext`` that records what it wrote:
 
 1. ``step_dataset``  — generate a small long-tail data set, one scripted scenario per scene
    family (highway, urban, intersection, construction zone, adverse weather, occlusion
-   case) with a reduced sensor, unless it is already there (generation is resumable);
+   case) with the training sensor, unless it is already there (generation is resumable);
 2. ``step_load``     — open it through nuscenes-devkit and load every frame as the training
    and evaluation code will (``NuScenesFrames``), counting points and boxes;
 3. ``step_summary``  — the summary table (markdown + JSON) with occlusion events from the
@@ -61,9 +61,9 @@ TRACKERS = ("hope", "greedy", "kalman")  # the HOPE tracker and the Occ-Track ba
 class DemoConfig:
     out: Path = Path("runs/demo")
     scenarios: tuple[str, ...] = DEMO_SCENARIOS
-    frames: int = 70  # per scene, 7 s at 10 Hz: the scripted occlusion (frames 8-62) ends inside it
-    beams: int = 16  # reduced sensor: the demo has to run in about a minute on 2 cores
-    azimuth_steps: int = 500
+    frames: int = 100  # per scene, 10 s at 10 Hz: the scripted occlusion (frames 8-62) and its aftermath
+    beams: int = 32  # the sensor the shipped weights were trained on (no domain shift);
+    azimuth_steps: int = 1000  # the whole demo measured at about 3 min on 2 shared cores
     seed: int = 0
     gif_frames: int = 60
     gif_stride: int = 2  # every 2nd frame: 5 fps of scene time at 10 Hz, half the file size
