@@ -54,7 +54,14 @@ interaction:
 routing:
   mode: lid
   monitor: {}
-  router: {}
+  router:
+    centers:
+    - 3.857
+    - 4.099
+    - 4.351
+    beta: 4.12
+    beta_start: 4.12
+    beta_end: 82.4
   seed: 0
 decode:
   score_threshold: 0.1
