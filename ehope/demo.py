@@ -34,11 +34,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from ehope.errors import ConfigError
 import numpy as np
 
+from ehope.errors import ConfigError
 from ehope.io import OutputExistsError, atomic_write_json, atomic_write_text
-from ehope.structures import Boxes
+from ehope.structures import Boxes, Frame
 
 # One scripted long-tail scenario per scene family; the occlusion case is a parked car
 # hidden by a passing truck for more than 5 s (an Occ-Track event).
@@ -170,6 +170,19 @@ def step_summary(ctx: DemoContext) -> None:
     print(summary.to_markdown())
 
 
+def family_middle_frames(frames, side) -> list[tuple[str, str, Frame]]:
+    """(family, scene name, middle frame) for the first scene of each scene family."""
+    family_of = {sc.scene_name: sc.family for sc in side.scenes}
+    picked, done = [], set()
+    for name in frames.scene_names():
+        family = family_of.get(name, "unknown")
+        if family not in done:
+            done.add(family)
+            indices = frames.frames_of_scene(name)
+            picked.append((family, name, frames[indices[len(indices) // 2]]))
+    return picked
+
+
 def step_pictures(ctx: DemoContext) -> None:
     from ehope.data.side_table import load_side_table
     from ehope.viz import draw_bev, frame_title, write_gif
@@ -180,14 +193,7 @@ def step_pictures(ctx: DemoContext) -> None:
     scenario_of = {sc.scene_name: sc.scenario for sc in side.scenes}
     pictures = cfg.out / "pictures"
     pictures.mkdir(parents=True, exist_ok=True)
-    done = set()
-    for name in frames.scene_names():
-        family = family_of.get(name, "unknown")
-        if family in done:
-            continue
-        done.add(family)
-        indices = frames.frames_of_scene(name)
-        frame = frames[indices[len(indices) // 2]]
+    for family, name, frame in family_middle_frames(frames, side):
         out = pictures / f"bev_{family}.png"
         draw_bev(frame.points, frame.boxes, title=frame_title(frame, prefix=f"{family}: {scenario_of.get(name, '')}"),
                  out=out, force=True).clear()
@@ -298,19 +304,11 @@ def step_detection_pictures(ctx: DemoContext) -> None:
     from ehope.viz import draw_bev, frame_title
 
     cfg, frames = ctx.config, ctx.frames
-    family_of = {sc.scene_name: sc.family for sc in load_side_table(ctx.dataroot).scenes}
     record_of = {r["sample_token"]: r for r in ctx.metrics["per_frame"]}
     results = cfg.out / "detection" / "results_nusc.json"
     pictures = cfg.out / "pictures"
     pictures.mkdir(parents=True, exist_ok=True)
-    done = set()
-    for name in frames.scene_names():
-        family = family_of.get(name, "unknown")
-        if family in done:
-            continue
-        done.add(family)
-        indices = frames.frames_of_scene(name)
-        frame = frames[indices[len(indices) // 2]]
+    for family, _, frame in family_middle_frames(frames, load_side_table(ctx.dataroot)):
         rec = record_of[frame.sample_token]
         pred = scored_detections(results, frame)
         shown = pred.subset(pred.score >= cfg.picture_score)
