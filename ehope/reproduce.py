@@ -107,16 +107,22 @@ def row_config(base_config: str | Path, row: Row, quick: bool = False):
         interaction=dataclasses.replace(cfg.interaction, kind=row.interaction),
         routing=dataclasses.replace(cfg.routing, mode=row.routing),
     )
-    if quick:  # a smaller grid and thinner layers: the same code paths in seconds
-        cfg.pillars.point_range = [-25.6, -25.6, -5.0, 25.6, 25.6, 3.0]
-        cfg.pillars.channels = 16
-        cfg.backbone.channels = [16, 16, 32]
-        cfg.backbone.neck_channels = 16
-        cfg.head.channels = 16
-        cfg.agents.num_agents = 32
-        cfg.agents.dim = 32
-        cfg.agents.hidden = 32
+    if quick:
+        shrink_config(cfg)
     return cfg.validate(f"row {row.name}")
+
+
+def shrink_config(cfg):
+    """A ±25.6 m grid with thin layers: the same code paths as ``cfg``, in seconds (smoke runs, tests)."""
+    cfg.pillars.point_range = [-25.6, -25.6, -5.0, 25.6, 25.6, 3.0]
+    cfg.pillars.channels = 16
+    cfg.backbone.channels = [16, 16, 32]
+    cfg.backbone.neck_channels = 16
+    cfg.head.channels = 16
+    cfg.agents.num_agents = 32
+    cfg.agents.dim = 32
+    cfg.agents.hidden = 32
+    return cfg
 
 
 def ensure_world(root: Path, suite: str, sched: Schedule, seed: int) -> Path:

@@ -14,21 +14,14 @@ import torch.multiprocessing as mp
 from ehope.checkpoint import load_state_dict
 from ehope.data import FrameDataset, collate_frames
 from ehope.model import EnhancedHOPE, load_config
+from ehope.reproduce import shrink_config
 from ehope.structures import Boxes, Frame
 from ehope.train import TrainConfig, attach_memory, train
 
 
 def small_config(mode: str = "lid"):
     """ehope_tiny on a ±25.6 m grid with thin layers: the same code paths, a fraction of the cost."""
-    cfg = load_config("configs/ehope_tiny.yaml")
-    cfg.pillars.point_range = [-25.6, -25.6, -5.0, 25.6, 25.6, 3.0]
-    cfg.pillars.channels = 16
-    cfg.backbone.channels = [16, 16, 32]
-    cfg.backbone.neck_channels = 16
-    cfg.head.channels = 16
-    cfg.agents.num_agents = 32
-    cfg.agents.dim = 32
-    cfg.agents.hidden = 32
+    cfg = shrink_config(load_config("configs/ehope_tiny.yaml"))
     cfg.routing.mode = mode
     return cfg.validate("small_config")
 
