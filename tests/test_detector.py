@@ -8,26 +8,14 @@ import pytest
 import torch
 
 from ehope.data import collate_frames
-from ehope.model.config import (AgentConfig, BackboneConfig, EHopeConfig, HeadConfig, InteractionConfig, PillarConfig,
-                                RoutingConfig)
 from ehope.model.detector import Detections, EnhancedHOPE
 from ehope.structures import Boxes, Frame
+from model_configs import small_config
 
 CLASS_SIZES = {0: (1.9, 4.5, 1.6), 5: (0.7, 0.7, 1.8), 9: (2.5, 0.5, 1.0)}  # car, pedestrian, barrier
 GROUND_Z = -1.8
 
 
-def small_config(kind: str = "none", mode: str = "static_deep") -> EHopeConfig:
-    return EHopeConfig(
-        name="test",
-        pillars=PillarConfig(point_range=[-12.8, -12.8, -3.0, 12.8, 12.8, 3.0], pillar_size=[0.4, 0.4], channels=16),
-        backbone=BackboneConfig(channels=[16, 32, 32], strides=[2, 2, 1], blocks=[[1, 1, 0], [1, 1, 1], [2, 2, 1]],
-                                neck_channels=16, out_stride=2),
-        head=HeadConfig(channels=16, max_objects=16),
-        agents=AgentConfig(num_agents=16, dim=32, hidden=32),
-        interaction=InteractionConfig(kind=kind, options={"n": 32} if kind in ("ghn", "euclidean", "pairwise") else {}),
-        routing=RoutingConfig(mode=mode),
-    ).validate()
 
 
 def surface_points(center, size, yaw, n, rng) -> np.ndarray:

@@ -11,27 +11,15 @@ from hypothesis import strategies as st
 
 from ehope.errors import ConfigError
 from ehope.model.backbone import BEVBackbone
-from ehope.model.config import (AgentConfig, BackboneConfig, EHopeConfig, HeadConfig, InteractionConfig, PillarConfig,
-                                RoutingConfig, config_from_dict, load_config)
+from ehope.model.config import config_from_dict, load_config
 from ehope.model.decode import boxes_from_tensors, circle_nms, decode_codes, find_peaks
 from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
 from ehope.model.pillars import PillarEncoder
 from ehope.model.targets import build_targets, draw_gaussian, encode_boxes, gaussian_radius
 from ehope.structures import Boxes
+from model_configs import small_config
 
 
-def small_config(**kw) -> EHopeConfig:
-    return EHopeConfig(
-        name="test",
-        pillars=PillarConfig(point_range=[-12.8, -12.8, -3.0, 12.8, 12.8, 3.0], pillar_size=[0.4, 0.4], channels=16),
-        backbone=BackboneConfig(channels=[16, 32, 32], strides=[2, 2, 1], blocks=[[1, 1, 0], [1, 1, 1], [2, 2, 1]],
-                                neck_channels=16, out_stride=2),
-        head=HeadConfig(channels=16, max_objects=16),
-        agents=AgentConfig(num_agents=16, dim=32, hidden=32),
-        interaction=InteractionConfig(kind="none"),
-        routing=RoutingConfig(mode="static_deep"),
-        **kw,
-    ).validate()
 
 
 # ---------------------------------------------------------------- config
