@@ -73,6 +73,8 @@ class TrainConfig:
     warmup_frac: float = 0.1  # share of steps spent warming the learning rate up
     grad_clip: float = 10.0  # max global grad norm; 0 disables clipping
     router_warmup: float = 0.3  # share of steps with soft routing while β anneals (Eq. 1); then hard
+    clip_length: int = 1  # frames per clip: > 1 trains the episodic memory through clips of one scene
+    clip_stride: int = 5  # frames between a clip's frames (5 = 0.5 s at the 10 Hz keyframe rate)
     seed: int = 0
     device: str = "cpu"
     amp: bool = True  # mixed precision; used only on CUDA
@@ -87,7 +89,7 @@ class TrainConfig:
 
     # Fields that must match for a resume to continue the same run exactly.
     resume_keys = ("steps", "batch_size", "lr", "weight_decay", "schedule", "warmup_frac", "grad_clip", "seed",
-                   "shuffle", "router_warmup")
+                   "shuffle", "router_warmup", "clip_length", "clip_stride")
 
     def __post_init__(self) -> None:
         if self.steps < 1:
@@ -100,6 +102,10 @@ class TrainConfig:
             raise ConfigError(f"warmup_frac must be in [0, 1), got {self.warmup_frac}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.clip_length < 1 or self.clip_stride < 1:
+            raise ConfigError(f"clip_length and clip_stride must be >= 1, got {self.clip_length}, {self.clip_stride}")
+        if self.batch_size % self.clip_length:
+            raise ConfigError(f"batch_size {self.batch_size} is not a multiple of clip_length {self.clip_length}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -245,6 +251,21 @@ class _EpochBatches:
         return batches[skip:]
 
 
+def _clips(dataset: Dataset, cfg: TrainConfig):
+    """``dataset`` (a ``FrameDataset`` over scene-ordered frames) as clips for memory training."""
+    from ehope.data.dataset import ClipDataset, collate_clips, scene_groups
+
+    if isinstance(dataset, ClipDataset):
+        return dataset, collate_clips
+    frames = getattr(dataset, "frames", None)
+    if frames is None or not hasattr(frames, "ref"):
+        raise ConfigError("clip_length > 1 needs a FrameDataset over NuScenesFrames (scene order is read from it)")
+    clips = ClipDataset(dataset, scene_groups(frames), cfg.clip_length, cfg.clip_stride)
+    if len(clips) == 0:
+        raise ConfigError(f"no scene is long enough for clips of {cfg.clip_length} frames {cfg.clip_stride} apart")
+    return clips, collate_clips
+
+
 def _to_device(batch, device: torch.device):
     """Move the tensors of a batch (dataclass, list or tensor) to ``device``."""
     if device.type == "cpu":
@@ -340,6 +361,10 @@ def train(
     if cfg.batch_size % info.world_size:
         raise ConfigError(f"batch_size {cfg.batch_size} is not divisible by the {info.world_size} ranks")
     per_rank = cfg.batch_size // info.world_size
+    if per_rank % cfg.clip_length:
+        raise ConfigError(f"{per_rank} frames per rank is not a multiple of clip_length {cfg.clip_length}")
+    if cfg.clip_length > 1:
+        dataset, collate_fn = _clips(dataset, cfg)
     out = Path(cfg.out)
     if info.is_main:
         out.mkdir(parents=True, exist_ok=True)
@@ -365,7 +390,7 @@ def train(
             loss_module, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
         )
 
-    batches = _EpochBatches(dataset, per_rank, info, cfg)
+    batches = _EpochBatches(dataset, per_rank // cfg.clip_length, info, cfg)
     log = _Log(out, info.is_main, cfg.tensorboard, step if resume is not None else None)
     stop_at = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
 
@@ -442,7 +467,7 @@ def train(
             scheduler.step()
             step += 1
             consumed += 1
-            frames_seen += len(index) * info.world_size
+            frames_seen += len(index) * cfg.clip_length * info.world_size
             last_loss = float(loss.detach())
 
             if step % cfg.log_every == 0 or step == stop_at:
@@ -530,6 +555,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup-frac", type=float, default=d.warmup_frac, help="share of steps warming up the learning rate (default: %(default)s)")
     p.add_argument("--grad-clip", type=float, default=d.grad_clip, help="max gradient norm, 0 = off (default: %(default)s)")
     p.add_argument("--router-warmup", type=float, default=d.router_warmup, help="share of steps with soft routing while the router's beta anneals, then straight-through hard (default: %(default)s)")
+    p.add_argument("--clip-length", type=int, default=d.clip_length, help="frames per clip of one scene; > 1 trains the Titans memory through each clip (reset per clip); --batch-size must be a multiple (default: %(default)s)")
+    p.add_argument("--clip-stride", type=int, default=d.clip_stride, help="frames between consecutive frames of a clip (default: %(default)s)")
+    p.add_argument("--init", default=None, help="start from these weights (fine-tuning; fresh optimizer and schedule); tensors whose shapes do not fit, or under --init-exclude, keep their fresh initialisation")
+    p.add_argument("--init-exclude", default="", help="comma-separated parameter-name prefixes not taken from --init, e.g. 'interaction.,box_head.'")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed (default: %(default)s)")
     p.add_argument("--device", default=d.device, help="torch device, e.g. cpu or cuda (default: %(default)s)")
     p.add_argument("--no-amp", action="store_true", help="disable mixed precision on CUDA (it is never used on CPU)")
@@ -576,6 +605,26 @@ def attach_memory(model: nn.Module, memory_config: dict) -> dict:
     return dataclasses.asdict(cfg)
 
 
+def init_from(model: nn.Module, path: str | Path, exclude: tuple[str, ...] = ()) -> dict:
+    """Copy the tensors of checkpoint ``path`` that fit ``model`` (same name and shape), except ``exclude`` prefixes.
+
+    Fine-tuning start (``ehope train --init``): the optimizer and schedule start fresh.
+    Returns ``{"path", "sha256", "loaded", "fresh": [names kept at their initialisation]}``.
+    """
+    from ehope.checkpoint import checkpoint_paths, load_state_dict
+
+    weights_path = checkpoint_paths(path)[0]
+    tensors, meta = load_state_dict(weights_path)
+    own = model.state_dict()
+    take = {k: v for k, v in tensors.items()
+            if k in own and own[k].shape == v.shape and not k.startswith(exclude)}
+    if not take:
+        raise CheckpointError(f"--init {weights_path}: no tensor fits this model (wrong checkpoint?)")
+    model.load_state_dict(take, strict=False)
+    return {"path": str(weights_path), "sha256": getattr(meta, "weights_sha256", None), "loaded": len(take),
+            "fresh": [k for k in own if k not in take]}
+
+
 def build_dataset(dataroot, version: str, split: str, sweeps: int = 1, max_frames: int | None = None,
                   augment: bool = False, seed: int = 0):
     """``FrameDataset`` over a split (optionally its first ``max_frames`` frames)."""
@@ -604,6 +653,11 @@ class _Prefix:
             raise IndexError(i)
         return self.seq[i]
 
+    def ref(self, i):
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        return self.seq.ref(i)
+
 
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
@@ -615,16 +669,24 @@ def run(args: argparse.Namespace) -> int:
     cfg = TrainConfig(
         out=str(out), steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         schedule=args.schedule, warmup_frac=args.warmup_frac, grad_clip=args.grad_clip, seed=args.seed,
-        router_warmup=args.router_warmup,
+        router_warmup=args.router_warmup, clip_length=args.clip_length, clip_stride=args.clip_stride,
         device=args.device, amp=not args.no_amp, num_workers=args.num_workers, threads=args.threads,
         log_every=args.log_every, checkpoint_every=args.checkpoint_every, stop_after=args.stop_after,
         progress=not args.no_progress,
     )
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
     model, model_config, memory_config = build_model(args.config, memory=not args.no_memory)
+    init_info = None
+    if args.init and resume is None:
+        exclude = tuple(p.strip() for p in args.init_exclude.split(",") if p.strip())
+        init_info = init_from(model, args.init, exclude)
+        if int(os.environ.get("RANK", "0")) == 0:
+            print(f"init from {args.init}: {init_info['loaded']} tensors loaded, {len(init_info['fresh'])} fresh "
+                  f"({', '.join(sorted({k.split('.')[0] for k in init_info['fresh']})) or 'none'})")
     dataset = build_dataset(args.dataroot, args.version, args.split, args.sweeps, args.max_frames, args.augment, args.seed)
     data_info = {"dataroot": str(args.dataroot), "version": args.version, "split": args.split, "sweeps": args.sweeps,
-                 "frames": len(dataset), "augment": bool(args.augment), "config_path": str(args.config)}
+                 "frames": len(dataset), "augment": bool(args.augment), "config_path": str(args.config),
+                 "init": init_info and {k: v for k, v in init_info.items() if k != "fresh"}}
     result = train(model, dataset, cfg, model_config=model_config, resume=resume, data_info=data_info,
                    extra={"memory": memory_config, "command": " ".join(sys.argv)})
     if int(os.environ.get("RANK", "0")) == 0:

@@ -148,3 +148,67 @@ def test_detector_ddp_ranks_stay_identical(tmp_path):
     assert max(diffs.values()) < 0.25 * 2e-3, sorted(diffs.items(), key=lambda kv: -kv[1])[:5]
     close = [d < 1e-5 for d in diffs.values()]
     assert sum(close) >= 0.95 * len(close), sorted(diffs.items(), key=lambda kv: -kv[1])[:10]
+
+
+def test_clips_are_one_scene_in_time_order():
+    from ehope.data import ClipDataset, collate_clips
+
+    clips = ClipDataset(FrameDataset(FRAMES), [[0, 1, 2, 3], [4, 5, 6, 7]], length=2, stride=2)
+    assert clips.clips == [[0, 2], [1, 3], [4, 6], [5, 7]]  # never across scenes, always forward in time
+    batch = collate_clips([clips[0], clips[3]])
+    assert batch.clip_length == 2 and [f.frame_index for f in batch.frames] == [0, 2, 5, 7]
+    assert len(ClipDataset(FrameDataset(FRAMES), [[0, 1, 2]], length=4)) == 0  # scene too short: no clip
+
+
+def test_memory_learns_through_clips(tmp_path):
+    """The memory's training signal: after two clip steps every part of it has moved, the Eq. 4 gate included."""
+    from ehope.data import ClipDataset, collate_clips
+
+    torch.set_num_threads(1)
+    model = _model("static_deep", memory=True)
+    before = {k: v.clone() for k, v in model.memory.state_dict().items()}
+    clips = ClipDataset(FrameDataset(FRAMES), [list(range(8))], length=2, stride=1)
+    res = train(model, clips, _cfg(tmp_path, steps=2, clip_length=2), collate_fn=collate_clips,
+                model_config=model.config)
+    assert res.finished
+    changed = {k for k, v in model.memory.state_dict().items() if not torch.equal(v, before[k])}
+    # (gate.wr moves only where r_t > 0; these blob frames read as noisy, r_t ≈ 0)
+    for name in ("stm.proj.weight", "stm.to_k.weight", "ltm_out.weight", "ltm.init_w1", "gate.ws", "gate.b"):
+        assert name in changed, f"memory parameter {name} got no training signal"
+
+
+def test_memory_resets_at_every_clip_start():
+    """A batch of two clips equals the two clips run alone: nothing leaks from one clip into the next."""
+    torch.set_num_threads(1)
+    model = _model("static_deep", memory=True).eval()
+    frames = FRAMES[:4]
+    points = [torch.as_tensor(f.points) for f in frames]
+    with torch.no_grad():
+        routing = model._routing(frames, points, None, hard=True)
+        both = model.forward_batch(points, routing)
+        model._apply_memory(frames, both, reset_every=2)
+        alone = []
+        for part in (slice(0, 2), slice(2, 4)):
+            fwd = model.forward_batch(points[part], model._routing(frames[part], points[part], None, hard=True))
+            model.reset_memory()
+            model._apply_memory(frames[part], fwd, reset_every=2)
+            alone.append(fwd.refined)
+    assert torch.allclose(both.refined, torch.cat(alone), atol=1e-5)
+
+
+def test_init_from_takes_fitting_tensors_only(tmp_path):
+    from ehope.checkpoint import save_weights
+    from ehope.errors import CheckpointError
+    from ehope.train import init_from
+
+    src = _model(memory=True)
+    path = save_weights(tmp_path / "w", src, src.config)
+    dst = _model(seed=3, memory=True)
+    fresh_before = {k: v.clone() for k, v in dst.state_dict().items() if k.startswith("interaction.")}
+    info = init_from(dst, path, exclude=("interaction.",))
+    assert info["fresh"] and all(k.startswith("interaction.") for k in info["fresh"])
+    for k, v in dst.state_dict().items():
+        expected = fresh_before[k] if k.startswith("interaction.") else src.state_dict()[k]
+        assert torch.equal(v, expected), k
+    with pytest.raises(CheckpointError, match="no tensor fits"):
+        init_from(torch.nn.Linear(3, 3), path)

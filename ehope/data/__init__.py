@@ -9,7 +9,8 @@ by the code allowed to read it (``ehope.eval``, training targets; DESIGN.md §8)
 from ehope.data.loader import FrameRef, NuScenesFrames, open_nuscenes, read_custom_splits, split_scene_names
 from ehope.data.points import PointFile, load_pcd_bin, read_pcd_bin
 
-_TORCH_NAMES = ("FrameDataset", "FrameBatch", "collate_frames", "AugmentConfig", "augment_frame")
+_TORCH_NAMES = ("FrameDataset", "FrameBatch", "collate_frames", "AugmentConfig", "augment_frame", "ClipDataset",
+                "collate_clips", "scene_groups")
 
 __all__ = [
     "FrameRef", "NuScenesFrames", "open_nuscenes", "read_custom_splits", "split_scene_names",

@@ -21,6 +21,9 @@ class FrameBatch:
     frames: list[Frame]
     points: list[torch.Tensor]  # (N_i, 5) float32 each, ego frame
     boxes: list[Boxes]  # ground truth per frame (empty Boxes when unlabelled)
+    # Frames per clip: consecutive groups of this many frames are one scene in time order
+    # (``ClipDataset``); the model runs its episodic memory through each group. 1 = independent frames.
+    clip_length: int = 1
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -107,9 +110,70 @@ class FrameDataset(torch.utils.data.Dataset):
         return len(self.frames)
 
     def __getitem__(self, i: int) -> Frame:
+        return self.get(i)
+
+    def get(self, i: int, draw: int | None = None) -> Frame:
+        """Frame ``i``; ``draw`` picks the augmentation draw (default ``i``; a clip shares one)."""
         frame = self.frames[i]
         if self.augment is not None:
-            frame = augment_frame(frame, self.augment, np.random.default_rng((self.seed, self.epoch, i)))
+            key = i if draw is None else draw
+            frame = augment_frame(frame, self.augment, np.random.default_rng((self.seed, self.epoch, key)))
         if self.transform is not None:
             frame = self.transform(frame)
         return frame
+
+
+class ClipDataset(torch.utils.data.Dataset):
+    """Clips of ``length`` frames of one scene, ``stride`` frames apart, in time order.
+
+    Item ``c`` is a list of frames; :func:`collate_clips` flattens a list of clips into one
+    ``FrameBatch`` with ``clip_length = length``. This is how the episodic memory gets a
+    training signal (paper §3.4): the model resets its memory at every clip start and runs
+    it through the clip, so the losses of later frames reach the memory's parameters
+    through what earlier frames wrote. One augmentation draw per clip (a clip is one
+    drive, seen in one mirror), keyed by the clip's first frame.
+
+    ``groups``: the dataset indices of each scene in time order (e.g. from
+    :func:`scene_groups`). Clips start at every frame that leaves room for the clip
+    (overlapping clips; the sampler shuffles them).
+    """
+
+    def __init__(self, frames: FrameDataset, groups: Sequence[Sequence[int]], length: int, stride: int = 1):
+        if length < 1 or stride < 1:
+            raise ValueError(f"clip length and stride must be >= 1, got {length}, {stride}")
+        self.frames, self.length, self.stride = frames, length, stride
+        span = (length - 1) * stride
+        self.clips = [[int(g[s + j * stride]) for j in range(length)]
+                      for g in groups for s in range(len(g) - span)]
+
+    def set_epoch(self, epoch: int) -> None:
+        if hasattr(self.frames, "set_epoch"):
+            self.frames.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, c: int) -> list[Frame]:
+        idx = self.clips[c]
+        get = getattr(self.frames, "get", None)
+        if get is None:
+            return [self.frames[i] for i in idx]
+        return [get(i, draw=idx[0]) for i in idx]
+
+
+def scene_groups(frames) -> list[list[int]]:
+    """Indices of ``frames`` (a ``NuScenesFrames`` or anything with ``ref(i)``) per scene, in time order."""
+    groups: dict[str, list[tuple[int, int]]] = {}
+    for i in range(len(frames)):
+        ref = frames.ref(i)
+        groups.setdefault(ref.scene_token, []).append((ref.timestamp, i))
+    return [[i for _, i in sorted(g)] for g in groups.values()]
+
+
+def collate_clips(clips: list[list[Frame]]) -> FrameBatch:
+    """Collate for ``ClipDataset``: clips flattened in order, ``clip_length`` recorded."""
+    lengths = {len(c) for c in clips}
+    if len(lengths) != 1:
+        raise ValueError(f"clips of one batch must have one length, got {sorted(lengths)}")
+    batch = collate_frames([f for clip in clips for f in clip])
+    return replace(batch, clip_length=lengths.pop())

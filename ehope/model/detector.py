@@ -262,7 +262,14 @@ class EnhancedHOPE(nn.Module):
         """
         points = [torch.as_tensor(p, dtype=torch.float32).to(self.device) for p in batch.points]
         routing = self._routing(batch.frames, points, route, hard=not self.soft_routing)
-        fwd = self._finish(self.forward_batch(points, routing))
+        fwd = self.forward_batch(points, routing)
+        if self.memory is not None:
+            # The memory's training signal: it runs through each clip in time order (reset at
+            # every clip start), so later frames' agent losses reach the STM attention, the
+            # LTM read-out and projections, and the Eq. 4 gate through what earlier frames wrote.
+            self._apply_memory(batch.frames, fwd, reset_every=max(1, int(getattr(batch, "clip_length", 1))))
+            self.reset_memory()  # a training clip's episode must not leak into the next call (e.g. predict)
+        fwd = self._finish(fwd)
         cfg = self.config
         targets = build_targets(batch.boxes, cfg, self.device)
         weights = torch.tensor(cfg.loss.code_weights, device=self.device)
@@ -278,10 +285,12 @@ class EnhancedHOPE(nn.Module):
         return losses
 
     # ------------------------------------------------------------------ inference
-    def _apply_memory(self, frames: list[Frame], fwd: ForwardOutput) -> None:
+    def _apply_memory(self, frames: list[Frame], fwd: ForwardOutput, reset_every: int | None = None) -> None:
         """Refine each frame's agent tokens with the episodic memory, in frame order (paper §3.4).
 
-        The memory is reset whenever the scene changes. ``noise`` (Eq. 4's reliability input)
+        The memory is reset whenever the scene changes, and with ``reset_every`` also at every
+        multiple of it (training clips: each clip is its own episode). Differentiable when
+        grad is enabled (training); the STM buffer itself stores detached tokens. ``noise`` (Eq. 4's reliability input)
         comes from the points alone (``ehope.model.memory.sensor_noise``: the share of
         isolated returns, which rain, fog and snow raise). Agents are in descending score
         order, which the memory's per-frame token cap relies on.
@@ -290,7 +299,7 @@ class EnhancedHOPE(nn.Module):
 
         refined = fwd.refined.clone()
         for i, frame in enumerate(frames):
-            if frame.scene_token != self._memory_scene:
+            if frame.scene_token != self._memory_scene or (reset_every and i % reset_every == 0):
                 self.memory.reset()
                 self._memory_scene = frame.scene_token
             mask = fwd.agents.mask[i]
