@@ -272,6 +272,7 @@ class EvalOptions:
     force: bool = False
     progress: bool = True
     workers: int = 1  # CPU processes, each running whole scenes with 1 thread (latency then shares the CPU)
+    scenes: tuple[str, ...] | None = None  # evaluate only these scenes of the split (None: all)
 
 
 def _shard_worker(opts: EvalOptions, scenes: list[str]) -> InferenceRun:
@@ -318,11 +319,21 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
     frames = NuScenesFrames(opts.dataroot, version=opts.version, split=opts.split, sweeps=sweeps, with_annotations=True)
     if len(frames) == 0:
         raise DataError(f"split {opts.split!r} of {opts.dataroot} has no frames")
+    scene_names = frames.scene_names()
+    subset_tokens = None
+    if opts.scenes is not None:
+        unknown = [s for s in opts.scenes if s not in scene_names]
+        if unknown or not opts.scenes:
+            raise DataError(f"--scenes: {', '.join(unknown) or '(none given)'} not in split {opts.split!r} of "
+                            f"{opts.dataroot}; it has {', '.join(scene_names[:5])}" + (" …" if len(scene_names) > 5 else ""))
+        scene_names = [s for s in scene_names if s in set(opts.scenes)]
+        subset_tokens = [frames.ref(i).sample_token for s in scene_names for i in frames.frames_of_scene(s)]
     if opts.workers > 1 and opts.max_frames is None and opts.device == "cpu":
-        run = _parallel_inference(opts, frames.scene_names())
+        run = _parallel_inference(opts, scene_names)
     else:
         trackers = make_trackers(opts.trackers, opts.device)
-        run = run_inference(model, frames, opts.route, trackers, opts.warmup, opts.progress, opts.max_frames)
+        run = run_inference(model, frames, opts.route, trackers, opts.warmup, opts.progress, opts.max_frames,
+                            scenes=scene_names if opts.scenes is not None else None)
 
     detections = run.detections
     if opts.max_frames is not None:
@@ -330,7 +341,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         detections = {tok: detections.get(tok, Boxes.empty()) for tok in frames.sample_tokens()}
     out.mkdir(parents=True, exist_ok=True)
     report = evaluate_detections(opts.dataroot, opts.version, opts.split, detections, out / "detection", force=True,
-                                 nusc=getattr(frames, "nusc", None))
+                                 nusc=getattr(frames, "nusc", None), sample_tokens=subset_tokens)
 
     occlusion = {}
     from ehope.eval.occlusion import occlusion_metrics
@@ -340,7 +351,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         for name, tracks in run.tracks.items():
             try:
                 occlusion[name] = _to_jsonable(occlusion_metrics(opts.dataroot, tracks, version=opts.version,
-                                                                 scenes=frames.scene_names()))
+                                                                 scenes=scene_names))
             except (FileNotFoundError, DataError) as err:
                 occlusion[name] = {"error": str(err)}
 
@@ -355,6 +366,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         "dataroot": str(opts.dataroot),
         "split": opts.split,
         "frames": len(run.records),
+        "scenes": list(opts.scenes) if opts.scenes is not None else "all",
         "sweeps": sweeps,
         "device": str(opts.device),
         "threads": 1 if opts.workers > 1 else torch.get_num_threads(),
@@ -462,6 +474,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=3, help="frames excluded from latency medians (default: %(default)s)")
     p.add_argument("--max-frames", type=int, default=None, help="run only the first N frames (others count as empty predictions)")
     p.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps per frame (default: as trained)")
+    p.add_argument("--scenes", default=None, help="comma-separated scene names: run and score only these scenes of the split (the devkit's metrics on just their samples)")
     p.add_argument("--workers", type=int, default=1, help="CPU processes sharing the scenes, 1 thread each (latency medians then share the CPU; default: %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
@@ -474,6 +487,7 @@ def options_from_args(args) -> EvalOptions:
         out=args.out, device=args.device, threads=args.threads, route=args.route, routing=args.routing,
         trackers=trackers, warmup=args.warmup, max_frames=args.max_frames, sweeps=args.sweeps, force=args.force,
         progress=not args.no_progress, workers=args.workers,
+        scenes=tuple(x.strip() for x in args.scenes.split(",") if x.strip()) if args.scenes is not None else None,
     )
 
 

@@ -83,6 +83,14 @@ class Schedule:
     batch_size: int = 4
     lr: float = 2e-3
     threads: int = 2
+    clip_length: int = 4  # frames per training clip (the memory's training signal; all rows alike)
+    clip_stride: int = 5
+    router_warmup: float = 0.3
+    init: str | None = None  # shared starting weights (fine-tuning protocol); None: from scratch
+    init_exclude: tuple[str, ...] = ("interaction.", "box_head.", "memory.")  # fresh in every row
+    val_every: int = 1  # evaluate every K-th synth_val scene
+    longtail_every: int = 1  # every K-th long-tail scene, plus every scene with an occlusion event
+    workers: int = 1  # evaluation processes
     train_scenes: int | None = None  # None: the simulator's default suite sizes
     train_frames: int | None = None
     longtail_scenes: int | None = None
@@ -93,7 +101,7 @@ class Schedule:
     longtail_max_frames: int | None = None
 
 
-QUICK = Schedule(steps=4, batch_size=2, lr=1e-3, threads=1, train_scenes=3, train_frames=6, longtail_scenes=1,
+QUICK = Schedule(steps=4, batch_size=2, lr=1e-3, threads=1, clip_length=2, clip_stride=1, train_scenes=3, train_frames=6, longtail_scenes=1,
                  longtail_frames=8, beams=8, azimuth_steps=256)
 
 
@@ -151,32 +159,61 @@ def run_row(row: Row, args, sched: Schedule, train_root: Path, longtail_root: Pa
     torch.manual_seed(args.seed)
     model = EnhancedHOPE(config)
     memory_config = attach_memory(model, {"dim": config.agents.dim}) if row.memory else None
+    init_info = None
+    if sched.init:
+        from ehope.train import init_from
+
+        init_info = init_from(model, sched.init, tuple(sched.init_exclude))
+        init_info["fresh"] = sorted({k.split(".")[0] for k in init_info["fresh"]})
     dataset = build_dataset(train_root, "v1.0-ehope", "synth_train", seed=args.seed)
     cfg = TrainConfig(out=str(row_dir / "train"), steps=sched.steps, batch_size=sched.batch_size, lr=sched.lr,
                       seed=args.seed, threads=sched.threads, progress=not args.no_progress, log_every=10,
-                      checkpoint_every=max(50, sched.steps // 10), device=args.device)
+                      checkpoint_every=max(50, sched.steps // 10), device=args.device,
+                      clip_length=sched.clip_length, clip_stride=sched.clip_stride, router_warmup=sched.router_warmup)
     resume = None
     last = row_dir / "train" / "last.state.pt"
     if last.exists() and not (row_dir / "train" / "final.safetensors").exists():
         resume = row_dir / "train" / "last.safetensors"  # an interrupted reproduce run picks up here
     result = train(model, dataset, cfg, model_config=config, resume=resume,
                    data_info={"dataroot": str(train_root), "split": "synth_train", "sweeps": 1},
-                   extra={"memory": memory_config, "row": row.name})
+                   extra={"memory": memory_config, "row": row.name, "init": init_info})
     train_s = time.perf_counter() - t0
     model.eval()
     metrics = {"row": row.name, "train_wall_s": train_s, "train_frames_per_s": result.frames_per_s,
-               "train_steps": result.step, "final_loss": result.last_loss}
-    for split, root, key, max_frames in (("synth_val", train_root, "val", sched.val_max_frames),
-                                         ("longtail", longtail_root, "longtail", sched.longtail_max_frames)):
+               "train_steps": result.step, "final_loss": result.last_loss, "init": init_info,
+               "schedule": dataclasses.asdict(sched)}
+    for split, root, key, max_frames, every in (
+            ("synth_val", train_root, "val", sched.val_max_frames, sched.val_every),
+            ("longtail", longtail_root, "longtail", sched.longtail_max_frames, sched.longtail_every)):
         opts = EvalOptions(checkpoint=str(result.checkpoint), dataroot=str(root), out=str(row_dir / f"eval_{key}"),
                            split=split, device=args.device, threads=sched.threads, trackers=(row.tracker,),
-                           max_frames=max_frames, force=True, progress=not args.no_progress)
+                           max_frames=max_frames, force=True, progress=not args.no_progress, workers=sched.workers,
+                           scenes=eval_scenes(root, split, every))
         t1 = time.perf_counter()
         metrics[key] = evaluate(opts, model=model, model_config=config,
                                 meta=_meta(result.checkpoint))
         metrics[f"{key}_eval_wall_s"] = time.perf_counter() - t1
     atomic_write_json(row_dir / "row.json", _slim(metrics), indent=2)
     return metrics
+
+
+def eval_scenes(root: Path, split: str, every: int) -> tuple[str, ...] | None:
+    """Every ``every``-th scene of ``split`` plus each scene holding an occlusion event (> 5 s).
+
+    The event scenes are always kept so that Occ-Track counts every event of the suite;
+    ``every = 1`` is the whole split (None).
+    """
+    if every <= 1:
+        return None
+    from ehope.data import NuScenesFrames
+    from ehope.data.side_table import load_side_table
+
+    names = NuScenesFrames(root, split=split, with_annotations=False).scene_names()
+    try:
+        events = {o.scene_name for o in load_side_table(root).events(5.0)}
+    except (FileNotFoundError, OSError):
+        events = set()
+    return tuple(n for k, n in enumerate(names) if k % every == 0 or n in events)
 
 
 def _meta(path):
@@ -217,13 +254,25 @@ def make_tables(results: dict[str, dict], command: str, quick: bool, machine: st
     head = [f"Command: `{command}`", "", f"Measured on {machine}. CPU latency is the median per-frame "
             "`model.predict` wall time after 3 warm-up frames, one frame at a time; the CPU was shared "
             "with other jobs, so latencies are noisy.", ""]
+    any_row = next(iter(results.values()), None)
+    if any_row and any_row.get("schedule"):
+        sc = any_row["schedule"]
+        start = (f"every row starts from `{sc['init']}` with {', '.join(sc['init_exclude'])} fresh"
+                 if sc.get("init") else "every row trains from scratch")
+        frames = lambda key: any_row.get(key, {}).get("frames", "?")
+        head += [f"Schedule per row: {sc['steps']} steps × {sc['batch_size']} frames (clips of {sc['clip_length']}, "
+                 f"{sc['clip_stride']} frames apart), peak lr {sc['lr']}, soft-routing warm-up {sc['router_warmup']}; "
+                 f"{start}. Evaluated on {frames('val')} `synth_val` frames (every {sc['val_every']}. scene) and "
+                 f"{frames('longtail')} long-tail frames (every {sc['longtail_every']}. scene plus every scene with an "
+                 "occlusion event).", ""]
     if quick:
         head.insert(0, "**Quick smoke run (`--quick`): a tiny world and 4 training steps. These numbers "
                        "only show the pipeline runs; they say nothing about the method.**\n")
 
     def wall(name):
         r = results[name]
-        return f"{r['train_wall_s'] / 60:.1f}"
+        evals = r.get("val_eval_wall_s", 0) + r.get("longtail_eval_wall_s", 0)
+        return f"{r['train_wall_s'] / 60:.1f} (+{evals / 60:.1f} eval)"
 
     def resolve(name):
         row = ROW_BY_NAME[name]
@@ -318,6 +367,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None, help=f"training steps per row (default: {Schedule().steps})")
     p.add_argument("--batch-size", type=int, default=None, help=f"frames per step (default: {Schedule().batch_size})")
     p.add_argument("--threads", type=int, default=None, help=f"torch CPU threads (default: {Schedule().threads})")
+    p.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {Schedule().lr})")
+    p.add_argument("--clip-length", type=int, default=None, help=f"frames per training clip, the memory's training signal (default: {Schedule().clip_length})")
+    p.add_argument("--router-warmup", type=float, default=None, help=f"share of steps with soft routing (default: {Schedule().router_warmup})")
+    p.add_argument("--init", default=None, help="fine-tuning protocol: every row starts from these weights (pillars, backbone, heads; "
+                   "the parts named by --init-exclude start fresh); default: every row from scratch")
+    p.add_argument("--init-exclude", default=None, help=f"comma-separated prefixes kept fresh under --init (default: {','.join(Schedule().init_exclude)})")
+    p.add_argument("--val-every", type=int, default=None, help="evaluate every K-th synth_val scene (default: 1 = all)")
+    p.add_argument("--longtail-every", type=int, default=None, help="evaluate every K-th long-tail scene plus every scene with an occlusion event (default: 1 = all)")
+    p.add_argument("--workers", type=int, default=None, help="evaluation processes, 1 thread each (default: 1)")
+    p.add_argument("--reuse", action="store_true", help="rows whose OUT/ROW/row.json exists are read, not re-run "
+                   "(run rows in separate processes, then build the tables once)")
     p.add_argument("--val-max-frames", type=int, default=None, help="evaluate only the first N synth_val frames")
     p.add_argument("--longtail-max-frames", type=int, default=None, help="evaluate only the first N long-tail frames")
     p.add_argument("--seed", type=int, default=0, help="seed for data generation and training (default: %(default)s)")
@@ -345,9 +405,14 @@ def run(args: argparse.Namespace) -> int:
 
     rows = parse_rows(args.rows)
     sched = dataclasses.replace(QUICK) if args.quick else Schedule()
-    for key in ("steps", "batch_size", "threads", "val_max_frames", "longtail_max_frames"):
-        if getattr(args, key) is not None:
+    for key in ("steps", "batch_size", "threads", "val_max_frames", "longtail_max_frames", "lr", "clip_length",
+                "router_warmup", "init", "val_every", "longtail_every", "workers"):
+        if getattr(args, key, None) is not None:
             setattr(sched, key, getattr(args, key))
+    if args.init_exclude is not None:
+        sched.init_exclude = tuple(x.strip() for x in args.init_exclude.split(",") if x.strip())
+    if sched.init and not Path(sched.init).exists():
+        raise ConfigError(f"--init {sched.init}: no such checkpoint")
     out = Path(args.out)
     results_dir = Path(args.results) if args.results else (out / "results" if args.quick else Path("results"))
     for name in ("table1.md", "table2.md", "table3.md", "claims.md"):
@@ -359,6 +424,11 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         needed = row.same_as or row.name
         if needed in results:
+            continue
+        saved = out / needed / "row.json"
+        if args.reuse and saved.is_file():
+            print(f"== row {needed}: reusing {saved}", file=sys.stderr)
+            results[needed] = json.loads(saved.read_text())
             continue
         print(f"== row {needed}", file=sys.stderr)
         results[needed] = run_row(ROW_BY_NAME[needed], args, sched, train_root, longtail_root, out)

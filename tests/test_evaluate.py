@@ -176,3 +176,34 @@ def test_parallel_eval_equals_serial(world, checkpoint, tmp_path):
     assert key(one) == key(two)
     assert one["map"] == two["map"] and one["nds"] == two["nds"]
     assert one["occlusion"] == two["occlusion"] and two["workers"] == 2
+
+
+def test_eval_scene_subset_scores_only_those_samples(world, checkpoint, tmp_path):
+    """--scenes runs and scores a subset: the devkit sees just its samples; a perfect subset scores AP 1."""
+    from ehope.data import NuScenesFrames
+    from ehope.eval.detection import evaluate_detections
+    from ehope.evaluate import EvalOptions, evaluate
+
+    frames = NuScenesFrames(world[0], split="synth_train")
+    first = frames.scene_names()[0]
+    m = evaluate(EvalOptions(checkpoint=str(checkpoint), dataroot=str(world[0]), split="synth_train",
+                             out=str(tmp_path / "sub"), trackers=("greedy",), progress=False, scenes=(first,)))
+    n = len(frames.frames_of_scene(first))
+    assert m["frames"] == n and m["scenes"] == [first] and m["detection"]["num_samples"] == n
+    # Ground truth of the subset as predictions: perfect on the subset, not on the whole split.
+    idx = frames.frames_of_scene(first)
+    gt, attrs = {}, {}
+    for i in idx:
+        f = frames[i]
+        gt[f.sample_token] = f.boxes.subset(f.boxes.num_points > 0)  # what the devkit keeps
+        attrs[f.sample_token] = [a for a, k in zip(f.meta["attributes"], f.boxes.num_points) if k > 0]
+    tokens = list(gt)
+    sub = evaluate_detections(world[0], "v1.0-ehope", "synth_train", gt, tmp_path / "d1", sample_tokens=tokens,
+                              attributes=attrs)
+    full = evaluate_detections(world[0], "v1.0-ehope", "synth_train", gt, tmp_path / "d2", attributes=attrs)
+    present = sub.present_classes
+    assert present and all(sub.per_class_ap[c] > 0.99 for c in present)
+    assert full.num_samples > sub.num_samples == n
+    with pytest.raises(DataError, match="not in split"):
+        evaluate(EvalOptions(checkpoint=str(checkpoint), dataroot=str(world[0]), split="synth_train",
+                             out=str(tmp_path / "bad"), progress=False, scenes=("no-such-scene",)))

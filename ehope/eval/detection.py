@@ -57,6 +57,22 @@ def default_attribute(class_name: str, speed: float) -> str:
     return ""
 
 
+def _restrict(evaluator, sample_tokens: list[str]) -> None:
+    """Cut a DetectionEval's ground truth and predictions to ``sample_tokens``."""
+    from nuscenes.eval.common.data_classes import EvalBoxes
+
+    keep = [t for t in evaluator.sample_tokens if t in set(sample_tokens)]
+    missing = set(sample_tokens) - set(evaluator.sample_tokens)
+    if missing or not keep:
+        raise DataError(f"evaluation subset: {len(missing)} of {len(sample_tokens)} samples are not in the split")
+    for name in ("gt_boxes", "pred_boxes"):
+        full, part = getattr(evaluator, name), EvalBoxes()
+        for t in keep:
+            part.add_boxes(t, full[t])
+        setattr(evaluator, name, part)
+    evaluator.sample_tokens = keep
+
+
 def split_sample_tokens(nusc, split: str) -> list[str]:
     """Every sample token of ``split``, in scene order (the devkit wants all of them)."""
     from ehope.data.loader import split_scene_names
@@ -193,8 +209,13 @@ class DetectionReport:
 
 def evaluate_detections(dataroot: str | os.PathLike, version: str, split: str, detections: dict[str, Boxes],
                         out_dir: str | os.PathLike, nusc=None, attributes: dict[str, list[str]] | None = None,
-                        force: bool = False, verbose: bool = False) -> DetectionReport:
+                        force: bool = False, verbose: bool = False,
+                        sample_tokens: list[str] | None = None) -> DetectionReport:
     """Score ego-frame ``detections`` on ``split`` with the devkit's DetectionEval.
+
+    ``sample_tokens``: score only these samples of the split (e.g. a subset of its scenes):
+    the devkit's loaded ground truth and predictions are cut to them before its own
+    matching and metrics run, which is the devkit on a split of just those samples.
 
     Writes ``results_nusc.json`` (devkit result file), ``metrics_summary.json`` (devkit
     serialisation) and ``report.json`` (this report) into ``out_dir``.
@@ -217,6 +238,8 @@ def evaluate_detections(dataroot: str | os.PathLike, version: str, split: str, d
 
     cfg = config_factory("detection_cvpr_2019")
     evaluator = DetectionEval(nusc, cfg, str(result_path), eval_set=split, output_dir=str(out_dir), verbose=verbose)
+    if sample_tokens is not None:
+        _restrict(evaluator, sample_tokens)
     metrics, _ = evaluator.evaluate()
     summary = metrics.serialize()
     atomic_write_json(out_dir / "metrics_summary.json", _json_safe(summary), indent=2)
