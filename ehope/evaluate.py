@@ -166,7 +166,7 @@ def run_inference(model, frames, route: int | None = None, trackers: dict | None
         for name, tracker in trackers.items():
             t1 = time.perf_counter()
             tracks[name][frame.sample_token] = tracker.update(
-                det.boxes, frame.ego_to_global, frame.timestamp * 1e-6, points=frame.points
+                det.boxes, frame.ego_to_global, frame.timestamp * 1e-6, points=frame.points, noise=det.sensor_noise
             )
             tracker_time[name].append(time.perf_counter() - t1)
         if bar is not None:

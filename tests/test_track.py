@@ -233,3 +233,16 @@ def test_hope_state_is_bounded_by_live_tracks():
         tracker.update(det, np.eye(4), 0.1 * t)
     assert set(tracker.codes) <= {t.id for t in tracker.tracks}
     assert tracker.next_id >= 70 and len(tracker.tracks) <= 15  # 75 objects seen, only the recent ones kept
+
+
+def test_given_noise_estimate_equals_the_computed_one():
+    """``update(noise=...)`` (the model's own estimate, passed on) gives what the tracker computes itself."""
+    from ehope.model.memory import sensor_noise
+
+    frames = scenario(frames=30)
+    a, b = HOPETracker(), HOPETracker()
+    for det, pose, ts, pts in frames:
+        x = a.update(det, pose, ts, pts)
+        y = b.update(det, pose, ts, pts, noise=sensor_noise(pts))
+        assert np.array_equal(x.boxes.track_id, y.boxes.track_id) and np.allclose(x.boxes.center, y.boxes.center)
+        assert [r.to_dict() for r in x.rules] == [r.to_dict() for r in y.rules]

@@ -52,6 +52,7 @@ class Detections:
     agent_features: torch.Tensor  # (N, C) refined token of the agent behind each box (CPU)
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage for this frame
     route_weights: np.ndarray | None = None  # (3,) Eq. 1 weights (one-hot for static/random/explicit)
+    sensor_noise: float = math.nan  # Eq. 4's noise_t of this frame (computed by the memory; NaN without one)
 
 
 @dataclass
@@ -64,6 +65,7 @@ class ForwardOutput:
     out: AgentOutput
     pillars: Pillars
     timings: dict[str, float]
+    noise: list[float] | None = None  # per frame: the memory's sensor-noise estimate (Eq. 4 input)
 
 
 @dataclass
@@ -298,15 +300,17 @@ class EnhancedHOPE(nn.Module):
         from ehope.model.memory import sensor_noise
 
         refined = fwd.refined.clone()
+        fwd.noise = []
         for i, frame in enumerate(frames):
             if frame.scene_token != self._memory_scene or (reset_every and i % reset_every == 0):
                 self.memory.reset()
                 self._memory_scene = frame.scene_token
             mask = fwd.agents.mask[i]
+            fwd.noise.append(float(sensor_noise(frame.points)) if len(frame.points) else -10.0)
             readout = self.memory(
                 tokens=refined[i][mask], positions=fwd.agents.positions[i][mask],
                 ego_to_global=torch.as_tensor(frame.ego_to_global, dtype=torch.float32, device=self.device),
-                timestamp=frame.timestamp * 1e-6, noise=float(sensor_noise(frame.points)))
+                timestamp=frame.timestamp * 1e-6, noise=fwd.noise[-1])
             refined[i, mask] = readout.tokens.to(refined.dtype)
         fwd.refined = refined
 
@@ -348,5 +352,6 @@ class EnhancedHOPE(nn.Module):
             timings = dict(shared, decode=t_decode)
             timings["total"] = sum(timings.values())
             dets.append(Detections(boxes, int(routing.index[i]), float(routing.d_hat[i]), feats, timings,
-                                   routing.weights[i].detach().cpu().numpy()))
+                                   routing.weights[i].detach().cpu().numpy(),
+                                   fwd.noise[i] if fwd.noise is not None else math.nan))
         return dets

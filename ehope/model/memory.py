@@ -379,7 +379,7 @@ class NoiseConfig:
 
     spacing_factor: float = 6.0
     min_radius: float = 0.3  # metres
-    max_points: int = 20000  # random subsample of query points, for speed
+    max_points: int = 10000  # random subsample of query points, for speed (r_t equal to 20k's within 0.01)
     midpoint: float = 0.0045
     scale: float = 0.001
     seed: int = 0

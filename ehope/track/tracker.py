@@ -206,8 +206,12 @@ class _Tracker:
 
     # -- interface ------------------------------------------------------------------------
     def update(self, detections: Boxes, ego_to_global: np.ndarray, timestamp: float,
-               points: np.ndarray | None = None) -> TrackedFrame:
-        """One frame: detections (ego frame) → tracked boxes (ego frame), held flags, rules."""
+               points: np.ndarray | None = None, noise: float | None = None) -> TrackedFrame:
+        """One frame: detections (ego frame) → tracked boxes (ego frame), held flags, rules.
+
+        ``noise``: this frame's sensor-noise estimate (Eq. 4) when the caller has it already
+        (``Detections.sensor_noise`` of a model with memory); otherwise it is computed from ``points``.
+        """
         ego_to_global = np.asarray(ego_to_global, np.float64)
         if ego_to_global.shape != (4, 4):
             raise DataError(f"tracker: ego_to_global must be 4x4, got {ego_to_global.shape}")
@@ -217,7 +221,8 @@ class _Tracker:
         dt = 0.0 if self.time is None else timestamp - self.time
         self.time = timestamp
         det = detections.transformed(ego_to_global) if len(detections) else detections
-        noise = sensor_noise(points, self.noise_config) if (points is not None and len(points)) else -10.0
+        if noise is None or not np.isfinite(noise):
+            noise = sensor_noise(points, self.noise_config) if (points is not None and len(points)) else -10.0
         self._predict(dt)
         reported = self._associate(det, timestamp, dt, ego_to_global, points, noise)
         rules = self.rules.update(points, detections, ego_to_global, noise)
