@@ -168,13 +168,15 @@ class GrassmannRound(nn.Module):
     def hyperedge_messages(ut, wt, m: int, tally: dict[str, int], ws=_none_ws) -> torch.Tensor:
         """η·(M_e U_i)ᵀ for the members of E hyperedges of m members, stored as consecutive
         rows (``Hyperedges.size_sorted``): W_e and U_e are free (E, m·k, n) views. ``wt``
-        holds √(η/m)·W_jᵀ, so both forms below return η·Y without any scaling pass."""
+        holds √(η/m)·W_jᵀ, so both forms below return η·Y without any scaling pass. Without
+        autograd the result lands in the scratch ``u_bar``, where ``_step`` turns it into Ū
+        and then into the retracted basis in place."""
         rows, k, n = ut.shape
         count = rows // m
         w_e = wt.reshape(count, m * k, n)  # √(η/m)·W_eᵀ
         u_e = ut.reshape(count, m * k, n)  # U_eᵀ
         flops, form = message_flops(n, k, m, count)
-        y_out = ws("y", (count, m * k, n), ut)
+        y_out = ws("u_bar", (count, m * k, n), ut)
         if form == "factored":
             # ηY_e = (η/m)·W_e (W_eᵀ U_e) via the small (mk × mk) Gram.
             gram = torch.bmm(w_e, u_e.transpose(1, 2), out=ws("mgram", (count, m * k, m * k), ut))
@@ -201,24 +203,26 @@ class GrassmannRound(nn.Module):
         _add(tally, "scale", width * k * k * n_agents)
         return gram.transpose(1, 2) @ w_nb
 
-    def _step(self, ut, yt, retraction: str, tally: dict[str, int], out: torch.Tensor | None = None,
-              ws=_none_ws) -> torch.Tensor:
-        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt`` = η·Y (into ``out`` if given).
+    @staticmethod
+    def _step(ut, yt, retraction: str, tally: dict[str, int], ws=_none_ws) -> torch.Tensor:
+        """Eq. 3 and the retraction for rows ``ut`` with messages ``yt`` = η·Y.
 
         Ū = U + ηΨ with Ψ = (I − UUᵀ)Y is, in rows, Ūᵀ = ηYᵀ + (I − ηYᵀU)Uᵀ: two batched
-        matmuls (the k × k factor D and D·Uᵀ + ηYᵀ) and no elementwise pass over the bases."""
+        matmuls (the k × k factor D and D·Uᵀ + ηYᵀ) and no elementwise pass over the bases.
+        Without autograd both Ū and the retracted basis overwrite ``yt`` (a scratch the
+        caller owns): no copies in or out of the GEMM and the triangular solve."""
         rows, k, n = ut.shape
+        inplace = not torch.is_grad_enabled()
         eye = torch.eye(k, dtype=ut.dtype, device=ut.device)
         d = torch.baddbmm(eye, yt, ut.transpose(1, 2), alpha=-1.0, out=ws("d", (rows, k, k), ut))  # I − ηYᵀU
-        u_bar = torch.baddbmm(yt, d, ut, out=ws("u_bar", (rows, k, n), ut))
+        u_bar = torch.baddbmm(yt, d, ut, out=yt if inplace else None)
         _add(tally, "tangent", (4 * n * k * k + k * k) * rows)
         _add(tally, "update", n * k * rows)
         if retraction == "cholesky":
             _add(tally, "retraction", cholesky_qr_flops(n, k) * rows)
-            return cholesky_qr_rows(u_bar, out=out, gram_out=ws("gram", (rows, k, k), ut))
+            return cholesky_qr_rows(u_bar, out=u_bar if inplace else None, gram_out=ws("gram", (rows, k, k), ut))
         _add(tally, "retraction", householder_qr_flops(n, k) * rows)
-        q = qr_rows(u_bar)
-        return q if out is None else out.copy_(q)
+        return qr_rows(u_bar)
 
     def _scaled_a(self, scale, tally: dict[str, int]) -> torch.Tensor:
         """(c·A_t)ᵀ for c = √(η/m): φ is quadratic in A_t, so the step size and the 1/|e| of
@@ -235,12 +239,14 @@ class GrassmannRound(nn.Module):
         return torch.mm(ut.reshape(rows * k, n), a_t, out=ws("w", (rows * k, n), ut)).reshape(rows, k, n)
 
     def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int], perm: torch.Tensor | None = None,
-                ws=_none_ws, out_name: str = "round") -> torch.Tensor:
-        """One round on all rows ``ut``. ``graph`` is a neighbour table (pairwise) or the
-        [(m, E_m)] blocks of the size-sorted row order ``ut[perm]`` (hyperedges); the output
-        is in that order. Singletons (m = 1) have no neighbour and keep U (Eq. 3 with an
-        empty sum). ``ws`` (``Workspace.get``) supplies scratch and the output buffer
-        ``out_name`` (which must not be the buffer holding ``ut``) when autograd is off."""
+                ws=_none_ws) -> torch.Tensor:
+        """One round on all rows ``ut`` (row i stays agent i). ``graph`` is a neighbour table
+        (pairwise) or the [(m, E_m)] blocks of the size-sorted agent order ``perm``
+        (hyperedges). Singletons (m = 1) have no neighbour and keep U (Eq. 3 with an empty
+        sum): they are not touched at all. Without autograd the new bases overwrite ``ut``
+        row by row (each tile gathers its rows before writing them back, and the hyperedges
+        partition the rows); with autograd the result is a new tensor. ``ws``
+        (``Workspace.get``) supplies scratch when autograd is off."""
         if isinstance(graph, torch.Tensor):
             if ut.shape[0] == 0:
                 return ut
@@ -250,38 +256,34 @@ class GrassmannRound(nn.Module):
         # Gathers go through the 2-D (rows, k·n) view: index_select copies whole rows there
         # (~7× faster than on the 3-D tensor).
         flat = ut.reshape(rows, k * n)
+        if perm is None:
+            perm = torch.arange(rows, device=ut.device)
         # Every block is independent: run the whole round block by block. Blocks are cut
         # into tiles of about ``tile_rows`` agents (whole hyperedges) so that a tile's bases
         # stay in cache through all the steps of the round.
-        if perm is None:
-            perm = torch.arange(rows, device=ut.device)
-        # Each tile gathers its own rows, so the reordering costs no extra pass over memory.
-        # Without autograd, tiles write straight into the output (no concatenation pass).
-        out = None if torch.is_grad_enabled() else ws(out_name, tuple(ut.shape), ut)
-        if out is None and not torch.is_grad_enabled():
-            out = torch.empty_like(ut)
-        out_flat = None if out is None else out.view(rows, k * n)
-        pieces, row = [], 0
+        grad = torch.is_grad_enabled()
+        rows_done, pieces, row = [], [], 0
         for m, count in graph:
             if m == 1:
-                if out is None:
-                    pieces.append(flat.index_select(0, perm[row : row + count]).view(count, k, n))
-                else:
-                    torch.index_select(flat, 0, perm[row : row + count], out=out_flat[row : row + count])
                 row += count
                 continue
             a_t = self._scaled_a((eta / m).sqrt(), tally)
             step = max(1, self.tile_rows // m) * m
             for start in range(row, row + m * count, step):
                 stop = min(start + step, row + m * count)
-                block_out = ws("block", (stop - start, k * n), ut)
-                block = torch.index_select(flat, 0, perm[start:stop], out=block_out).view(stop - start, k, n)
+                index = perm[start:stop]
+                block = torch.index_select(flat, 0, index, out=ws("block", (stop - start, k * n), ut)).view(-1, k, n)
                 yt = self.hyperedge_messages(block, self._phi(block, a_t, tally, ws), m, tally, ws)
-                pieces.append(self._step(block, yt, retraction, tally, out=None if out is None else out[start:stop], ws=ws))
+                q = self._step(block, yt, retraction, tally, ws=ws).reshape(-1, k * n)
+                if grad:
+                    rows_done.append(index)
+                    pieces.append(q)
+                else:
+                    flat.index_copy_(0, index, q)
             row += m * count
-        if out is not None:
-            return out
-        return torch.cat(pieces) if len(pieces) > 1 else pieces[0]
+        if pieces:
+            flat = flat.index_copy(0, torch.cat(rows_done), torch.cat(pieces))
+        return flat.view(rows, k, n)
 
 
 class _AgentEmbedding(nn.Module):
@@ -371,19 +373,8 @@ class GrassmannHypergraphNet(nn.Module):
         if n_agents == 0:
             self.last_stats = stats
             return features
-        z = self.embed(agents.x, k, tally, self.workspace.get)
-        if c.retraction == "qr":
-            ut = qr_rows(z)
-            _add(tally, "qr_init", init_flops(c.n, k, c.retraction) * n_agents)
-        else:
-            ut, polished = cholesky_qr_polished_rows(z, ws=self.workspace.get)  # falls back to CholeskyQR2 if needed
-            second = polish_flops(c.n, k) if polished else cholesky_qr_flops(c.n, k)
-            _add(tally, "qr_init", (cholesky_qr_flops(c.n, k) + second) * n_agents)
-        r0 = self._probe_energy(ut, tally)
+        ut, r0 = self._initial_bases(agents.x, k, tally)
         eta = self.log_eta[route].exp()
-        # ``current[row]`` is the agent held in ``ut[row]``: each round reorders the rows so
-        # that its hyperedges are contiguous, and the read-out undoes the order once.
-        current = torch.arange(n_agents, device=features.device)
         # Eq. 3 with no hyperedge containing i leaves U_i as it is: agents without a
         # neighbour (singleton groups) skip the round, so the cost follows the interactions.
         neighbors = None
@@ -409,21 +400,18 @@ class GrassmannHypergraphNet(nn.Module):
                 continue
             offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
             with torch.no_grad():
-                edges = build_hyperedges(agents.pos[current], agents.frame[current], c.eps_s, c.h_max,
+                edges = build_hyperedges(agents.pos, agents.frame, c.eps_s, c.h_max,
                                          offset=offset, bases=ut.detach(),
                                          min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes,
                                          workspace=self.workspace.get)
             _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
             stats.sizes.append(edges.size_histogram())
             perm, buckets = edges.size_sorted()
-            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm,
-                                ws=self.workspace.get, out_name=f"round{t % 2}")
-            current = current[perm]
+            # Row i of ``ut`` stays agent i: the round updates the rows of its hyperedges.
+            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm, ws=self.workspace.get)
         r_final = self._probe_energy(ut, tally)
         if neighbors is not None:
             r_final = r0.index_copy(0, current, r_final)
-        else:
-            r_final = torch.empty_like(r_final).index_copy(0, current, r_final)
         # × n/k: probe energies of a k-subspace are ≈ k/n of the probe's norm; rescaling
         # gives every route an O(1) read-out at initialisation.
         delta = self.readout[route]((r_final - r0) * (c.n / k))
@@ -431,6 +419,33 @@ class GrassmannHypergraphNet(nn.Module):
         stats.flops = _finish(tally)
         self.last_stats = stats
         return agents.scatter_residual(features, delta)
+
+    def _initial_bases(self, x: torch.Tensor, k: int, tally: dict[str, int], tile: int = 256):
+        """Embedding, first orthonormalisation and the starting probe energies r(U^{(0)}),
+        a tile of agents at a time: the tile's raw map, its bases and the Gram matrices stay
+        in cache from the GEMM to the probes, and only the bases travel to memory. Returns
+        (bases as rows (N, k, n), r0 (N, P)); without autograd the bases are the workspace's
+        ``bases`` buffer, which the rounds then update in place."""
+        c, ws = self.config, self.workspace.get
+        rows = x.shape[0]
+        if c.retraction == "qr":
+            ut = qr_rows(self.embed(x, k, tally))
+            _add(tally, "qr_init", init_flops(c.n, k, c.retraction) * rows)
+            return ut, self._probe_energy(ut, tally)
+        out = ws("bases", (rows, k, c.n), x)
+        bases, energies = [], []
+        for start in range(0, rows, tile):
+            stop = min(start + tile, rows)
+            z = self.embed(x[start:stop], k, tally, ws)
+            # One Cholesky-QR pass and a Newton–Schulz step; CholeskyQR2 for a tile too far
+            # from orthonormal after the first pass.
+            q, polished = cholesky_qr_polished_rows(z, ws=ws, out=None if out is None else out[start:stop])
+            second = polish_flops(c.n, k) if polished else cholesky_qr_flops(c.n, k)
+            _add(tally, "qr_init", (cholesky_qr_flops(c.n, k) + second) * (stop - start))
+            energies.append(self._probe_energy(q, tally))
+            bases.append(q)
+        ut = out if out is not None else torch.cat(bases)
+        return ut, torch.cat(energies) if len(energies) > 1 else energies[0]
 
     def flops(self, num_agents: int, route: int, members: int | None = None) -> dict[str, int]:
         """Analytic FLOPs of one forward on ``num_agents`` real agents.

@@ -45,8 +45,9 @@ def qr_rows(xt: torch.Tensor) -> torch.Tensor:
 def cholesky_qr_rows(xt: torch.Tensor, out: torch.Tensor | None = None, gram_out: torch.Tensor | None = None) -> torch.Tensor:
     """``cholesky_qr`` for bases stored as rows: xt = xᵀ (..., k, n) → Qᵀ = L⁻¹xᵀ, where
     xᵀx = LLᵀ (L = Rᵀ lower, positive diagonal). ``out`` (row-contiguous, no autograd)
-    receives the result in place, e.g. a slice of a preallocated output; ``gram_out``
-    (3-D, no autograd) is scratch for the Gram matrices."""
+    receives the result, e.g. a slice of a preallocated output, or xt itself (the solve
+    then runs in place, with no copy of xt); ``gram_out`` (3-D, no autograd) is scratch
+    for the Gram matrices."""
     gram = xt @ xt.transpose(-2, -1) if gram_out is None else torch.bmm(xt, xt.transpose(-2, -1), out=gram_out)
     lower, info = torch.linalg.cholesky_ex(gram)
     if bool((info != 0).any()):
@@ -71,7 +72,7 @@ def _no_scratch(name, shape, like):
     return None
 
 
-def polish_rows(qt: torch.Tensor, tol: float = 1e-3, ws=_no_scratch) -> torch.Tensor | None:
+def polish_rows(qt: torch.Tensor, tol: float = 1e-3, ws=_no_scratch, out: torch.Tensor | None = None) -> torch.Tensor | None:
     """One Newton–Schulz (polar) step for nearly orthonormal rows qt = Qᵀ (..., k, n):
     Q ← Q(3I − QᵀQ)/2, i.e. Qᵀ ← 1.5·Qᵀ − 0.5·(QᵀQ)Qᵀ, two batched matmuls and no LAPACK.
 
@@ -80,28 +81,31 @@ def polish_rows(qt: torch.Tensor, tol: float = 1e-3, ws=_no_scratch) -> torch.Te
     σ(3 − σ²)/2, whose square is 1 − 3δ²/4 + δ³/4: an error δ ≤ ``tol`` = 1e-3 leaves ≤ 1e-6
     (plus rounding). Returns None when some basis is further from orthonormal than ``tol``
     (the caller then does a full Cholesky-QR pass instead). ``ws(name, shape, like)``
-    may supply scratch/output tensors (no autograd)."""
+    may supply scratch tensors and ``out`` the output (no autograd, not aliasing qt)."""
     k = qt.shape[-2]
     gram = torch.matmul(qt, qt.transpose(-2, -1), out=ws("polish_gram", qt.shape[:-1] + (k,), qt))
     eye = torch.eye(k, dtype=qt.dtype, device=qt.device)
     err = torch.linalg.vector_norm((gram - eye).reshape(-1, k * k), dim=1)
     if err.numel() and not bool(err.max() <= tol):
         return None
-    return torch.baddbmm(qt, gram, qt, beta=1.5, alpha=-0.5, out=ws("polished", tuple(qt.shape), qt))
+    return torch.baddbmm(qt, gram, qt, beta=1.5, alpha=-0.5, out=out)
 
 
-def cholesky_qr_polished_rows(xt: torch.Tensor, ws=_no_scratch) -> tuple[torch.Tensor, bool]:
+def cholesky_qr_polished_rows(xt: torch.Tensor, ws=_no_scratch, out: torch.Tensor | None = None) -> tuple[torch.Tensor, bool]:
     """First orthonormalisation: one Cholesky-QR pass, then one Newton–Schulz step
     (``polish_rows``) in place of CholeskyQR2's second Cholesky-QR pass; falls back to
     the second pass where the first leaves an error above the polish tolerance. The
     result is an orthonormal basis of span(x) (the first pass is x R⁻¹, the step a
     right-multiplication by an invertible k × k matrix); it differs from Householder QR's
     Q by a rotation of the order of the first-pass error, which no basis-invariant
-    consumer (φ, ψ, the Grassmann test, the read-out) can see. Returns (Qᵀ, polished?)."""
+    consumer (φ, ψ, the Grassmann test, the read-out) can see. Returns (Qᵀ, polished?);
+    ``out`` (no autograd) receives Qᵀ."""
     k = xt.shape[-2]
     q = cholesky_qr_rows(xt, out=ws("cholqr", tuple(xt.shape), xt), gram_out=ws("cholqr_gram", xt.shape[:-1] + (k,), xt))
-    polished = polish_rows(q, ws=ws)
-    return (cholesky_qr_rows(q), False) if polished is None else (polished, True)
+    polished = polish_rows(q, ws=ws, out=out)
+    if polished is None:
+        return cholesky_qr_rows(q, out=out), False
+    return polished, True
 
 
 def polish_flops(n: int, k: int) -> int:
