@@ -207,3 +207,16 @@ def test_eval_scene_subset_scores_only_those_samples(world, checkpoint, tmp_path
     with pytest.raises(DataError, match="not in split"):
         evaluate(EvalOptions(checkpoint=str(checkpoint), dataroot=str(world[0]), split="synth_train",
                              out=str(tmp_path / "bad"), progress=False, scenes=("no-such-scene",)))
+
+
+def test_reproduce_eval_scenes_keep_every_kth_and_all_event_scenes(world):
+    from ehope.data import NuScenesFrames
+    from ehope.data.side_table import load_side_table
+    from ehope.reproduce import eval_scenes
+
+    names = NuScenesFrames(world[0], split="synth_train").scene_names()
+    assert eval_scenes(world[0], "synth_train", 1) is None  # all
+    picked = eval_scenes(world[0], "synth_train", 2)
+    events = {o.scene_name for o in load_side_table(world[0]).events(5.0)} & set(names)
+    assert set(picked) == {n for k, n in enumerate(names) if k % 2 == 0} | events
+    assert list(picked) == [n for n in names if n in set(picked)]  # split order kept
