@@ -48,7 +48,7 @@ from ehope.model.layers.grassmann import (
     polish_flops,
     qr_rows,
 )
-from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors
+from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors, spatial_order
 
 
 @dataclass
@@ -316,6 +316,10 @@ class _Flattened:
         if not bool(torch.isfinite(self.pos).all()):
             raise ValueError("positions of real (mask=True) agents must be finite metres")
 
+    def reorder(self, order: torch.Tensor) -> None:
+        """List the agents in ``order`` (the residual still lands on each one's own slot)."""
+        self.index, self.x, self.pos, self.frame = (t[order] for t in (self.index, self.x, self.pos, self.frame))
+
     def scatter_residual(self, features, delta):
         b, l, c = self.shape
         full = torch.zeros(b * l, c, dtype=delta.dtype, device=delta.device).index_copy(0, self.index, delta)
@@ -373,6 +377,8 @@ class GrassmannHypergraphNet(nn.Module):
         if n_agents == 0:
             self.last_stats = stats
             return features
+        if c.edges == "hyper":
+            agents.reorder(spatial_order(agents.pos, agents.frame, c.eps_s))
         ut, r0 = self._initial_bases(agents.x, k, tally)
         eta = self.log_eta[route].exp()
         # Eq. 3 with no hyperedge containing i leaves U_i as it is: agents without a
@@ -439,7 +445,8 @@ class GrassmannHypergraphNet(nn.Module):
             z = self.embed(x[start:stop], k, tally, ws)
             # One Cholesky-QR pass and a Newton–Schulz step; CholeskyQR2 for a tile too far
             # from orthonormal after the first pass.
-            q, polished = cholesky_qr_polished_rows(z, ws=ws, out=None if out is None else out[start:stop])
+            q, polished = cholesky_qr_polished_rows(z, ws=ws, out=None if out is None else out[start:stop],
+                                                    overwrite_input=out is not None)
             second = polish_flops(c.n, k) if polished else cholesky_qr_flops(c.n, k)
             _add(tally, "qr_init", (cholesky_qr_flops(c.n, k) + second) * (stop - start))
             energies.append(self._probe_energy(q, tally))

@@ -91,7 +91,8 @@ def polish_rows(qt: torch.Tensor, tol: float = 1e-3, ws=_no_scratch, out: torch.
     return torch.baddbmm(qt, gram, qt, beta=1.5, alpha=-0.5, out=out)
 
 
-def cholesky_qr_polished_rows(xt: torch.Tensor, ws=_no_scratch, out: torch.Tensor | None = None) -> tuple[torch.Tensor, bool]:
+def cholesky_qr_polished_rows(xt: torch.Tensor, ws=_no_scratch, out: torch.Tensor | None = None,
+                              overwrite_input: bool = False) -> tuple[torch.Tensor, bool]:
     """First orthonormalisation: one Cholesky-QR pass, then one Newton–Schulz step
     (``polish_rows``) in place of CholeskyQR2's second Cholesky-QR pass; falls back to
     the second pass where the first leaves an error above the polish tolerance. The
@@ -99,9 +100,11 @@ def cholesky_qr_polished_rows(xt: torch.Tensor, ws=_no_scratch, out: torch.Tenso
     right-multiplication by an invertible k × k matrix); it differs from Householder QR's
     Q by a rotation of the order of the first-pass error, which no basis-invariant
     consumer (φ, ψ, the Grassmann test, the read-out) can see. Returns (Qᵀ, polished?);
-    ``out`` (no autograd) receives Qᵀ."""
+    ``out`` (no autograd) receives Qᵀ; ``overwrite_input`` (no autograd) lets the first
+    pass solve in place in xt (a scratch of the caller's), saving a copy."""
     k = xt.shape[-2]
-    q = cholesky_qr_rows(xt, out=ws("cholqr", tuple(xt.shape), xt), gram_out=ws("cholqr_gram", xt.shape[:-1] + (k,), xt))
+    first = xt if overwrite_input else ws("cholqr", tuple(xt.shape), xt)
+    q = cholesky_qr_rows(xt, out=first, gram_out=ws("cholqr_gram", xt.shape[:-1] + (k,), xt))
     polished = polish_rows(q, ws=ws, out=out)
     if polished is None:
         return cholesky_qr_rows(q, out=out), False

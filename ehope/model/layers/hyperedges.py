@@ -113,6 +113,37 @@ def _tiled_overlap(bases: torch.Tensor, first: torch.Tensor, second: torch.Tenso
     return torch.cat(out) if out else bases.new_zeros(0)
 
 
+def _grid_cells(positions: torch.Tensor, batch: torch.Tensor, side: float, offset: float):
+    """(cell key, distance to the cell's corner) per agent on the grid of ``side`` metres
+    shifted by ``offset``: one integer per (frame, cell), ordered frame, column, row."""
+    shifted = positions + offset
+    cell_xy = torch.floor(shifted / side)
+    # Order inside a cell: distance to the cell's corner (a function of position only, so
+    # the grouping does not depend on the order agents are listed in).
+    key = (shifted - cell_xy * side).norm(dim=1)
+    cx = cell_xy[:, 0].long()
+    cy = cell_xy[:, 1].long()
+    cx, cy = cx - cx.min(), cy - cy.min()
+    span_x, span_y = int(cx.max()) + 1, int(cy.max()) + 1
+    frames = int(batch.max()) + 1
+    if span_x * span_y * frames >= 2 ** 62:
+        raise ValueError(f"agent positions span {span_x} × {span_y} grid cells of {side:.2f} m; "
+                         "positions must be finite metres in the ego frame")
+    # One integer per (frame, cell): a sort-based hash, so the cost is that of a sort.
+    return (batch.long() * span_x + cx) * span_y + cy, key
+
+
+def spatial_order(positions: torch.Tensor, batch: torch.Tensor, eps: float) -> torch.Tensor:
+    """A permutation listing the agents cell by cell of the unshifted hyperedge grid (frame,
+    column, row, then corner distance). Nothing depends on the order agents are listed in;
+    in this order a hyperedge's members, and the cells next to it, are neighbours in memory,
+    so the per-round gathers of their bases read nearby rows instead of random ones."""
+    if positions.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.long, device=positions.device)
+    cell_key, key = _grid_cells(positions, batch, eps / math.sqrt(2.0), 0.0)
+    return _sort_by(cell_key, key)
+
+
 def build_hyperedges(
     positions: torch.Tensor,
     batch: torch.Tensor,
@@ -136,22 +167,7 @@ def build_hyperedges(
     if n_agents == 0:
         empty = torch.zeros(0, dtype=torch.long, device=device)
         return Hyperedges(empty, empty, empty, empty)
-    side = eps / math.sqrt(2.0)
-    shifted = positions + offset
-    cell_xy = torch.floor(shifted / side)
-    # Order inside a cell: distance to the cell's corner (a function of position only, so
-    # the grouping does not depend on the order agents are listed in).
-    key = (shifted - cell_xy * side).norm(dim=1)
-    cx = cell_xy[:, 0].long()
-    cy = cell_xy[:, 1].long()
-    cx, cy = cx - cx.min(), cy - cy.min()
-    span_x, span_y = int(cx.max()) + 1, int(cy.max()) + 1
-    frames = int(batch.max()) + 1
-    if span_x * span_y * frames >= 2 ** 62:
-        raise ValueError(f"agent positions span {span_x} × {span_y} grid cells of {side:.2f} m; "
-                         "positions must be finite metres in the ego frame")
-    # One integer per (frame, cell): a sort-based hash, so the cost is that of a sort.
-    cell_key = (batch.long() * span_x + cx) * span_y + cy
+    cell_key, key = _grid_cells(positions, batch, eps / math.sqrt(2.0), offset)
     group = torch.unique(cell_key, return_inverse=True)[1]
     num_groups = int(group.max()) + 1
 
