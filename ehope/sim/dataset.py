@@ -34,7 +34,9 @@ from ehope.errors import ConfigError
 from ehope.geometry import yaw_to_quaternion
 from ehope.io import OutputExistsError, atomic_write_bytes, atomic_write_json, check_writable, read_json
 from ehope.sim.lidar import BoxSet, LidarConfig, RayCaster, Weather
-from ehope.sim.scenarios import LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario
+from ehope.sim.scenarios import (
+    EXTRA_SCENARIOS, FIGURE6_FRAMES, LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario,
+)
 from ehope.sim.world import CATEGORY_SPECS, STRUCTURE_SPECS, SceneSpec, shape_parts
 
 VERSION = "v1.0-ehope"
@@ -88,19 +90,21 @@ def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None) -> lis
     """Which scenes a suite holds, with their scenario and split (deterministic in ``seed``).
 
     ``scenarios`` (long-tail suite only) picks scripted scenarios by name; scene names
-    keep the scenario's index in the full suite, so a subset renders the same scenes.
+    keep the scenario's index in the full suite, so a subset renders the same scenes. The
+    names may include ``EXTRA_SCENARIOS`` (indices from 50 on), which only a pick renders.
     """
     if suite == "longtail":
-        index = {sc.name: i for i, sc in enumerate(LONGTAIL_SCENARIOS)}
+        named = LONGTAIL_SCENARIOS + EXTRA_SCENARIOS
+        index = {sc.name: i for i, sc in enumerate(named)}
         if scenarios is not None:
             unknown = [n for n in scenarios if n not in index]
             if unknown:
                 raise ConfigError(f"unknown long-tail scenario(s) {', '.join(unknown)}; "
-                                  f"see ehope.sim.LONGTAIL_SCENARIOS")
+                                  f"see ehope.sim.LONGTAIL_SCENARIOS and ehope.sim.scenarios.EXTRA_SCENARIOS")
             picked = [index[n] for n in scenarios]
         else:
             picked = list(range(len(LONGTAIL_SCENARIOS) if scenes is None else scenes))
-        return [ScenePlan(i, f"longtail-{i:04d}", "longtail", LONGTAIL_SCENARIOS[i]) for i in picked]
+        return [ScenePlan(i, f"longtail-{i:04d}", "longtail", named[i]) for i in picked]
     if suite == "train":
         n = 60 if scenes is None else scenes
         n_val = 0 if n < 2 else max(1, n // 5)
@@ -476,4 +480,50 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     atomic_write_json(out / "splits.json", splits, indent=1)
     write_side_table(out, SideTable(side_scenes, intervals, generator=manifest))
     atomic_write_json(mpath, dict(manifest, complete=True), indent=1)
+    return out
+
+
+FIGURE6_SCENARIO = "construction_figure6_work_zone"
+
+
+def figure6_dataroot(out, force: bool = False, progress: bool = True) -> Path:
+    """The one-scene dataroot of the paper's Figure-6 work zone at ``out``, made once, then reused.
+
+    ``FIGURE6_SCENARIO`` at the default sensor, seed 0, ``FIGURE6_FRAMES`` frames (t = 0-10 s),
+    split ``longtail``. A finished copy with those settings is returned as it is. A missing
+    or empty ``out`` is rendered into a sibling scratch folder (resumed if an earlier run was
+    cut off) and renamed into place, so ``out`` is either whole or absent. Anything else at
+    ``out`` is refused unless ``force``, which regenerates there (the simulator removes only
+    its own paths).
+    """
+    out = Path(out)
+    lidar = LidarConfig()
+    plans = plan_suite("longtail", None, 0, [FIGURE6_SCENARIO])
+    settings = _manifest("longtail", [p.name for p in plans], FIGURE6_FRAMES, 0, lidar)
+    finished = dict(settings, complete=True)
+
+    def manifest_of(root: Path):
+        path = root / ".ehope_sim" / "manifest.json"
+        return read_json(path, "simulator manifest") if path.is_file() else None
+
+    def render(root: Path, overwrite: bool) -> None:
+        generate_dataset(root, "longtail", frames=FIGURE6_FRAMES, seed=0, force=overwrite, lidar=lidar,
+                         progress=progress, scenarios=[FIGURE6_SCENARIO])
+
+    if manifest_of(out) == finished:
+        return out
+    if out.exists() and (out.is_file() or any(out.iterdir())):
+        if not force:
+            raise OutputExistsError(f"{out} holds something other than the Figure-6 data set; "
+                                    f"pass --force to regenerate it there, or choose another folder")
+        render(out, overwrite=True)
+        return out
+    scratch = out.with_name(f".{out.name}.partial")
+    old = manifest_of(scratch)
+    if old != finished:
+        resumable = old is not None and dict(old, complete=False) == dict(settings, complete=False)
+        render(scratch, overwrite=not resumable and scratch.exists())
+    if out.is_dir():
+        out.rmdir()  # empty, checked above
+    scratch.replace(out)
     return out

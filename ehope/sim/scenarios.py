@@ -16,7 +16,8 @@ frame). Families differ on purpose in agent count, motion diversity and clutter:
 - ``occlusion``: a parked car or a sign hidden by a passing truck for 5-10 s, or a car
   hidden behind a bus.
 
-``LONGTAIL_SCENARIOS`` lists the 50 scripted scenarios of the long-tail suite.
+``LONGTAIL_SCENARIOS`` lists the 50 scripted scenarios of the long-tail suite;
+``EXTRA_SCENARIOS`` named scripted scenes rendered only on request (the Figure-6 work zone).
 """
 from __future__ import annotations
 
@@ -459,8 +460,14 @@ def intersection(rng, frames, dt, ego_turn: str = "straight", ego_speed: float =
 
 
 def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0, ego_speed: float = 16.0,
-                 zone_length: float = 110.0, cones_spacing: float = 5.0, workers: int = 3, **_):
-    """Two lanes each way; lane ``closed_lane`` (0 inner/left, 1 outer/right) of the ego's side is closed."""
+                 zone_length: float = 110.0, cones_spacing: float = 5.0, workers: int = 3, case: str = "closure",
+                 **kw):
+    """Two lanes each way; lane ``closed_lane`` (0 inner/left, 1 outer/right) of the ego's side is closed.
+
+    ``case="figure6"`` builds the scripted Figure-6 work zone instead (:func:`figure6_work_zone`).
+    """
+    if case == "figure6":
+        return figure6_work_zone(rng, frames, dt, **kw)
     b = SceneBuilder(rng, frames, dt)
     lanes = 2
     ego_lane = 1 - closed_lane
@@ -474,19 +481,7 @@ def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0,
     b.set_ego(ego_path, ego_s)
     travel = ego_s[-1] - ego_s[0]
     y_closed = lane_y(closed_lane)
-    y_line = -LANE_W  # boundary between lanes 0 and 1
-    side = 1 if closed_lane == 0 else -1  # the closed lane lies to this side (+y / -y) of the boundary
-    # Cones: a taper from the outer edge of the closed lane to the boundary, then along it.
-    edge_y = y_line + side * LANE_W
-    for u in np.arange(0, taper + 0.01, cones_spacing * 0.6):
-        y = edge_y + (y_line - edge_y) * (u / taper) + side * 0.3
-        b.static("movable_object.trafficcone", (zs + u, y), 0.0)
-    for x in np.arange(zs + taper, ze, cones_spacing):
-        b.static("movable_object.trafficcone", (x, y_line + side * 0.3), 0.0)
-    # Barriers across the closed lane at the start of the zone and at its end.
-    for x in (zs + taper + 2.0, ze - 1.0):
-        for k in range(2):
-            b.static("movable_object.barrier", (x, y_closed + (k - 0.5) * 1.6), np.pi / 2)
+    _closure(b, closed_lane, zs, taper, ze, cones_spacing)
     # Work area: a construction vehicle (sometimes two) and workers.
     xw = rng.uniform(zs + taper + 15, ze - 30)
     b.static("vehicle.construction", (xw, y_closed), 0.0, parked=True)
@@ -523,13 +518,97 @@ def construction(rng, frames, dt, closed_lane: int = 1, limit_kmh: float = 40.0,
         cat = "vehicle.car" if rng.random() < 0.75 else rng.choice(["vehicle.truck", "vehicle.motorcycle"])
         b.vehicle(cat, path, s, trailer=cat == "vehicle.truck" and rng.random() < 0.4)
     _traffic_on_lanes(b, lanes, -100 - travel, 200, [ego_speed * 1.1] * 2, 0.02, HIGHWAY_MIX, 0.0, -1)
-    x0, x1 = -100, travel + 200
+    _divided_road(b, lanes, -100, travel + 200)
+    return b
+
+
+def _closure(b: SceneBuilder, closed_lane: int, zs: float, taper: float, ze: float, cones_spacing: float) -> None:
+    """Cones from the outer edge of the closed lane to the lane boundary (a taper from
+    ``zs``), then along the boundary to ``ze``; barriers across the closed lane at the start
+    of the zone and at its end."""
+    y_line = -LANE_W  # boundary between lanes 0 and 1
+    side = 1 if closed_lane == 0 else -1  # the closed lane lies to this side (+y / -y) of the boundary
+    edge_y = y_line + side * LANE_W
+    for u in np.arange(0, taper + 0.01, cones_spacing * 0.6):
+        y = edge_y + (y_line - edge_y) * (u / taper) + side * 0.3
+        b.static("movable_object.trafficcone", (zs + u, y), 0.0)
+    for x in np.arange(zs + taper, ze, cones_spacing):
+        b.static("movable_object.trafficcone", (x, y_line + side * 0.3), 0.0)
+    for x in (zs + taper + 2.0, ze - 1.0):
+        for k in range(2):
+            b.static("movable_object.barrier", (x, lane_y(closed_lane) + (k - 0.5) * 1.6), np.pi / 2)
+
+
+def _divided_road(b: SceneBuilder, lanes: int, x0: float, x1: float) -> None:
+    """Guard rails both sides, a median wall, bushes beyond the rails, lane markings."""
     b.wall_along_x("guardrail", x0, x1, -lanes * LANE_W - 1.5, 0.3, 0.8)
     b.wall_along_x("guardrail", x0, x1, lanes * LANE_W + 1.5, 0.3, 0.8)
     b.wall_along_x("wall", x0, x1, 0.0, 0.5, 0.8)
     for side_ in (-1, 1):
         b.bushes(x0, x1, side_ * (lanes * LANE_W + 3), side_, int((x1 - x0) / 25))
     b.lane_marks = [("x", -LANE_W, True), ("x", LANE_W, True), ("x", -2 * LANE_W, False), ("x", 2 * LANE_W, False)]
+
+
+# When the Figure-6 work zone's events happen (seconds from the scene start); 101 frames
+# at 10 Hz end at t = 10.0 s, the moment the paper's figure shows last.
+FIGURE6_FRAMES = 101
+
+
+def figure6_work_zone(rng, frames, dt, ego_speed: float = 4.3, t_zone: float = 9.6, t_hide: float = 5.0,
+                      overtake: float = 1.5, limit_kmh: float = 30.0, taper_gap: float = 20.0,
+                      zone_length: float = 100.0, cones_spacing: float = 5.0, workers: int = 3, **_):
+    """The construction-zone case of the paper's Figure 6, scripted.
+
+    Slow traffic queues towards a work zone on a 2+2-lane road; the outer (right) lane is
+    closed. A retroreflective speed-limit sign (1.2 m plate) on the right shoulder marks the
+    zone start; it is in view from t = 0 (about 40 m ahead, near enough for retroreflective
+    intensity). A truck with trailer in the closed lane overtakes the ego slowly and from
+    ``t_hide`` stands between the ego and the sign (and the first taper cones); it brakes to
+    a stop before the taper, waiting to merge. The ego (inner lane, ``ego_speed``) passes the
+    zone start at ``t_zone``, still beside the truck. The occlusion itself is measured from
+    the ray hits (side table ``structure_points``), not assumed here.
+    """
+    b = SceneBuilder(rng, frames, dt)
+    lanes, ego_lane, closed_lane = 2, 0, 1
+    sign_x = ego_speed * t_zone  # the ego's origin (rear axle) starts at x = 0
+    zs = sign_x + taper_gap  # taper start
+    taper = 30.0
+    ze = zs + taper + zone_length
+    b.set_ego(straight(-300.0, lane_y(ego_lane)), drive(frames, dt, ego_speed, s0=300.0))
+    # The sign: a large work-zone plate facing the ego's traffic.
+    sign_y, plate = -lanes * LANE_W - 0.8, 1.2
+    sign_name = "sign-speed-limit"
+    b.sign(sign_x, sign_y, 0.0, sign_name, plate=plate)
+    b.rules.append(RuleZone("lane_closure", float(closed_lane), np.array([sign_x, 0.0]), np.array([ze, 0.0]), sign_name))
+    b.rules.append(RuleZone("speed_limit", float(limit_kmh), np.array([sign_x, 0.0]), np.array([ze, 0.0]), sign_name))
+    _closure(b, closed_lane, zs, taper, ze, cones_spacing)
+    y_closed = lane_y(closed_lane)
+    xw = zs + taper + 25.0
+    b.static("vehicle.construction", (xw, y_closed), 0.0, parked=True)
+    for k in range(workers):
+        b.static("human.pedestrian.construction_worker", (xw + rng.uniform(-10, 12), y_closed + rng.uniform(-1.0, 1.0)),
+                 rng.uniform(-np.pi, np.pi))
+    # The truck: its front enters the sign's shadow at t_hide. From the sensor (mount 0.94 m
+    # ahead of the ego origin), the sight line to the plate's near edge crosses the truck's
+    # inner side at ``frac`` of the way, so the front must stand there by then.
+    t_size = (2.6, 7.5, 3.6)
+    y_truck = lane_y(closed_lane)
+    x_l, y_l = 0.94, lane_y(ego_lane)
+    frac = (y_l - (y_truck + t_size[0] / 2)) / (y_l - (sign_y + plate / 2))
+    x_sensor = ego_speed * t_hide + x_l
+    front = x_sensor + frac * (sign_x - x_sensor)
+    v_truck = ego_speed + overtake
+    s_start = 300.0 + front - t_size[1] / 2 - v_truck * t_hide
+    s_stop = 300.0 + zs - 4.0 - t_size[1] / 2  # waits before the first cone to merge
+    b.vehicle("vehicle.truck", straight(-300.0, y_truck),
+              drive(frames, dt, v_truck, s0=s_start, stops=((s_stop, frames * dt + 10.0),)), trailer=True,
+              role="occluder", size=t_size)
+    # The queue: a car ahead of the ego and one behind, in the open lane.
+    for gap in (28.0, -14.0):
+        b.vehicle("vehicle.car", straight(-300.0, lane_y(ego_lane)), drive(frames, dt, ego_speed, s0=300.0 + gap))
+    travel = ego_speed * frames * dt
+    _traffic_on_lanes(b, lanes, -100 - travel, 200, [12.0, 13.0], 0.02, HIGHWAY_MIX, 0.0, -1)
+    _divided_road(b, lanes, -100, travel + 250)
     return b
 
 
@@ -713,6 +792,15 @@ def _longtail() -> tuple[Scenario, ...]:
 
 
 LONGTAIL_SCENARIOS: tuple[Scenario, ...] = _longtail()
+
+# Named scenarios outside the 50 of the long-tail suite, rendered only on request
+# (``generate_dataset(..., "longtail", scenarios=[name])``): scene ``longtail-00NN`` with NN
+# counting on from 50, so the suite's own scenes, seeds and bytes stay as they were.
+EXTRA_SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("construction_figure6_work_zone", "construction",
+             "Figure 6: a speed-limit sign seen at 0 s, hidden by a truck from 5 s, the ego at the zone at 10 s.",
+             {"case": "figure6"}),
+)
 
 
 def train_scenario(index: int, rng: np.random.Generator) -> Scenario:
