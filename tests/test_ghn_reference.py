@@ -129,3 +129,43 @@ def test_matches_reference_shipped_weights_deep_route(dtype, tol):
             assert relative_error(out, ref, features) < tol, route
             sizes = net.last_stats.sizes
             assert max(max(h) for h in sizes) >= 3  # hyperedges of several sizes were exercised
+
+
+def test_matches_reference_across_tiles():
+    """More agents than one tile of the fused embedding/orthonormalisation (256) and small
+    round tiles, so every size bucket is cut into several tiles written back in place."""
+    net = small_net(torch.float64)
+    for layer in net.rounds:
+        layer.tile_rows = 12
+    features, positions, mask = scene(1, 700, 16, 120.0, 4, torch.float64)
+    for route in (2, 1):
+        with torch.no_grad():
+            out = net(features, positions, mask, route)
+            ref = reference_forward(net, features, positions, mask, route)
+        assert relative_error(out, ref, features) < 1e-10, route
+        assert max(max(h) for h in net.last_stats.sizes) >= 3
+
+
+def test_round_in_place_touches_only_hyperedge_rows():
+    """Without autograd a round overwrites the rows of its hyperedges (≥ 2 members) and
+    nothing else; with autograd it returns a new tensor with the same numbers."""
+    torch.manual_seed(0)
+    net = small_net(torch.float32)
+    layer = net.rounds[0]
+    layer.tile_rows = 4
+    ut = qr_retraction(torch.randn(30, 16, 4)).transpose(1, 2).contiguous()  # rows U_iᵀ, k = 4
+    perm = torch.randperm(30)
+    graph = [(1, 6), (2, 6), (3, 4)]  # in perm order: 6 singletons, 6 pairs, 4 triples
+    eta = torch.tensor(0.5)
+    with torch.no_grad():
+        inplace = ut.clone()
+        out = layer(inplace, graph, eta, "cholesky", {}, perm=perm, ws=net.workspace.get)
+    assert out.data_ptr() == inplace.data_ptr()
+    singles = perm[:6]
+    assert torch.equal(out[singles], ut[singles])
+    moved = perm[6:]
+    assert bool(((out[moved] - ut[moved]).abs().amax(dim=(1, 2)) > 1e-4).all())
+    copy = ut.clone().requires_grad_(True)
+    grad_out = layer(copy, graph, eta, "cholesky", {}, perm=perm)
+    assert grad_out.data_ptr() != copy.data_ptr() and torch.equal(grad_out.detach(), out)
+    assert torch.equal(copy.detach(), ut)  # the input is left as it was
