@@ -25,10 +25,10 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("eval", "ehope.evaluate", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
     ("detect", "ehope.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),
     ("reproduce", "ehope.reproduce", "train and evaluate the rows of the paper's Tables 1-3 on the embedded world"),
-    ("lid", "ehope.lid.analysis", "LID d̂ per frame and scene family, Figure-4 plot, AUROC separation table"),
+    ("lid", "ehope.eval.lid_analysis", "LID d̂ per frame and scene family, Figure-4 plot, AUROC separation table"),
     ("calibrate", "ehope.lid.calibrate", "set the LID routing thresholds tau1 < tau2 and centres from a split"),
     ("track", "ehope.eval.tracking", "track a split (HOPE / greedy / Kalman), write track JSON, print Occ-Track and Occ-Recall"),
-    ("memory-case", "ehope.track.figure", "Figure-6 construction-sign case: three moments with and without memory (PNG)"),
+    ("memory-case", "ehope.memory_case", "Figure-6 construction-sign case: three moments with and without memory (PNG)"),
 ]
 
 

@@ -18,7 +18,7 @@ Steps, each a function of a ``DemoContext`` that records what it wrote:
    shares; ``metrics.json`` and ``metrics.md``, the table printed;
 6. ``step_detection_pictures`` — per scene family, the BEV of one frame with the scored
    detections over the ground truth, its route and d̂ in the title;
-7. ``step_lid_figure`` — mean d̂ per scene family with τ1, τ2 (``ehope.lid.analysis``'s
+7. ``step_lid_figure`` — mean d̂ per scene family with τ1, τ2 (``ehope.eval.lid_analysis``'s
    Figure-4 drawing, fed the d̂ the evaluation computed);
 8. ``step_scaling`` — a copy of the recorded GHN scaling benchmark figure (not re-measured).
 
@@ -323,9 +323,9 @@ def step_detection_pictures(ctx: DemoContext) -> None:
 
 
 def step_lid_figure(ctx: DemoContext) -> None:
-    """Mean d̂ per family with τ1, τ2: ``ehope.lid.analysis.draw_families`` on the evaluation's d̂."""
+    """Mean d̂ per family with τ1, τ2: ``ehope.eval.lid_analysis.draw_families`` on the evaluation's d̂."""
     from ehope.evaluate import sample_families
-    from ehope.lid.analysis import column, draw_families
+    from ehope.eval.lid_analysis import column, draw_families
 
     model = ctx.model[0]
     monitor = getattr(getattr(model, "monitor", None), "config", None)

@@ -11,7 +11,7 @@ from ehope.cli import main
 from ehope.errors import ConfigError, DataError
 from ehope.io import OutputExistsError
 from ehope.lid import LIDConfig, LIDRouter
-from ehope.lid.analysis import auroc, auroc_ci, separation_table
+from ehope.eval.lid_analysis import auroc, auroc_ci, separation_table
 from ehope.lid.calibrate import (calibrate, load_calibration, parse_shares, route_shares, router_from_calibration,
                                  save_calibration, thresholds_from_shares)
 from ehope.structures import Frame
