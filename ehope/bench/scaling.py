@@ -2,7 +2,8 @@
 
 The GHN on each route and the Transformer baseline of equal depth and the same feature
 width, forward only, eval mode, ``torch.no_grad``, at constant agent density (positions
-uniform in a square whose area grows with L). Median latency after warm-up, peak resident
+uniform in a square whose area grows with L). Median latency after warm-up (wall clock, and the
+calling thread's CPU time beside it: on a shared machine the latter is the steadier), peak resident
 memory above the process baseline, and FLOPs per agent per round (the GHN's counted from the
 hyperedges of that very input, the Transformer's analytic). Writes ``NAME.csv``,
 ``NAME.json`` (ratios and target checks) and ``NAME.png`` (log-log) to ``--out``.
@@ -74,6 +75,7 @@ class Row:
     flops: int  # one forward
     flops_per_agent_round: float  # flops / (agents · depth)
     mean_hyperedge: float  # mean members per hyperedge over the rounds (GHN), 0 otherwise
+    median_cpu_ms: float = float("nan")  # CPU time of this thread: what a shared machine's waits do not inflate
 
 
 def _rss_kb(field: str) -> int | None:
@@ -97,20 +99,23 @@ def _reset_peak() -> bool:
         return False
 
 
-def _measure(fn, repeats: int, warmup: int, max_seconds: float) -> tuple[list[float], float]:
+def _measure(fn, repeats: int, warmup: int, max_seconds: float) -> tuple[list[float], list[float], float]:
+    """Wall and thread-CPU seconds of each timed call, and the peak RSS above the start (MB)."""
     for _ in range(warmup):
         fn()
     baseline = _rss_kb("VmRSS")
     can_peak = _reset_peak() and baseline is not None
     times: list[float] = []
+    cpu: list[float] = []
     start = time.perf_counter()
     while len(times) < repeats and (not times or time.perf_counter() - start < max_seconds):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
     peak = _rss_kb("VmHWM") if can_peak else None
     peak_mb = (peak - baseline) / 1024.0 if peak is not None else float("nan")
-    return times, max(peak_mb, 0.0) if peak_mb == peak_mb else peak_mb
+    return times, cpu, max(peak_mb, 0.0) if peak_mb == peak_mb else peak_mb
 
 
 def _inputs(agents: int, dim: int, density: float, seed: int):
@@ -150,7 +155,7 @@ def run_sweep(args) -> list[Row]:
                 with torch.no_grad():
                     model(features, positions, mask, route)
 
-            times, peak = _measure(forward, args.repeats, args.warmup, args.max_seconds)
+            times, cpu, peak = _measure(forward, args.repeats, args.warmup, args.max_seconds)
             if name == "transformer":
                 depth, k = model.config.depths[route], 0
                 flops, mean_edge = model.flops(agents, route)["total"], 0.0
@@ -161,7 +166,8 @@ def run_sweep(args) -> list[Row]:
                 edges = sum(sum(h.values()) for h in stats.sizes)
                 mean_edge = agents * len(stats.sizes) / edges if edges else 0.0
             rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times), 1e3 * min(times),
-                            len(times), round(peak, 1), int(flops), flops / (agents * depth), round(mean_edge, 3)))
+                            len(times), round(peak, 1), int(flops), flops / (agents * depth), round(mean_edge, 3),
+                            1e3 * statistics.median(cpu)))
     finally:
         torch.set_num_threads(old_threads)
     return rows
@@ -267,6 +273,7 @@ def compare_versions(ref: str, agents_list, dim: int, density: float, seed: int,
 def summarise(rows: list[Row]) -> dict:
     """Growth ratios, speed-ups of the deep GHN over the equal-depth Transformer, targets."""
     t = {(r.model, r.route, r.threads, r.agents): r.median_ms for r in rows}
+    cpu = {(r.model, r.route, r.threads, r.agents): r.median_cpu_ms for r in rows}
     out: dict = {"growth": [], "speedup": [], "targets": []}
     for (model, route, threads) in sorted({(r.model, r.route, r.threads) for r in rows}):
         for lo, hi in ((192, 384), (4096, 16384)):
@@ -281,7 +288,10 @@ def summarise(rows: list[Row]) -> dict:
     for (model, route, threads, agents), ms in sorted(t.items()):
         if model == "ghn" and ("transformer", route, threads, agents) in t:
             speed = t[("transformer", route, threads, agents)] / ms
-            out["speedup"].append({"route": route, "threads": threads, "agents": agents, "transformer_over_ghn": round(speed, 3)})
+            # The same ratio in thread CPU time, which time spent waiting for a shared CPU does not inflate.
+            speed_cpu = cpu[("transformer", route, threads, agents)] / cpu[(model, route, threads, agents)]
+            out["speedup"].append({"route": route, "threads": threads, "agents": agents, "transformer_over_ghn": round(speed, 3),
+                                   "transformer_over_ghn_cpu": round(speed_cpu, 3)})
             if route == 2 and agents >= 1024:
                 need = 5.0 if agents == 16384 else 1.0
                 out["targets"].append({"check": f"deep GHN ≥ {need}× faster than Transformer at L = {agents}",
@@ -362,10 +372,11 @@ def run(args: argparse.Namespace) -> int:
                                                args.repeats)
     atomic_write_json(paths["json"], summary, indent=2)
     plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
-    print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'peak MB':>8} {'FLOPs/agent/round':>18}")
+    print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'cpu ms':>10} "
+          f"{'peak MB':>8} {'FLOPs/agent/round':>18}")
     for r in rows:
         print(f"{r.model:12} {r.route:5d} {r.depth:2d} {r.k:3d} {r.agents:6d} {r.threads:3d} {r.median_ms:10.2f} "
-              f"{r.peak_mem_mb:8.1f} {r.flops_per_agent_round:18.0f}")
+              f"{r.median_cpu_ms:10.2f} {r.peak_mem_mb:8.1f} {r.flops_per_agent_round:18.0f}")
     for target in summary["targets"]:
         mark = "n/a " if target["pass"] is None else ("PASS" if target["pass"] else "FAIL")
         print(f"[{mark}] {target['check']} ({target['threads']} thr): {target['value']}")

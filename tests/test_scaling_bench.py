@@ -1,0 +1,26 @@
+"""``ehope bench scaling`` end to end on a tiny sweep: its files, columns and target checks."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+from ehope.cli import main
+
+
+def test_scaling_bench_tiny_sweep(tmp_path):
+    args = ["bench", "scaling", "--agents", "48", "96", "--routes", "0", "2", "--threads", "1", "--repeats", "2",
+            "--qr-route", "--no-progress", "--out", str(tmp_path), "--name", "tiny"]
+    assert main(args) == 0
+    with open(tmp_path / "tiny.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert {(r["model"], r["route"], r["agents"]) for r in rows} == {
+        (m, route, a) for a in ("48", "96") for m, route in (("ghn", "0"), ("ghn", "2"), ("transformer", "2"))}
+    for r in rows:
+        wall, cpu = float(r["median_ms"]), float(r["median_cpu_ms"])
+        assert wall > 0 and math.isfinite(cpu) and cpu > 0
+    summary = json.loads((tmp_path / "tiny.json").read_text())
+    speed = [s for s in summary["speedup"] if s["route"] == 2]
+    assert len(speed) == 2 and all(s["transformer_over_ghn"] > 0 and s["transformer_over_ghn_cpu"] > 0 for s in speed)
+    assert (tmp_path / "tiny.png").stat().st_size > 0
+    assert main(args) == 2  # outputs exist and no --force
