@@ -51,3 +51,18 @@ def test_hyperedges_do_not_depend_on_the_order():
                                    min_overlap=0.25)
         assert _partition(plain, names) == _partition(sorted_, names[order])
         assert plain.checked == sorted_.checked
+
+
+def test_one_sort_order_equals_two_stable_sorts():
+    """``_sort_by``'s single composite-key sort gives the two-sort permutation, ties included."""
+    from ehope.model.layers.hyperedges import _sort_by
+
+    g = torch.Generator().manual_seed(2)
+    groups = torch.randint(0, 50, (3000,), generator=g)
+    key = torch.rand(3000, generator=g) * 8.0
+    key[::7] = key[3]  # ties keep input order
+    key[::11] = 0.0
+    expected = torch.argsort(key, stable=True)
+    expected = expected[torch.argsort(groups[expected], stable=True)]
+    assert torch.equal(_sort_by(groups, key), expected)
+    assert torch.equal(_sort_by(groups, key.double()), expected)  # the general path

@@ -71,8 +71,8 @@ class Hyperedges:
         return perm, [(int(m), int(c)) for m, c in zip(values.tolist(), counts.tolist())]
 
     def size_histogram(self) -> dict[int, int]:
-        sizes, counts = torch.unique(self.sizes, return_counts=True)
-        return {int(m): int(c) for m, c in zip(sizes.tolist(), counts.tolist())}
+        counts = torch.bincount(self.sizes)  # sizes are small integers: a count, not a sort
+        return {m: c for m, c in enumerate(counts.tolist()) if c}
 
 
 def _group_starts(sorted_groups: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -85,7 +85,16 @@ def _group_starts(sorted_groups: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
 
 
 def _sort_by(groups: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
-    """Permutation sorting by (group, key); ties in key keep input order."""
+    """Permutation sorting by (group, key); ties in key keep input order.
+
+    For float32 keys ≥ 0 (distances) and groups in [0, 2³¹) this is one stable sort of an
+    int64 whose high half is the group and whose low half the key's IEEE-754 bit pattern,
+    which orders non-negative floats exactly as their values: the same permutation as the
+    two stable sorts of the general case, for half the cost."""
+    if (key.dtype == torch.float32 and groups.numel() and not bool(key.lt(0).any())
+            and 0 <= int(groups.min()) and int(groups.max()) < 2 ** 31):
+        composite = (groups.long() << 32) | key.contiguous().view(torch.int32).long()
+        return torch.argsort(composite, stable=True)
     order = torch.argsort(key, stable=True)
     return order[torch.argsort(groups[order], stable=True)]
 
