@@ -212,3 +212,23 @@ def test_init_from_takes_fitting_tensors_only(tmp_path):
         assert torch.equal(v, expected), k
     with pytest.raises(CheckpointError, match="no tensor fits"):
         init_from(torch.nn.Linear(3, 3), path)
+
+
+def test_hidden_boxes_are_not_targets():
+    """A ground-truth box with 0 LiDAR points is no target (min_points = 1): the loss equals that without it."""
+    import dataclasses as dc
+
+    from ehope.data import collate_frames
+
+    torch.set_num_threads(1)
+    model = _model("static_deep")
+    frame = FRAMES[0]
+    hidden = dc.replace(frame, boxes=dc.replace(frame.boxes, num_points=np.array([150, 0, 150])))
+    dropped = dc.replace(frame, boxes=frame.boxes.subset(np.array([True, False, True])))
+    torch.manual_seed(0)
+    a = model.training_loss(collate_frames([hidden]))["loss"]
+    torch.manual_seed(0)
+    b = model.training_loss(collate_frames([dropped]))["loss"]
+    torch.manual_seed(0)
+    c = model.training_loss(collate_frames([frame]))["loss"]
+    assert torch.allclose(a, b) and not torch.allclose(a, c)

@@ -190,6 +190,10 @@ class LossConfig:
     code_weights: list[float] = field(default_factory=lambda: [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2])
     agent_class: float = 1.0
     agent_box: float = 0.25
+    # Ground-truth boxes with fewer LiDAR points than this are not targets (as mmdet3d /
+    # OpenPCDet filter nuScenes' empty boxes): a detector trained on fully hidden objects
+    # learns to report what it cannot see. Boxes with an unknown count (−1) are kept.
+    min_points: int = 1
 
     def validate(self, where: str) -> None:
         if len(self.code_weights) != 10 or min(self.code_weights) < 0:

@@ -79,6 +79,15 @@ class Routing:
     soft: bool  # mix all paths (True) or run only each frame's own path (False)
 
 
+def visible_boxes(boxes: Boxes, min_points: int) -> Boxes:
+    """The training targets of a frame: boxes with at least ``min_points`` LiDAR points (unknown counts kept)."""
+    if min_points <= 0 or len(boxes) == 0 or boxes.num_points is None:
+        return boxes
+    n = np.asarray(boxes.num_points)
+    keep = (n >= min_points) | (n < 0)
+    return boxes if keep.all() else boxes.subset(keep)
+
+
 class _NoInteraction(nn.Module):
     """Identity used only while ``ehope.model.interaction`` is absent (kind "none" only)."""
 
@@ -273,14 +282,15 @@ class EnhancedHOPE(nn.Module):
             self.reset_memory()  # a training clip's episode must not leak into the next call (e.g. predict)
         fwd = self._finish(fwd)
         cfg = self.config
-        targets = build_targets(batch.boxes, cfg, self.device)
+        boxes = [visible_boxes(b, cfg.loss.min_points) for b in batch.boxes]
+        targets = build_targets(boxes, cfg, self.device)
         weights = torch.tensor(cfg.loss.code_weights, device=self.device)
         losses = {
             "heatmap": focal_heatmap_loss(fwd.head.heatmap, targets.heatmap),
             "regression": masked_l1_loss(gather_cells(fwd.head.regression, targets.index), targets.code,
                                          targets.mask, weights),
         }
-        losses.update(agent_losses(fwd.out, fwd.agents, agent_targets(fwd.agents, batch.boxes, cfg), cfg))
+        losses.update(agent_losses(fwd.out, fwd.agents, agent_targets(fwd.agents, boxes, cfg), cfg))
         l = cfg.loss
         losses["loss"] = (l.heatmap * losses["heatmap"] + l.regression * losses["regression"]
                           + l.agent_class * losses["agent_class"] + l.agent_box * losses["agent_box"])
