@@ -318,12 +318,12 @@ class _Flattened:
 
     def reorder(self, order: torch.Tensor) -> None:
         """List the agents in ``order`` (the residual still lands on each one's own slot)."""
-        self.index, self.x, self.pos, self.frame = (t[order] for t in (self.index, self.x, self.pos, self.frame))
+        self.index, self.x, self.pos, self.frame = (t.index_select(0, order) for t in (self.index, self.x, self.pos, self.frame))
 
     def scatter_residual(self, features, delta):
+        """features + delta on the real agents' slots, padding slots as they were (one pass)."""
         b, l, c = self.shape
-        full = torch.zeros(b * l, c, dtype=delta.dtype, device=delta.device).index_copy(0, self.index, delta)
-        return features + full.reshape(b, l, c)
+        return features.reshape(b * l, c).index_add(0, self.index, delta.to(features.dtype)).reshape(b, l, c)
 
 
 def init_flops(n: int, k: int, retraction: str) -> int:
