@@ -304,21 +304,22 @@ class _AgentEmbedding(nn.Module):
 
 
 class _Flattened:
-    """The real (unmasked) agents of a (B, L) batch as one list with frame ids."""
+    """The real (unmasked) agents of a (B, L) batch as one list with frame ids; ``order``
+    (positions, frames → permutation) lists them in another order, gathering the features
+    once (the residual still lands on each agent's own slot)."""
 
-    def __init__(self, features, positions, mask):
+    def __init__(self, features, positions, mask, order=None):
         b, l, c = features.shape
         self.shape = (b, l, c)
         self.index = mask.reshape(-1).nonzero().squeeze(1)
-        self.x = features.reshape(b * l, c).index_select(0, self.index)
         self.pos = positions.reshape(b * l, 2)[self.index].to(features.dtype)
         self.frame = torch.div(self.index, l, rounding_mode="floor")
         if not bool(torch.isfinite(self.pos).all()):
             raise ValueError("positions of real (mask=True) agents must be finite metres")
-
-    def reorder(self, order: torch.Tensor) -> None:
-        """List the agents in ``order`` (the residual still lands on each one's own slot)."""
-        self.index, self.x, self.pos, self.frame = (t.index_select(0, order) for t in (self.index, self.x, self.pos, self.frame))
+        if order is not None:
+            perm = order(self.pos, self.frame)
+            self.index, self.pos, self.frame = (t.index_select(0, perm) for t in (self.index, self.pos, self.frame))
+        self.x = features.reshape(b * l, c).index_select(0, self.index)
 
     def scatter_residual(self, features, delta):
         """features + delta on the real agents' slots, padding slots as they were (one pass)."""
@@ -370,15 +371,15 @@ class GrassmannHypergraphNet(nn.Module):
         if features.shape[-1] != c.dim:
             raise ValueError(f"features have width {features.shape[-1]}, the GHN was built for dim={c.dim}")
         rounds, k = c.routes[route]
-        agents = _Flattened(features, positions, mask)
+        # Hyperedge-grid order: a hyperedge's members, and neighbouring cells, in nearby rows.
+        order = (lambda pos, frame: spatial_order(pos, frame, c.eps_s)) if c.edges == "hyper" else None
+        agents = _Flattened(features, positions, mask, order=order)
         n_agents = agents.x.shape[0]
         tally: dict[str, int] = {}
         stats = InteractionStats(route=route, agents=n_agents)
         if n_agents == 0:
             self.last_stats = stats
             return features
-        if c.edges == "hyper":
-            agents.reorder(spatial_order(agents.pos, agents.frame, c.eps_s))
         ut, r0 = self._initial_bases(agents.x, k, tally)
         eta = self.log_eta[route].exp()
         # Eq. 3 with no hyperedge containing i leaves U_i as it is: agents without a
