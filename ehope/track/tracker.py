@@ -361,8 +361,13 @@ class HOPETracker(_Tracker):
             alt = occ.state[:2] + t.occluder_offset
             d_alt = np.linalg.norm(det.center[idx, :2] - alt, axis=-1)
             same = det.label[idx] == t.label
-            d[i] = np.minimum(d[i], d_alt)
-            valid[i] = same & (d[i] <= gate[i])
+            # A hidden object re-emerges somewhere along its occluder's silhouette (a car
+            # overtaking the bus that hid it comes out at the bus's front): the occluder-relative
+            # hypothesis gets the occluder's half length plus the object's own as extra slack.
+            slack = (max(occ.size[:2]) + max(t.size[:2])) / 2
+            alt_ok = d_alt <= gate[i] + slack
+            d[i] = np.minimum(d[i], np.maximum(d_alt - slack, 0.0))
+            valid[i] = same & ((d[i] <= gate[i]) | alt_ok)
         sizes = np.array([t.size for t in tracks])
         shape = np.abs(np.log(np.clip(sizes[:, None], 0.05, None) / np.clip(det.size[idx][None], 0.05, None))).sum(-1)
         with torch.no_grad():
@@ -371,6 +376,17 @@ class HOPETracker(_Tracker):
             sim = (codes @ recalled.T).cpu().numpy()
         cost = d / gate[:, None] + cfg.shape_weight * shape + cfg.memory_weight * (1 - sim)
         return cost, valid
+
+    def _held_positions(self, held: list[Track]) -> np.ndarray:
+        """(K, 2) where unmatched held objects may be: their own prediction and, when they
+        have one, the place kept relative to their occluder (both re-identification hypotheses)."""
+        by_id = {t.id: t for t in self.tracks}
+        xy = [t.state[:2] for t in held]
+        for t in held:
+            occ = by_id.get(t.occluder)
+            if occ is not None and t.occluder_offset is not None:
+                xy.append(occ.state[:2] + t.occluder_offset)
+        return np.array(xy, dtype=np.float64).reshape(-1, 2)
 
     def _remember_occluder(self, t: Track, observed: list[Track], ego_to_global) -> None:
         """The observed track nearer the sensor whose silhouette covers ``t`` (if any)."""
@@ -438,7 +454,7 @@ class HOPETracker(_Tracker):
             t.descriptor = j
             matched.append(t)
         taken = {j for _, j in pairs}
-        held_xy = np.array([t.state[:2] for t in held if t.id not in {m.id for m, _ in pairs}]).reshape(-1, 2)
+        held_xy = self._held_positions([t for t in held if t.id not in {m.id for m, _ in pairs}])
         for j in all_idx:
             if j in taken or det.score[j] < cfg.birth_score:
                 continue
