@@ -246,3 +246,31 @@ def test_given_noise_estimate_equals_the_computed_one():
         y = b.update(det, pose, ts, pts, noise=sensor_noise(pts))
         assert np.array_equal(x.boxes.track_id, y.boxes.track_id) and np.allclose(x.boxes.center, y.boxes.center)
         assert [r.to_dict() for r in x.rules] == [r.to_dict() for r in y.rules]
+
+
+def test_hope_reidentifies_a_car_that_overtakes_its_occluder_and_first_shows_weakly():
+    # The car hides behind a bus pacing the ego, then overtakes it (unseen) and re-emerges at
+    # the bus's front, 8 m ahead of where it hid; its first detections are weak (score 0.4,
+    # below the re-identification threshold). The weak boxes must not start a new id, and the
+    # first confident one re-identifies the held track through the occluder hypothesis.
+    hope = HOPETracker()
+    ids = []
+    rel = np.array([16.0, -7.5])
+    for t in range(100):
+        ts = 0.1 * t
+        pose = make_transform([10.0 * ts, 0.0, 0.0], yaw=0.0)
+        if 60 <= t < 76:
+            rel = rel + [0.5, 0.0]  # overtaking while hidden: +8 m relative to the bus
+        bus = Boxes([[15.0, -4.5, 1.6]], [[2.5, 12.0, 3.2]], [0.0], [CLASS_INDEX["bus"]], [[10.0, 0.0]], [0.9])
+        hidden = 20 <= t < 80
+        score = 0.4 if 80 <= t < 83 else 0.9
+        cars = Boxes.empty() if hidden else Boxes([[rel[0], rel[1], 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR],
+                                                  [[10.0, 0.0]], [score])
+        det = Boxes(np.r_[bus.center, cars.center], np.r_[bus.size, cars.size], np.r_[bus.yaw, cars.yaw],
+                    np.r_[bus.label, cars.label], np.r_[bus.velocity, cars.velocity], np.r_[bus.score, cars.score])
+        out = hope.update(det, pose, ts)
+        car = (out.boxes.label == CAR) & ~out.held
+        ids.append(int(out.boxes.track_id[car][0]) if car.any() else None)
+    assert ids[19] is not None
+    assert ids[80:83] == [None, None, None]  # weak boxes near the re-emergence point: no new id
+    assert ids[83] == ids[19] and ids[90] == ids[19]

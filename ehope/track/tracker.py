@@ -364,7 +364,7 @@ class HOPETracker(_Tracker):
             # A hidden object re-emerges somewhere along its occluder's silhouette (a car
             # overtaking the bus that hid it comes out at the bus's front): the occluder-relative
             # hypothesis gets the occluder's half length plus the object's own as extra slack.
-            slack = (max(occ.size[:2]) + max(t.size[:2])) / 2
+            slack = (max(occ.size[:2]) + max(t.size[:2])) / 2  # as in _held_positions
             alt_ok = d_alt <= gate[i] + slack
             d[i] = np.minimum(d[i], np.maximum(d_alt - slack, 0.0))
             valid[i] = same & ((d[i] <= gate[i]) | alt_ok)
@@ -377,16 +377,21 @@ class HOPETracker(_Tracker):
         cost = d / gate[:, None] + cfg.shape_weight * shape + cfg.memory_weight * (1 - sim)
         return cost, valid
 
-    def _held_positions(self, held: list[Track]) -> np.ndarray:
-        """(K, 2) where unmatched held objects may be: their own prediction and, when they
-        have one, the place kept relative to their occluder (both re-identification hypotheses)."""
+    def _held_positions(self, held: list[Track]) -> tuple[np.ndarray, np.ndarray]:
+        """Where unmatched held objects may be: (K, 2) positions and (K,) extra slack in metres.
+
+        Each held object's own prediction (no slack) and, when it has one, the place kept
+        relative to its occluder, with the occluder's and its own half length as slack (it
+        may re-emerge anywhere along the occluder) — the two re-identification hypotheses.
+        """
         by_id = {t.id: t for t in self.tracks}
-        xy = [t.state[:2] for t in held]
+        xy, slack = [t.state[:2] for t in held], [0.0] * len(held)
         for t in held:
             occ = by_id.get(t.occluder)
             if occ is not None and t.occluder_offset is not None:
                 xy.append(occ.state[:2] + t.occluder_offset)
-        return np.array(xy, dtype=np.float64).reshape(-1, 2)
+                slack.append((max(occ.size[:2]) + max(t.size[:2])) / 2)
+        return np.array(xy, dtype=np.float64).reshape(-1, 2), np.array(slack)
 
     def _remember_occluder(self, t: Track, observed: list[Track], ego_to_global) -> None:
         """The observed track nearer the sensor whose silhouette covers ``t`` (if any)."""
@@ -454,12 +459,12 @@ class HOPETracker(_Tracker):
             t.descriptor = j
             matched.append(t)
         taken = {j for _, j in pairs}
-        held_xy = self._held_positions([t for t in held if t.id not in {m.id for m, _ in pairs}])
+        held_xy, held_slack = self._held_positions([t for t in held if t.id not in {m.id for m, _ in pairs}])
         for j in all_idx:
             if j in taken or det.score[j] < cfg.birth_score:
                 continue
             if det.score[j] < cfg.reid_min_score and len(held_xy) and \
-                    np.min(np.hypot(*(held_xy - det.center[j, :2]).T)) < 2 * _DIST[det.label[j]]:
+                    np.min(np.hypot(*(held_xy - det.center[j, :2]).T) - held_slack) < 2 * _DIST[det.label[j]]:
                 continue  # a weak detection where a held object may be reappearing: wait, do not start a new id
             t = self._birth(det, j, now)
             t.descriptor = j
