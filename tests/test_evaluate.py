@@ -220,3 +220,17 @@ def test_reproduce_eval_scenes_keep_every_kth_and_all_event_scenes(world):
     events = {o.scene_name for o in load_side_table(world[0]).events(5.0)} & set(names)
     assert set(picked) == {n for k, n in enumerate(names) if k % 2 == 0} | events
     assert list(picked) == [n for n in names if n in set(picked)]  # split order kept
+
+
+def test_bench_routing_compares_adaptive_and_deep_per_family(world, checkpoint, tmp_path, capsys):
+    out = tmp_path / "routing.json"
+    rc = main(["bench", "routing", "--checkpoint", str(checkpoint), "--dataroot", str(world[1]), "--frames", "3",
+               "--warmup", "1", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    fams = res["families"]
+    assert fams and sum(f["frames"] for f in fams.values()) == 3
+    for f in fams.values():
+        assert f["adaptive_ms"] > 0 and f["deep_ms"] > 0 and f["deep_gflops"] >= f["adaptive_gflops"] > 0
+    assert "latency cut" in capsys.readouterr().out
+    assert main(["bench", "routing", "--checkpoint", str(checkpoint), "--dataroot", str(world[1]), "--out", str(out)]) == 2

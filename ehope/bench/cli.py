@@ -12,6 +12,7 @@ BENCHMARKS: list[tuple[str, str, str]] = [
     ("scaling", "ehope.bench.scaling", "agent-interaction latency vs L: GHN per route vs equal-depth Transformer (Figure 3), CSV + PNG"),
     ("sim", "ehope.bench.sim", "embedded-world generation: frames/s, MB per 1000 frames, projected long-tail suite time"),
     ("lid", "ehope.bench.lid", "LID monitor ms per frame (xyz, pillar_rp, stem) vs scikit-dimension TwoNN"),
+    ("routing", "ehope.bench.routing", "adaptive LID routing vs static deep: latency and GFLOPs per scene family, interleaved per frame"),
     ("memory", "ehope.bench.memory", "episodic memory + tracker ms per frame at L = 64 / 384; RSS over a 10,000-frame stream"),
 ]
 
