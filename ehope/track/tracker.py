@@ -113,6 +113,10 @@ class TrackerConfig:
     shape_weight: float = 0.5
     memory_weight: float = 0.5
     free_space_frames: int = 3  # frames of visible free space that end a held track
+    # The free-space test looks through the central part of the predicted box only (this share
+    # of its length and width): a held prediction a little off must not read as "gone" from
+    # rays that pass beside the hidden object.
+    free_space_core: float = 0.5
     sensor_xyz: tuple[float, float, float] = (0.94, 0.0, 1.84)  # LiDAR in the ego frame
     code_dim: int = 32
 
@@ -426,7 +430,8 @@ class HOPETracker(_Tracker):
         for i, t in enumerate(tracks):
             c = inv[:3, :3] @ np.r_[t.state[:2], t.z] + inv[:3, 3]
             yaw = t.yaw + np.arctan2(inv[1, 0], inv[0, 0])
-            corners = box_corners_bev(c, t.size, yaw)[0] - (sx, sy)
+            core = t.size * np.array([self.config.free_space_core, self.config.free_space_core, 1.0])
+            corners = box_corners_bev(c, core, yaw)[0] - (sx, sy)
             c_az = np.arctan2(c[1] - sy, c[0] - sx)
             rel_az = wrap_angle(np.arctan2(corners[:, 1], corners[:, 0]) - c_az)
             r_corner = np.hypot(corners[:, 0], corners[:, 1])
