@@ -1,4 +1,3 @@
-# The config ehope_tiny.safetensors was trained with (copied from ehope_tiny.json).
 name: ehope_tiny
 pillars:
   point_range:
@@ -93,3 +92,4 @@ loss:
   - 0.2
   agent_class: 1.0
   agent_box: 0.25
+  min_points: 1
