@@ -262,9 +262,9 @@ def make_tables(results: dict[str, dict], command: str, quick: bool, machine: st
         frames = lambda key: any_row.get(key, {}).get("frames", "?")
         head += [f"Schedule per row: {sc['steps']} steps × {sc['batch_size']} frames (clips of {sc['clip_length']}, "
                  f"{sc['clip_stride']} frames apart), peak lr {sc['lr']}, soft-routing warm-up {sc['router_warmup']}; "
-                 f"{start}. Evaluated on {frames('val')} `synth_val` frames (every {sc['val_every']}. scene) and "
-                 f"{frames('longtail')} long-tail frames (every {sc['longtail_every']}. scene plus every scene with an "
-                 "occlusion event).", ""]
+                 f"{start}. Evaluated on {frames('val')} `synth_val` frames (one scene in {sc['val_every']}) and "
+                 f"{frames('longtail')} long-tail frames (one scene in {sc['longtail_every']}, plus every scene with "
+                 "an occlusion event; see results/README.md).", ""]
     if quick:
         head.insert(0, "**Quick smoke run (`--quick`): a tiny world and 4 training steps. These numbers "
                        "only show the pipeline runs; they say nothing about the method.**\n")
