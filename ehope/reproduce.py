@@ -334,7 +334,7 @@ def _claims(results: dict[str, dict]) -> list[str]:
                              f"claim ≥ 30%: {'met' if lat is not None and lat >= 0.30 else 'NOT met'}); shallow share "
                              f"{_pct(fa['route_share']['shallow'])}% (paper: 61% of highway frames).")
             elif fa is None:
-                lines.append(f"- `{split}`: no highway frames with a side table, highway claim not checked.")
+                lines.append(f"- `{split}`: no highway frames among the evaluated scenes (or no side table), highway claim not checked there.")
         dm = 100 * (a["val"]["map"] - s["val"]["map"])
         lines.append(f"- mAP adaptive − static on `synth_val`: {dm:+.1f} points (claim: within 0.5): "
                      f"{'met' if abs(dm) <= 0.5 or dm > 0 else 'NOT met'}.")
