@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ehope.errors import ConfigError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
 
 
@@ -43,11 +44,9 @@ def run(args: argparse.Namespace) -> int:
     out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
     torch.set_num_threads(args.threads)
     adaptive, config, _ = load_model(args.checkpoint)
-    deep, _, _ = load_model(args.checkpoint)
     if config.routing.mode != "lid":
-        from ehope.errors import ConfigError
-
         raise ConfigError(f"bench routing: {args.checkpoint} does not route by LID (mode {config.routing.mode!r})")
+    deep, _, _ = load_model(args.checkpoint)
     adaptive.eval()
     deep.eval()
     frames = NuScenesFrames(args.dataroot, split=args.split, with_annotations=False)

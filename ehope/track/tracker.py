@@ -359,19 +359,13 @@ class HOPETracker(_Tracker):
         # behind a bus that keeps pace). Re-identification accepts either hypothesis.
         by_id = {t.id: t for t in self.tracks}
         for i, t in enumerate(tracks):
-            occ = by_id.get(t.occluder)
-            if occ is None or t.occluder_offset is None:
+            place = self._occluder_place(t, by_id)
+            if place is None:
                 continue
-            alt = occ.state[:2] + t.occluder_offset
+            alt, slack = place
             d_alt = np.linalg.norm(det.center[idx, :2] - alt, axis=-1)
-            same = det.label[idx] == t.label
-            # A hidden object re-emerges somewhere along its occluder's silhouette (a car
-            # overtaking the bus that hid it comes out at the bus's front): the occluder-relative
-            # hypothesis gets the occluder's half length plus the object's own as extra slack.
-            slack = (max(occ.size[:2]) + max(t.size[:2])) / 2  # as in _held_positions
-            alt_ok = d_alt <= gate[i] + slack
             d[i] = np.minimum(d[i], np.maximum(d_alt - slack, 0.0))
-            valid[i] = same & ((d[i] <= gate[i]) | alt_ok)
+            valid[i] = (det.label[idx] == t.label) & (d[i] <= gate[i])
         sizes = np.array([t.size for t in tracks])
         shape = np.abs(np.log(np.clip(sizes[:, None], 0.05, None) / np.clip(det.size[idx][None], 0.05, None))).sum(-1)
         with torch.no_grad():
@@ -390,12 +384,23 @@ class HOPETracker(_Tracker):
         """
         by_id = {t.id: t for t in self.tracks}
         xy, slack = [t.state[:2] for t in held], [0.0] * len(held)
-        for t in held:
-            occ = by_id.get(t.occluder)
-            if occ is not None and t.occluder_offset is not None:
-                xy.append(occ.state[:2] + t.occluder_offset)
-                slack.append((max(occ.size[:2]) + max(t.size[:2])) / 2)
+        for place in filter(None, (self._occluder_place(t, by_id) for t in held)):
+            xy.append(place[0])
+            slack.append(place[1])
         return np.array(xy, dtype=np.float64).reshape(-1, 2), np.array(slack)
+
+    @staticmethod
+    def _occluder_place(t: Track, by_id: dict[int, Track]) -> tuple[np.ndarray, float] | None:
+        """The occluder hypothesis of held track ``t``: (global xy, slack m), or None without one.
+
+        The object kept its place relative to what hid it, give or take the occluder's and its
+        own half length: it may re-emerge anywhere along the occluder's silhouette (a car
+        overtaking the bus that hid it comes out at the bus's front).
+        """
+        occ = by_id.get(t.occluder)
+        if occ is None or t.occluder_offset is None:
+            return None
+        return occ.state[:2] + t.occluder_offset, (max(occ.size[:2]) + max(t.size[:2])) / 2
 
     def _remember_occluder(self, t: Track, observed: list[Track], ego_to_global) -> None:
         """The observed track nearer the sensor whose silhouette covers ``t`` (if any)."""
