@@ -251,8 +251,8 @@ def test_given_noise_estimate_equals_the_computed_one():
 def test_hope_reidentifies_a_car_that_overtakes_its_occluder_and_first_shows_weakly():
     # The car hides behind a bus pacing the ego, then overtakes it (unseen) and re-emerges at
     # the bus's front, 8 m ahead of where it hid; its first detections are weak (score 0.4,
-    # below the re-identification threshold). The weak boxes must not start a new id, and the
-    # first confident one re-identifies the held track through the occluder hypothesis.
+    # below the threshold for re-identification from afar). They lie where the occluder
+    # hypothesis allows (along the bus), so they re-identify the held track: no new id.
     hope = HOPETracker()
     ids = []
     rel = np.array([16.0, -7.5])
@@ -272,5 +272,122 @@ def test_hope_reidentifies_a_car_that_overtakes_its_occluder_and_first_shows_wea
         car = (out.boxes.label == CAR) & ~out.held
         ids.append(int(out.boxes.track_id[car][0]) if car.any() else None)
     assert ids[19] is not None
-    assert ids[80:83] == [None, None, None]  # weak boxes near the re-emergence point: no new id
+    assert ids[80:83] == [ids[19]] * 3  # weak, but where the held car may re-emerge
     assert ids[83] == ids[19] and ids[90] == ids[19]
+
+
+def _parked_car_run(config=None, weak_reappearance=True):
+    """A parked car at (20, 0), seen 1 s, then partly hidden for 0.5 s while its boxes slide
+    sideways (0.4 m per frame: the filter learns a spurious 4 m/s), hidden 6 s, then seen
+    again where it always was — first weakly (score 0.4). Returns the car's id per frame."""
+    from ehope.track import TrackerConfig
+
+    hope = HOPETracker(TrackerConfig(**(config or {})))
+    ids = []
+    for t in range(100):
+        if t < 10:
+            det = Boxes([[20.0, 0.0, 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR], [[0.0, 0.0]], [0.8])
+        elif t < 15:
+            det = Boxes([[20.0, 0.4 * (t - 9), 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR], [[0.0, 0.0]], [0.4])
+        elif t < 75:
+            det = Boxes.empty()
+        else:
+            score = 0.4 if (weak_reappearance and t < 78) else 0.8
+            det = Boxes([[20.0, 0.0, 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR], [[0.0, 0.0]], [score])
+        out = hope.update(det, np.eye(4), 0.1 * t)
+        seen = (out.boxes.label == CAR) & ~out.held
+        ids.append(int(out.boxes.track_id[seen][0]) if seen.any() else None)
+    return ids
+
+
+@pytest.mark.parametrize("weak", [True, False])
+def test_hope_rest_hypothesis_keeps_a_parked_car_whose_last_boxes_slid(weak):
+    ids = _parked_car_run(weak_reappearance=weak)
+    assert ids[9] is not None and ids[75] == ids[9] and ids[90] == ids[9]
+    # Without the rest hypothesis the drifting prediction is 24 m off: a new id.
+    ids = _parked_car_run({"rest_window": 0.0}, weak_reappearance=weak)
+    assert ids[90] is not None and ids[90] != ids[9]
+
+
+def test_weak_detection_away_from_every_hypothesis_does_not_revive():
+    """A weak box 3 m from the parked car's place (beyond 0.25 × the 4 m car gate) is not it;
+    a confident one there is (the growing gate admits it)."""
+    from ehope.track import TrackerConfig
+
+    for score, revived in ((0.4, False), (0.8, True)):
+        hope = HOPETracker(TrackerConfig())
+        for t in range(60):
+            if t < 10:
+                det = Boxes([[20.0, 0.0, 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR], [[0.0, 0.0]], [0.8])
+            elif t < 59:
+                det = Boxes.empty()
+            else:
+                det = Boxes([[20.0, 3.0, 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR], [[0.0, 0.0]], [score])
+            out = hope.update(det, np.eye(4), 0.1 * t)
+        first = 0  # the parked car's id
+        row = list(out.boxes.track_id).index(first)
+        assert bool(out.held[row]) is (not revived)
+
+
+def test_detection_inside_an_observed_object_does_not_revive_a_held_track():
+    """A car box centred inside the bus observed this frame is a part or a duplicate of the bus,
+    not the hidden car re-emerging, however confident."""
+    bus = ([15.0, 2.0, 1.6], [2.9, 12.0, 3.2])
+    hope = HOPETracker()
+    for t in range(31):
+        centers, sizes, labels = [bus[0]], [bus[1]], [CLASS_INDEX["bus"]]
+        if t < 10:
+            centers.append([15.0, 5.0, 0.8])
+        elif t == 30:
+            centers.append([15.0, 3.0, 0.8])  # inside the bus's box, 2 m from the held car
+        if len(centers) == 2:
+            sizes.append([1.9, 4.5, 1.6])
+            labels.append(CAR)
+        k = len(centers)
+        det = Boxes(centers, sizes, np.zeros(k), labels, np.zeros((k, 2)), np.full(k, 0.9))
+        out = hope.update(det, np.eye(4), 0.1 * t)
+        if t == 9:
+            car_id = int(out.boxes.track_id[out.boxes.label == CAR][0])
+    row = list(out.boxes.track_id).index(car_id)
+    assert out.held[row] and np.allclose(out.boxes.center[row, :2], [15.0, 5.0], atol=0.3)
+
+
+def test_free_space_through_the_prediction_falls_back_to_the_rest_place():
+    """The spurious velocity carries the held prediction out of the truck's shadow, where rays
+    reach the wall behind: that refutes the prediction, not the car. The track moves to where
+    the car was seen best (still in shadow) and lives on; once the truck has gone and rays pass
+    through that place too, it ends."""
+    from ehope.track import TrackerConfig
+
+    wall = wall_behind(40.0, -25.0, 25.0)
+    truck_c, truck_size = np.array([10.0, 0.0, 1.6]), np.array([2.6, 7.5, 3.2])
+
+    def run(config):
+        hope = HOPETracker(TrackerConfig(**config))
+        life = []
+        for t in range(90):
+            truck_here = 15 <= t < 60
+            car_seen = t < 15
+            pts = [wall[~shadowed(wall, [20.0, 0.0], 1.2 if car_seen else 0.0)]]
+            if truck_here:
+                pts = [pts[0][~shadowed(pts[0], truck_c, 3.75)], box_surface(truck_c, truck_size)]
+            if car_seen:
+                pts.append(box_surface([20.0, 0.0, 0.8], [1.9, 4.5, 1.6]))
+            centers, sizes, labels, scores = [], [], [], []
+            if car_seen:
+                centers.append([20.0, 0.0 if t < 10 else 0.4 * (t - 9), 0.8])
+                sizes.append([1.9, 4.5, 1.6]); labels.append(CAR); scores.append(0.8 if t < 10 else 0.4)
+            if truck_here:
+                centers.append(list(truck_c)); sizes.append(list(truck_size)); labels.append(CLASS_INDEX["truck"])
+                scores.append(0.9)
+            k = len(centers)
+            det = Boxes(centers, sizes, np.zeros(k), labels, np.zeros((k, 2)), scores) if k else Boxes.empty()
+            out = hope.update(det, np.eye(4), 0.1 * t, with_intensity(np.concatenate(pts)))
+            row = np.flatnonzero(out.boxes.track_id == 0)
+            life.append(None if not len(row) else out.boxes.center[row[0], :2].copy())
+        return life
+
+    life = run({})
+    assert life[50] is not None and np.hypot(*life[50]) - 20.0 < 1.0 and abs(life[50][1]) < 1.0
+    assert life[85] is None  # truck gone, rays through the rest place: the car has gone
+    assert run({"rest_window": 0.0})[50] is None  # no rest hypothesis: the free space ends it

@@ -17,14 +17,21 @@ Three trackers share one interface and one motion model so the comparison is fai
     object may be hidden. If rays pass *through* its predicted box to hit things behind
     it (visible free space) for a few frames, the object is gone and the track ends. A
     larger max age alone cannot tell "hidden" from "gone"; this test can;
-  - when a track is lost, the observed track in front of it (its occluder) is noted;
-    re-identification also tries "it kept its place relative to the occluder" (a car
-    behind a bus that keeps pace with the ego), besides the constant-velocity prediction;
-  - held tracks are re-identified in a second association stage whose gate grows with
-    the time held (the motion prediction gets less certain) and whose cost adds a shape
-    term and an *LTM recall* term: a Titans :class:`NeuralMemory` is written, through the
-    Eq. 4 gate, with the association "what the object looks like (class, size) → its
-    track code", and a new detection queries it. A detection that recalls the held
+  - a held track carries up to three motion hypotheses (``HOPETracker._hypotheses``): its
+    constant-velocity prediction; the *rest* place, where it was seen best in its last 2 s
+    (a parked car whose last, partly hidden boxes slid toward the occluder leaves the filter
+    a spurious velocity); and "it kept its place relative to its occluder", the observed
+    track in front of it when it was lost (a car behind a bus that keeps pace with the ego).
+    Visible free space through the predicted box refutes the prediction, not the object: the
+    track falls back to its rest place, and ends only when free space is seen there too;
+  - held tracks are re-identified in a second association stage against all hypotheses.
+    Confident detections may match within a gate that grows with the time held; weak ones
+    (birth_score ≤ score < reid_min_score, typical of an object re-emerging half hidden)
+    only where a hypothesis places the object; detections centred inside an object observed
+    this frame never (solid objects do not overlap: they are parts or duplicates of it).
+    The cost adds a shape term and an *LTM recall* term: a Titans :class:`NeuralMemory` is
+    written, through the Eq. 4 gate, with the association "what the object looks like
+    (class, size) → its track code", and a new detection queries it. A detection that recalls the held
     track's code is a better match than one that merely lands nearby;
   - a :class:`RuleMonitor` with memory keeps the work-zone rules.
 
@@ -117,6 +124,15 @@ class TrackerConfig:
     # of its length and width): a held prediction a little off must not read as "gone" from
     # rays that pass beside the hidden object.
     free_space_core: float = 0.5
+    # Rest hypothesis: a held object may simply have stayed where it was seen best (a parked
+    # car whose last, partly hidden detections slid toward the occluder and left the filter a
+    # spurious velocity). The best view is the highest-scoring observation in this window.
+    rest_window: float = 2.0  # seconds (0: no rest hypothesis)
+    # Weak detections (birth_score ≤ score < reid_min_score) may revive a held track only
+    # where one of its hypotheses places it: within this share of the class distance of a
+    # predicted point, or inside the occluder hypothesis's slack (a car re-emerging from behind
+    # a bus is only partly visible, hence weak). The growing gate is for confident detections.
+    weak_reid_gate: float = 0.25
     sensor_xyz: tuple[float, float, float] = (0.94, 0.0, 1.84)  # LiDAR in the ego frame
     code_dim: int = 32
 
@@ -138,6 +154,8 @@ class Track:
     descriptor: np.ndarray | None = None
     occluder: int = -1  # id of the track that hid this one when it was lost (HOPE)
     occluder_offset: np.ndarray | None = None  # global offset from that occluder at that moment
+    views: list = field(default_factory=list)  # recent (time, xy, score) observations (HOPE)
+    rest_xy: np.ndarray | None = None  # rest hypothesis while held: where it was seen best (HOPE)
 
 
 class _Tracker:
@@ -187,6 +205,14 @@ class _Tracker:
         t.held = False
         t.free_frames = 0
         t.occluder, t.occluder_offset = -1, None
+        t.rest_xy = None
+        self._note_view(t, det, j, now)
+
+    def _note_view(self, t: Track, det: Boxes, j: int, now: float) -> None:
+        """Keep the observations of the last ``rest_window`` seconds (bounded per track)."""
+        t.views.append((now, det.center[j, :2].copy(), float(det.score[j])))
+        while t.views and now - t.views[0][0] > self.config.rest_window + 1e-6:
+            t.views.pop(0)
 
     def _birth(self, det: Boxes, j: int, now: float) -> Track:
         vel = det.velocity[j]
@@ -197,6 +223,7 @@ class _Tracker:
                   float(det.yaw[j]), float(det.score[j]), last_seen=now)
         self.next_id += 1
         self.tracks.append(t)
+        self._note_view(t, det, j, now)
         return t
 
     def _hungarian(self, tracks: list[Track], det: Boxes, det_idx: np.ndarray, cost_fn) -> list[tuple[int, int]]:
@@ -350,22 +377,26 @@ class HOPETracker(_Tracker):
         return self.codes[track_id]
 
     def _reid_cost(self, tracks, det, idx, now):
+        """Cost and validity of re-identifying held ``tracks`` with detections ``idx``.
+
+        Distance is to the nearest of the track's motion hypotheses (``_hypotheses``), less its
+        slack; the gate grows with the time held for confident detections, and stays the class
+        distance (× ``weak_reid_gate``) for weak ones. Shape and LTM recall terms as above."""
         cfg = self.config
         t_held = np.array([now - t.last_seen for t in tracks])
         labels = np.array([t.label for t in tracks])
         gate = np.minimum(_DIST[labels] + cfg.gate_growth * t_held, np.maximum(cfg.gate_max, _DIST[labels]))
-        d, valid = self._distance_cost(tracks, det, idx, gate)
-        # Second motion hypothesis: the object kept its place relative to what hid it (a car
-        # behind a bus that keeps pace). Re-identification accepts either hypothesis.
         by_id = {t.id: t for t in self.tracks}
+        centers = det.center[idx, :2]
+        d = np.full((len(tracks), len(idx)), np.inf)
         for i, t in enumerate(tracks):
-            place = self._occluder_place(t, by_id)
-            if place is None:
-                continue
-            alt, slack = place
-            d_alt = np.linalg.norm(det.center[idx, :2] - alt, axis=-1)
-            d[i] = np.minimum(d[i], np.maximum(d_alt - slack, 0.0))
-            valid[i] = (det.label[idx] == t.label) & (d[i] <= gate[i])
+            for xy, slack in self._hypotheses(t, by_id):
+                d[i] = np.minimum(d[i], np.maximum(np.linalg.norm(centers - xy, axis=-1) - slack, 0.0))
+        weak = det.score[idx] < cfg.reid_min_score
+        same = labels[:, None] == det.label[idx][None]
+        strong_ok = ~weak[None] & (d <= gate[:, None])
+        weak_ok = weak[None] & (d <= cfg.weak_reid_gate * _DIST[labels][:, None])
+        valid = same & (strong_ok | weak_ok)
         sizes = np.array([t.size for t in tracks])
         shape = np.abs(np.log(np.clip(sizes[:, None], 0.05, None) / np.clip(det.size[idx][None], 0.05, None))).sum(-1)
         with torch.no_grad():
@@ -376,31 +407,38 @@ class HOPETracker(_Tracker):
         return cost, valid
 
     def _held_positions(self, held: list[Track]) -> tuple[np.ndarray, np.ndarray]:
-        """Where unmatched held objects may be: (K, 2) positions and (K,) extra slack in metres.
-
-        Each held object's own prediction (no slack) and, when it has one, the place kept
-        relative to its occluder, with the occluder's and its own half length as slack (it
-        may re-emerge anywhere along the occluder) — the two re-identification hypotheses.
-        """
+        """Where unmatched held objects may be: (K, 2) positions and (K,) slack in metres —
+        every hypothesis of every held track (``_hypotheses``)."""
         by_id = {t.id: t for t in self.tracks}
-        xy, slack = [t.state[:2] for t in held], [0.0] * len(held)
-        for place in filter(None, (self._occluder_place(t, by_id) for t in held)):
-            xy.append(place[0])
-            slack.append(place[1])
-        return np.array(xy, dtype=np.float64).reshape(-1, 2), np.array(slack)
+        places = [h for t in held for h in self._hypotheses(t, by_id)]
+        return (np.array([xy for xy, _ in places], dtype=np.float64).reshape(-1, 2),
+                np.array([slack for _, slack in places], dtype=np.float64))
 
-    @staticmethod
-    def _occluder_place(t: Track, by_id: dict[int, Track]) -> tuple[np.ndarray, float] | None:
-        """The occluder hypothesis of held track ``t``: (global xy, slack m), or None without one.
+    def _hypotheses(self, t: Track, by_id: dict[int, Track]) -> list[tuple[np.ndarray, float]]:
+        """Where held track ``t`` may be: [(global xy, slack m)].
 
-        The object kept its place relative to what hid it, give or take the occluder's and its
-        own half length: it may re-emerge anywhere along the occluder's silhouette (a car
-        overtaking the bus that hid it comes out at the bus's front).
+        * its constant-velocity prediction (no slack);
+        * the rest hypothesis: it stayed where it was seen best (``rest_xy``, no slack), until
+          visible free space there refutes it;
+        * the occluder hypothesis: it kept its place relative to what hid it, give or take the
+          occluder's and its own half length — it may re-emerge anywhere along the occluder's
+          silhouette (a car overtaking the bus that hid it comes out at the bus's front).
         """
+        out = [(t.state[:2], 0.0)]
+        if t.rest_xy is not None:
+            out.append((t.rest_xy, 0.0))
         occ = by_id.get(t.occluder)
-        if occ is None or t.occluder_offset is None:
-            return None
-        return occ.state[:2] + t.occluder_offset, (max(occ.size[:2]) + max(t.size[:2])) / 2
+        if occ is not None and t.occluder_offset is not None:
+            out.append((occ.state[:2] + t.occluder_offset, (max(occ.size[:2]) + max(t.size[:2])) / 2))
+        return out
+
+    def _start_hold(self, t: Track, observed: list[Track], ego_to_global) -> None:
+        """A confirmed track just lost its detection: note its occluder and its best view."""
+        self._remember_occluder(t, observed, ego_to_global)
+        t.rest_xy = None
+        recent = [v for v in t.views if t.last_seen - v[0] <= self.config.rest_window + 1e-6]
+        if recent and self.config.rest_window > 0:
+            t.rest_xy = max(recent, key=lambda v: v[2])[1].copy()
 
     def _remember_occluder(self, t: Track, observed: list[Track], ego_to_global) -> None:
         """The observed track nearer the sensor whose silhouette covers ``t`` (if any)."""
@@ -458,9 +496,17 @@ class HOPETracker(_Tracker):
         # Stage 1: tracks observed recently, standard gate.
         pairs = self._hungarian(active, det, all_idx, lambda tr, idx: self._distance_cost(tr, det, idx))
         taken = {j for _, j in pairs}
-        # Only confident detections may revive a held track: a stray false positive inside
-        # the (growing) gate would otherwise capture it and throw its motion state off.
-        rest = np.array([j for j in all_idx if j not in taken and det.score[j] >= cfg.reid_min_score], int)
+        # Only confident detections may revive a held track from afar: a stray false positive
+        # inside the (growing) gate would otherwise capture it and throw its motion state off.
+        # Weak ones (≥ birth_score) only right at one of its hypotheses (``_reid_cost``).
+        rest = np.array([j for j in all_idx if j not in taken and det.score[j] >= cfg.birth_score], int)
+        # A detection centred inside the box of an object observed this frame is a part or a
+        # duplicate of it (solid objects do not overlap), not a hidden object re-emerging.
+        if len(rest) and pairs:
+            own = np.array([j for _, j in pairs])
+            probe = np.c_[det.center[rest, :2], np.zeros(len(rest))]
+            centred = np.c_[det.center[own, :2], np.zeros(len(own))]
+            rest = rest[~points_in_boxes(probe, centred, det.size[own], det.yaw[own]).any(axis=1)]
         # Stage 2: re-identify held tracks with the memory-aided cost and a growing gate.
         pairs += self._hungarian(held, det, rest, lambda tr, idx: self._reid_cost(tr, det, idx, now))
         matched = []
@@ -505,9 +551,15 @@ class HOPETracker(_Tracker):
                     survivors.append(t)
                 continue
             if not t.held:
-                self._remember_occluder(t, matched, ego_to_global)
+                self._start_hold(t, matched, ego_to_global)
             t.held = True
             t.free_frames = t.free_frames + 1 if empty_of.get(t.id, False) else 0
+            if t.free_frames >= cfg.free_space_frames and t.rest_xy is not None:
+                # Rays pass through the predicted box: that motion hypothesis is refuted, not
+                # the object. Fall back to the rest hypothesis (it is tested there next).
+                t.state = np.r_[t.rest_xy, 0.0, 0.0]
+                t.cov = np.diag([cfg.meas_std ** 2] * 2 + [cfg.init_vel_std ** 2] * 2)
+                t.rest_xy, t.free_frames = None, 0
             far = np.hypot(*(t.state[:2] - ego_xy)) > cfg.hold_range
             if missing <= cfg.max_hold and t.free_frames < cfg.free_space_frames and not far:
                 survivors.append(t)
