@@ -39,3 +39,31 @@ def test_tracking_classes_are_the_devkit_seven():
     from nuscenes.eval.common.config import config_factory
 
     assert set(TRACKING_CLASSES) == set(config_factory("tracking_nips_2019").tracking_names)
+
+
+def test_amota_on_a_scene_subset_scores_only_those_scenes(tiny_longtail, tmp_path):
+    """Perfect tracks of one scene: AMOTA near 1 on that scene; over the whole split the
+    untracked scenes' objects are misses. (``ehope track --scenes … --amota``.)"""
+    import json
+
+    import pytest
+
+    pytest.importorskip("motmetrics")
+    from ehope.data import NuScenesFrames
+    from ehope.eval.tracking import evaluate_tracking, tracking_results_json
+    from ehope.track import TrackedFrame
+
+    frames = NuScenesFrames(tiny_longtail, split="longtail", with_annotations=True)
+    first = frames.scene_names()[0]
+    tracks = {}
+    for i in frames.frames_of_scene(first):
+        f = frames[i]
+        seen = f.boxes.subset(f.boxes.num_points > 0)
+        seen.score = np.ones(len(seen))
+        tracks[f.sample_token] = TrackedFrame(seen, np.zeros(len(seen), bool))
+    path = tmp_path / "tracks.json"
+    path.write_text(json.dumps(tracking_results_json(frames.nusc, frames.sample_tokens(), tracks)))
+    subset = evaluate_tracking(tiny_longtail, "v1.0-ehope", "longtail", path, tmp_path / "sub", scenes=[first])
+    whole = evaluate_tracking(tiny_longtail, "v1.0-ehope", "longtail", path, tmp_path / "all")
+    assert subset["amota"] > 0.9 and subset["ids"] == 0
+    assert whole["recall"] < subset["recall"] - 0.2

@@ -178,8 +178,13 @@ def tracking_results_json(nusc, sample_tokens: list[str], tracks: dict) -> dict:
                      "use_external": False}, "results": results}
 
 
-def evaluate_tracking(dataroot, version: str, split: str, result_path, out_dir, verbose: bool = False) -> dict:
-    """AMOTA / AMOTP with the devkit's TrackingEval. Raises DataError if motmetrics is missing."""
+def evaluate_tracking(dataroot, version: str, split: str, result_path, out_dir, verbose: bool = False,
+                      scenes: list[str] | None = None) -> dict:
+    """AMOTA / AMOTP with the devkit's TrackingEval. Raises DataError if motmetrics is missing.
+
+    ``scenes``: score only these scenes of the split. The devkit loads the whole split; its
+    ground-truth and predicted tracks (kept per scene) are then cut to these scenes before its
+    own metrics run, so the tracks of scenes that were not tracked do not count as misses."""
     try:
         import motmetrics  # noqa: F401
         import pandas  # noqa: F401
@@ -191,6 +196,14 @@ def evaluate_tracking(dataroot, version: str, split: str, result_path, out_dir, 
 
     cfg = config_factory("tracking_nips_2019")
     ev = TrackingEval(cfg, str(result_path), split, str(out_dir), version, str(dataroot), verbose=verbose)
+    if scenes:
+        with open(Path(dataroot) / version / "scene.json") as f:
+            token_of = {row["name"]: row["token"] for row in json.load(f)}
+        keep = {token_of[name] for name in scenes if name in token_of}
+        if len(keep) != len(set(scenes)):
+            raise DataError(f"AMOTA: scenes not in {dataroot}: {sorted(set(scenes) - set(token_of))}")
+        ev.tracks_gt = {t: v for t, v in ev.tracks_gt.items() if t in keep}
+        ev.tracks_pred = {t: v for t, v in ev.tracks_pred.items() if t in keep}
     metrics, _ = ev.evaluate()
     summary = metrics.serialize()
     return {"amota": float(summary["amota"]), "amotp": float(summary["amotp"]), "mota": float(summary["mota"]),
@@ -249,7 +262,8 @@ def run(args: argparse.Namespace) -> int:
             try:
                 res_path = out / f"tracking_results_{kind}.json"
                 atomic_write_json(res_path, tracking_results_json(frames.nusc, frames.sample_tokens(), tracks))
-                amota = evaluate_tracking(args.dataroot, args.version, args.split, res_path, out / f"devkit_{kind}")
+                amota = evaluate_tracking(args.dataroot, args.version, args.split, res_path, out / f"devkit_{kind}",
+                                          scenes=scenes)
                 summary[kind]["devkit"] = amota
                 print(f"{'':7s} AMOTA {amota['amota']:.3f}  AMOTP {amota['amotp']:.3f}  IDS {amota['ids']}")
             except DataError as err:
