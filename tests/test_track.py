@@ -391,3 +391,17 @@ def test_free_space_through_the_prediction_falls_back_to_the_rest_place():
     assert life[50] is not None and np.hypot(*life[50]) - 20.0 < 1.0 and abs(life[50][1]) < 1.0
     assert life[85] is None  # truck gone, rays through the rest place: the car has gone
     assert run({"rest_window": 0.0})[50] is None  # no rest hypothesis: the free space ends it
+
+
+def test_held_track_score_halves_every_half_life():
+    """Reported while hidden, at the last score halved per ``held_score_half_life`` seconds held
+    (score-ranked metrics then rank the predictions after the observations)."""
+    from ehope.track import TrackerConfig
+
+    hope = HOPETracker(TrackerConfig(held_score_half_life=1.0))
+    for t in range(31):
+        det = Boxes([[20.0, 0.0, 0.8]], [[1.9, 4.5, 1.6]], [0.0], [CAR], [[0.0, 0.0]], [0.8]) if t < 10 else Boxes.empty()
+        out = hope.update(det, np.eye(4), 0.1 * t)
+        if t == 9:
+            assert out.boxes.score[0] == pytest.approx(0.8) and not out.held[0]
+    assert out.held[0] and out.boxes.score[0] == pytest.approx(0.8 * 0.5 ** 2.1)

@@ -111,6 +111,7 @@ class TrackerConfig:
     confirm_hits: int = 3  # matches before a track counts as confirmed
     max_age: float = 0.3  # seconds an unmatched track survives (baselines; tentative HOPE tracks)
     report_unmatched: bool = False
+    held_score_half_life: float = 1.0  # seconds: the reported score of a held track halves this often
     # HOPE object permanence
     max_hold: float = 20.0  # seconds a confirmed track may be held
     hold_range: float = 70.0  # metres: beyond this from the ego, held tracks end
@@ -266,10 +267,18 @@ class _Tracker:
         glob = Boxes(
             np.array([[t.state[0], t.state[1], t.z] for t in tr]), np.array([t.size for t in tr]),
             np.array([t.yaw for t in tr]), np.array([t.label for t in tr]), np.array([t.state[2:] for t in tr]),
-            np.array([t.score for t in tr]), np.array([t.id for t in tr]),
+            np.array([self._reported_score(t, held, timestamp) for t, held in reported]), np.array([t.id for t in tr]),
         )
         return TrackedFrame(glob.transformed(invert_transform(ego_to_global)), np.array([h for _, h in reported], bool),
                             rules, timestamp)
+
+    def _reported_score(self, t: Track, held: bool, now: float) -> float:
+        """The last detection's score; for a held (unobserved) track halved every
+        ``held_score_half_life`` seconds: the longer it is hidden, the less sure its place, so
+        score-ranked metrics (AMOTA, AP) see the predictions after the observations."""
+        if not held:
+            return t.score
+        return t.score * 0.5 ** (max(now - t.last_seen, 0.0) / self.config.held_score_half_life)
 
     def _distance_cost(self, tracks, det, det_idx, gate=None):
         pos = np.array([t.state[:2] for t in tracks])
