@@ -273,6 +273,7 @@ class EvalOptions:
     progress: bool = True
     workers: int = 1  # CPU processes, each running whole scenes with 1 thread (latency then shares the CPU)
     scenes: tuple[str, ...] | None = None  # evaluate only these scenes of the split (None: all)
+    amota: bool = False  # also AMOTA/AMOTP per tracker with the devkit's TrackingEval (needs motmetrics)
 
 
 def _shard_worker(opts: EvalOptions, scenes: list[str]) -> InferenceRun:
@@ -355,6 +356,8 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
             except (FileNotFoundError, DataError) as err:
                 occlusion[name] = {"error": str(err)}
 
+    tracking = _devkit_tracking(opts, frames, run.tracks, scene_names, out) if opts.amota else {}
+
     routes = route_summary(run.records)
     families = family_summary(run.records, family_of)
     metrics = {
@@ -379,6 +382,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         "nds": report.nds,
         "lt_map": _nan_none(report.lt_map),
         "occlusion": occlusion,
+        "tracking": tracking,
         "routes": routes,
         "gflops_per_frame_mean": float(np.mean([x.gflops for x in run.records])),
         "gflops_saving_vs_deep": 1.0 - float(sum(x.gflops for x in run.records) / sum(x.gflops_deep for x in run.records)),
@@ -389,6 +393,31 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
     }
     atomic_write_json(out / "metrics.json", _to_jsonable(metrics), indent=2)
     return metrics
+
+
+def _devkit_tracking(opts: EvalOptions, frames, tracks_by_tracker: dict, scene_names: list[str], out: Path) -> dict:
+    """AMOTA / AMOTP / MOTA / IDS / recall per tracker (devkit TrackingEval, tracking_nips_2019),
+    on the evaluated scenes only. Without motmetrics: one ``{"error": ...}`` per tracker."""
+    from ehope.eval.tracking import evaluate_tracking, tracking_results_json
+
+    result = {}
+    subset = scene_names if opts.scenes is not None else None
+    for name, tracks in tracks_by_tracker.items():
+        payload = tracking_results_json(frames.nusc, frames.sample_tokens(), tracks)
+        if not any(payload["results"].values()):
+            # The devkit cannot score an empty result file (it fails deep inside its filters).
+            result[name] = {"error": "no tracked boxes of the tracking classes: AMOTA undefined"}
+            continue
+        path = out / "tracking" / f"results_{name}.json"
+        atomic_write_json(path, payload)
+        try:
+            result[name] = evaluate_tracking(opts.dataroot, opts.version, opts.split, path, out / "tracking" / name,
+                                             scenes=subset)
+        except DataError as err:
+            result[name] = {"error": str(err)}
+        except Exception as err:  # noqa: BLE001 — a devkit failure must not lose the finished evaluation
+            result[name] = {"error": f"devkit TrackingEval failed: {type(err).__name__}: {err}"}
+    return result
 
 
 def _nan_none(v):
@@ -451,6 +480,14 @@ def format_metrics(m: dict) -> str:
             lines.append(f"{name:<9}{o.get('events', 'n/a')!s:>8}"
                          f"{_f(o.get('occ_track'), 1, 100):>10}%{_f(o.get('occ_recall'), 1, 100):>11}%"
                          f"{_f(m['tracker_ms_median'].get(name), 2):>10}")
+    if m.get("tracking"):
+        lines += ["", f"{'tracker':<9}{'AMOTA':>8}{'AMOTP m':>9}{'MOTA':>8}{'IDS':>6}{'recall':>8}   (devkit TrackingEval)"]
+        for name, t in m["tracking"].items():
+            if "error" in t:
+                lines.append(f"{name:<9}  {t['error']}")
+                continue
+            lines.append(f"{name:<9}{_f(t['amota'], 3):>8}{_f(t['amotp'], 2):>9}{_f(t['mota'], 3):>8}{t['ids']:>6}"
+                         f"{_f(t['recall'], 3):>8}")
     lines += [f"note: {n}" for n in det.get("notes", [])]
     return "\n".join(lines)
 
@@ -476,8 +513,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps per frame (default: as trained)")
     p.add_argument("--scenes", default=None, help="comma-separated scene names: run and score only these scenes of the split (the devkit's metrics on just their samples)")
     p.add_argument("--workers", type=int, default=1, help="CPU processes sharing the scenes, 1 thread each (latency medians then share the CPU; default: %(default)s)")
+    p.add_argument("--no-amota", action="store_true",
+                   help="skip AMOTA/AMOTP (the devkit's tracking evaluation, on by default where motmetrics is installed; "
+                        "about a minute per tracker)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
+
+
+def _has_motmetrics() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("motmetrics") is not None and importlib.util.find_spec("pandas") is not None
 
 
 def options_from_args(args) -> EvalOptions:
@@ -486,7 +532,7 @@ def options_from_args(args) -> EvalOptions:
         checkpoint=args.checkpoint, config=args.config, dataroot=args.dataroot, version=args.version, split=args.split,
         out=args.out, device=args.device, threads=args.threads, route=args.route, routing=args.routing,
         trackers=trackers, warmup=args.warmup, max_frames=args.max_frames, sweeps=args.sweeps, force=args.force,
-        progress=not args.no_progress, workers=args.workers,
+        progress=not args.no_progress, workers=args.workers, amota=not args.no_amota and _has_motmetrics(),
         scenes=tuple(x.strip() for x in args.scenes.split(",") if x.strip()) if args.scenes is not None else None,
     )
 

@@ -234,3 +234,37 @@ def test_bench_routing_compares_adaptive_and_deep_per_family(world, checkpoint, 
         assert f["adaptive_ms"] > 0 and f["deep_ms"] > 0 and f["deep_gflops"] >= f["adaptive_gflops"] > 0
     assert "latency cut" in capsys.readouterr().out
     assert main(["bench", "routing", "--checkpoint", str(checkpoint), "--dataroot", str(world[1]), "--out", str(out)]) == 2
+
+
+def test_eval_reports_devkit_amota_per_tracker(world, checkpoint, tmp_path, capsys):
+    """``ehope eval`` adds the devkit's AMOTA/AMOTP per tracker where motmetrics installs (a
+    clear note when a tracker reported nothing to score); ``--no-amota`` leaves it out; the
+    scoring itself, on perfect tracks, gives AMOTA 1."""
+    pytest.importorskip("motmetrics")
+    from ehope.data import NuScenesFrames
+    from ehope.evaluate import EvalOptions, _devkit_tracking
+    from ehope.track import TrackedFrame
+
+    out = tmp_path / "eval"
+    rc = main(["eval", "--checkpoint", str(checkpoint), "--dataroot", str(world[1]), "--out", str(out),
+               "--threads", "1", "--no-progress", "--warmup", "1", "--trackers", "hope,greedy"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["tracking"]) == {"hope", "greedy"}
+    for t in m["tracking"].values():  # a 2-step model: metrics, or the note that nothing was tracked
+        assert set(t) == {"amota", "amotp", "mota", "ids", "recall"} or "no tracked boxes" in t["error"]
+    assert "AMOTA" in capsys.readouterr().out
+    rc = main(["eval", "--checkpoint", str(checkpoint), "--dataroot", str(world[1]), "--out", str(tmp_path / "b"),
+               "--threads", "1", "--no-progress", "--trackers", "greedy", "--no-amota"])
+    assert rc == 0 and json.loads((tmp_path / "b" / "metrics.json").read_text())["tracking"] == {}
+
+    frames = NuScenesFrames(world[1], split="longtail", with_annotations=True)
+    perfect = {}
+    for i in range(len(frames)):
+        f = frames[i]
+        seen = f.boxes.subset(f.boxes.num_points > 0)
+        seen.score = np.ones(len(seen))
+        perfect[f.sample_token] = TrackedFrame(seen, np.zeros(len(seen), bool))
+    opts = EvalOptions(checkpoint=str(checkpoint), dataroot=str(world[1]), out=str(tmp_path / "p"), amota=True)
+    res = _devkit_tracking(opts, frames, {"gt": perfect}, frames.scene_names(), tmp_path / "p")
+    assert res["gt"]["amota"] > 0.9 and res["gt"]["ids"] == 0
