@@ -31,8 +31,10 @@ Three trackers share one interface and one motion model so the comparison is fai
     this frame never (solid objects do not overlap: they are parts or duplicates of it).
     The cost adds a shape term and an *LTM recall* term: a Titans :class:`NeuralMemory` is
     written, through the Eq. 4 gate, with the association "what the object looks like
-    (class, size) → its track code", and a new detection queries it. A detection that recalls the held
-    track's code is a better match than one that merely lands nearby;
+    (class, size) → its track code", and a new detection queries it. A detection that
+    recalls the held track's code is a better match than one that merely lands nearby;
+  - a held track is reported at its last score halved every second held (its place gets
+    less sure), so score-ranked metrics see the predictions after the observations;
   - a :class:`RuleMonitor` with memory keeps the work-zone rules.
 
 All state is in the global frame; detections arrive and tracks leave in the ego frame.
@@ -111,7 +113,7 @@ class TrackerConfig:
     confirm_hits: int = 3  # matches before a track counts as confirmed
     max_age: float = 0.3  # seconds an unmatched track survives (baselines; tentative HOPE tracks)
     report_unmatched: bool = False
-    held_score_half_life: float = 1.0  # seconds: the reported score of a held track halves this often
+    held_score_half_life: float = 1.0  # seconds: a held track's reported score halves this often (≤ 0: never)
     # HOPE object permanence
     max_hold: float = 20.0  # seconds a confirmed track may be held
     hold_range: float = 70.0  # metres: beyond this from the ego, held tracks end
@@ -276,7 +278,7 @@ class _Tracker:
         """The last detection's score; for a held (unobserved) track halved every
         ``held_score_half_life`` seconds: the longer it is hidden, the less sure its place, so
         score-ranked metrics (AMOTA, AP) see the predictions after the observations."""
-        if not held:
+        if not held or self.config.held_score_half_life <= 0:
             return t.score
         return t.score * 0.5 ** (max(now - t.last_seen, 0.0) / self.config.held_score_half_life)
 
