@@ -405,29 +405,3 @@ def test_held_track_score_halves_every_half_life():
         if t == 9:
             assert out.boxes.score[0] == pytest.approx(0.8) and not out.held[0]
     assert out.held[0] and out.boxes.score[0] == pytest.approx(0.8 * 0.5 ** 2.1)
-
-
-@pytest.mark.parametrize("exclude", [True, False])
-def test_box_inside_the_occluder_does_not_revive_the_car_it_hides(exclude):
-    """The truck hides the car; in a frame where the truck itself is missed, a "car" box
-    centred in the truck's footprint (a misreading of the truck) must not take the hidden
-    car's id — the car is behind the truck, not in it."""
-    from ehope.track import TrackerConfig
-
-    hope = HOPETracker(TrackerConfig(exclude_occluder_box=exclude))
-    truck = ([15.0, 2.5, 1.6], [2.6, 7.5, 3.2], CLASS_INDEX["truck"])
-    for t in range(31):
-        centers, sizes, labels = [], [], []
-        if t < 30:
-            centers.append(truck[0]); sizes.append(truck[1]); labels.append(truck[2])
-        if t < 10:
-            centers.append([15.0, 6.0, 0.8]); sizes.append([1.9, 4.5, 1.6]); labels.append(CAR)
-        elif t == 30:
-            centers.append([15.0, 3.5, 0.8]); sizes.append([1.9, 4.5, 1.6]); labels.append(CAR)
-        k = len(centers)
-        out = hope.update(Boxes(centers, sizes, np.zeros(k), labels, np.zeros((k, 2)), np.full(k, 0.9)),
-                          np.eye(4), 0.1 * t)
-        if t == 9:
-            car_id = int(out.boxes.track_id[out.boxes.label == CAR][0])
-    row = list(out.boxes.track_id).index(car_id)
-    assert bool(out.held[row]) is exclude  # excluded: still held where it hid; else captured

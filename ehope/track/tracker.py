@@ -28,8 +28,7 @@ Three trackers share one interface and one motion model so the comparison is fai
     Confident detections may match within a gate that grows with the time held; weak ones
     (birth_score ≤ score < reid_min_score, typical of an object re-emerging half hidden)
     only where a hypothesis places the object; detections centred inside an object observed
-    this frame, or inside the held object's own occluder, never (solid objects do not
-    overlap: such boxes are parts, duplicates or misreadings of that object).
+    this frame never (solid objects do not overlap: they are parts or duplicates of it).
     The cost adds a shape term and an *LTM recall* term: a Titans :class:`NeuralMemory` is
     written, through the Eq. 4 gate, with the association "what the object looks like
     (class, size) → its track code", and a new detection queries it. A detection that
