@@ -136,7 +136,6 @@ class TrackerConfig:
     # predicted point, or inside the occluder hypothesis's slack (a car re-emerging from behind
     # a bus is only partly visible, hence weak). The growing gate is for confident detections.
     weak_reid_gate: float = 0.25
-    exclude_occluder_box: bool = True  # re-identification ignores boxes centred inside the occluder
     sensor_xyz: tuple[float, float, float] = (0.94, 0.0, 1.84)  # LiDAR in the ego frame
     code_dim: int = 32
 
@@ -179,7 +178,6 @@ class _Tracker:
         self.tracks: list[Track] = []
         self.next_id = 0
         self.time: float | None = None
-        self.prev_time: float = 0.0  # timestamp of the previous frame
         self.rules.reset()
 
     # -- motion ---------------------------------------------------------------------------
@@ -255,7 +253,6 @@ class _Tracker:
         if self.time is not None and timestamp < self.time:
             raise DataError(f"tracker: timestamp {timestamp} is before the previous frame {self.time}; call reset() between scenes")
         dt = 0.0 if self.time is None else timestamp - self.time
-        self.prev_time = timestamp if self.time is None else self.time
         self.time = timestamp
         det = detections.transformed(ego_to_global) if len(detections) else detections
         if noise is None or not np.isfinite(noise):
@@ -406,15 +403,6 @@ class HOPETracker(_Tracker):
         for i, t in enumerate(tracks):
             for xy, slack in self._hypotheses(t, by_id):
                 d[i] = np.minimum(d[i], np.maximum(np.linalg.norm(centers - xy, axis=-1) - slack, 0.0))
-        # The hidden object is behind its occluder, not inside it: a box centred in the
-        # footprint of the occluder (observed in the previous frame, so its box is current) is
-        # a part or a misreading of the occluder.
-        for i, t in enumerate(tracks):
-            occ = by_id.get(t.occluder)
-            if cfg.exclude_occluder_box and occ is not None and occ.last_seen >= self.prev_time:
-                inside = points_in_boxes(np.c_[centers, np.zeros(len(idx))], np.r_[occ.state[:2], 0.0],
-                                         occ.size, occ.yaw)[:, 0]
-                d[i, inside] = np.inf
         weak = det.score[idx] < cfg.reid_min_score
         same = labels[:, None] == det.label[idx][None]
         strong_ok = ~weak[None] & (d <= gate[:, None])
