@@ -448,6 +448,13 @@ def _f(v, digits=3, scale=1.0) -> str:
     return f"{v * scale:.{digits}f}"
 
 
+def _tracker_table(lines: list[str], header: str, results: dict, row) -> None:
+    """One line per tracker: ``row(name, result)`` after the name, or the result's error."""
+    lines += ["", header]
+    for name, r in results.items():
+        lines.append(f"{name:<9}  {r['error']}" if "error" in r else f"{name:<9}{row(name, r)}")
+
+
 def format_metrics(m: dict) -> str:
     """The printed table: headline, routes, scene families, occlusion per tracker."""
     det = m["detection"]
@@ -472,22 +479,14 @@ def format_metrics(m: dict) -> str:
                          f"{_f(s['deep'], 0, 100):>6}%{_f(r['gflops_per_frame_mean'], 2):>9}"
                          f"{_f(r['latency_ms_median'], 1):>10}{_f(r['d_hat_mean'], 2):>9}")
     if m["occlusion"]:
-        lines += ["", f"{'tracker':<9}{'events':>8}{'Occ-Track':>11}{'Occ-Recall':>12}{'ms (med)':>10}"]
-        for name, o in m["occlusion"].items():
-            if "error" in o:
-                lines.append(f"{name:<9}  {o['error']}")
-                continue
-            lines.append(f"{name:<9}{o.get('events', 'n/a')!s:>8}"
-                         f"{_f(o.get('occ_track'), 1, 100):>10}%{_f(o.get('occ_recall'), 1, 100):>11}%"
-                         f"{_f(m['tracker_ms_median'].get(name), 2):>10}")
+        _tracker_table(lines, f"{'tracker':<9}{'events':>8}{'Occ-Track':>11}{'Occ-Recall':>12}{'ms (med)':>10}",
+                       m["occlusion"], lambda name, o: f"{o.get('events', 'n/a')!s:>8}"
+                       f"{_f(o.get('occ_track'), 1, 100):>10}%{_f(o.get('occ_recall'), 1, 100):>11}%"
+                       f"{_f(m['tracker_ms_median'].get(name), 2):>10}")
     if m.get("tracking"):
-        lines += ["", f"{'tracker':<9}{'AMOTA':>8}{'AMOTP m':>9}{'MOTA':>8}{'IDS':>6}{'recall':>8}   (devkit TrackingEval)"]
-        for name, t in m["tracking"].items():
-            if "error" in t:
-                lines.append(f"{name:<9}  {t['error']}")
-                continue
-            lines.append(f"{name:<9}{_f(t['amota'], 3):>8}{_f(t['amotp'], 2):>9}{_f(t['mota'], 3):>8}{t['ids']:>6}"
-                         f"{_f(t['recall'], 3):>8}")
+        _tracker_table(lines, f"{'tracker':<9}{'AMOTA':>8}{'AMOTP m':>9}{'MOTA':>8}{'IDS':>6}{'recall':>8}   (devkit TrackingEval)",
+                       m["tracking"], lambda name, t: f"{_f(t['amota'], 3):>8}{_f(t['amotp'], 2):>9}{_f(t['mota'], 3):>8}"
+                       f"{t['ids']:>6}{_f(t['recall'], 3):>8}")
     lines += [f"note: {n}" for n in det.get("notes", [])]
     return "\n".join(lines)
 
