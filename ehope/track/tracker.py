@@ -209,13 +209,6 @@ class _Tracker:
         t.free_frames = 0
         t.occluder, t.occluder_offset = -1, None
         t.rest_xy = None
-        self._note_view(t, det, j, now)
-
-    def _note_view(self, t: Track, det: Boxes, j: int, now: float) -> None:
-        """Keep the observations of the last ``rest_window`` seconds (bounded per track)."""
-        t.views.append((now, det.center[j, :2].copy(), float(det.score[j])))
-        while t.views and now - t.views[0][0] > self.config.rest_window + 1e-6:
-            t.views.pop(0)
 
     def _birth(self, det: Boxes, j: int, now: float) -> Track:
         vel = det.velocity[j]
@@ -226,7 +219,6 @@ class _Tracker:
                   float(det.yaw[j]), float(det.score[j]), last_seen=now)
         self.next_id += 1
         self.tracks.append(t)
-        self._note_view(t, det, j, now)
         return t
 
     def _hungarian(self, tracks: list[Track], det: Boxes, det_idx: np.ndarray, cost_fn) -> list[tuple[int, int]]:
@@ -443,6 +435,12 @@ class HOPETracker(_Tracker):
             out.append((occ.state[:2] + t.occluder_offset, (max(occ.size[:2]) + max(t.size[:2])) / 2))
         return out
 
+    def _note_view(self, t: Track, det: Boxes, j: int, now: float) -> None:
+        """Keep the observations of the last ``rest_window`` seconds (bounded per track)."""
+        t.views.append((now, det.center[j, :2].copy(), float(det.score[j])))
+        while t.views and now - t.views[0][0] > self.config.rest_window + 1e-6:
+            t.views.pop(0)
+
     def _start_hold(self, t: Track, observed: list[Track], ego_to_global) -> None:
         """A confirmed track just lost its detection: note its occluder and its best view."""
         self._remember_occluder(t, observed, ego_to_global)
@@ -524,6 +522,7 @@ class HOPETracker(_Tracker):
         for t, j in pairs:
             self._correct(t, det, j, now)
             t.descriptor = j
+            self._note_view(t, det, j, now)
             matched.append(t)
         taken = {j for _, j in pairs}
         held_xy, held_slack = self._held_positions([t for t in held if t.id not in {m.id for m, _ in pairs}])
@@ -535,6 +534,7 @@ class HOPETracker(_Tracker):
                 continue  # a weak detection where a held object may be reappearing: wait, do not start a new id
             t = self._birth(det, j, now)
             t.descriptor = j
+            self._note_view(t, det, j, now)
             matched.append(t)
         # Write "appearance → track code" for confirmed, observed tracks through the Eq. 4 gate.
         confirmed = [t for t in matched if t.hits >= cfg.confirm_hits]
