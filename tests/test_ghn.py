@@ -11,10 +11,16 @@ from hypothesis import strategies as st
 from ehope.model.ghn import GHNConfig, GrassmannHypergraphNet
 from ehope.model.interaction import make_interaction
 from ehope.model.layers.grassmann import (
+    POLAR_MAX_DEGREE,
+    POLAR_TOL,
+    _SERIES,
     cholesky_qr,
     cholesky_qr2_rows,
     cholesky_qr_polished_rows,
     orthonormality_error,
+    polar_degree,
+    polar_radius,
+    polar_rows,
     polish_rows,
     projection_distance,
     qr_retraction,
@@ -122,7 +128,118 @@ def test_cholesky_qr_falls_back_for_rank_deficient_input():
     assert orthonormality_error(q) < 1e-5
 
 
-@pytest.mark.parametrize("retraction", ["cholesky", "qr"])
+def tangent_update(count, n, k, eta, seed=0, dtype=torch.float32):
+    """Ū = U + ηΨ with Ψ a random tangent vector at a random U (the rounds' input)."""
+    g = torch.Generator().manual_seed(seed)
+    u = qr_retraction(torch.randn(count, n, k, generator=g, dtype=dtype))
+    y = torch.randn(count, n, k, generator=g, dtype=dtype) / math.sqrt(n)
+    return u, u + eta * (y - u @ (u.transpose(1, 2) @ y))
+
+
+@pytest.mark.parametrize("n,k", [(16, 2), (64, 32), (64, 8), (64, 16)])
+@pytest.mark.parametrize("eta", [0.05, 0.4, 1.0, 3.0])
+def test_polar_retraction_is_an_orthonormal_basis_of_the_same_span(n, k, eta):
+    """Q = Ū·p(ŪᵀŪ − I) is orthonormal and spans span(Ū) = span(Householder Q) for small
+    and large steps; steps beyond the series' reach take the Cholesky-QR fallback (degree
+    0), which returns QR's own basis."""
+    _, u_bar = tangent_update(60, n, k, eta)
+    qt, degree = polar_rows(u_bar.transpose(1, 2).contiguous())
+    q = qt.transpose(1, 2)
+    house = qr_retraction(u_bar)
+    assert orthonormality_error(q) < 1e-5
+    assert (house - q @ (q.transpose(1, 2) @ house)).abs().max() < 1e-5  # QR's basis lies in span(Q)
+    size = float(torch.linalg.matrix_norm(u_bar.transpose(1, 2) @ u_bar - torch.eye(k)).max())
+    assert degree == polar_degree(size)
+    if degree == 0:
+        assert size > polar_radius(POLAR_MAX_DEGREE)
+        assert torch.allclose(q, house, atol=2e-5)
+    else:
+        assert size <= polar_radius(degree) and (degree == 1 or size > polar_radius(degree - 1))
+        # The polar factor is the orthonormal matrix nearest to Ū (not QR's triangular one).
+        assert (q - u_bar).norm() <= (house - u_bar).norm() + 1e-5
+    if eta == 0.05:
+        assert degree > 0  # small steps take the series
+    if eta == 3.0:
+        assert degree == 0  # huge steps the fallback
+
+
+@settings(max_examples=40, deadline=None)
+@given(degree=st.integers(1, POLAR_MAX_DEGREE), k=st.integers(1, 12), seed=st.integers(0, 10_000),
+       signed=st.booleans())
+def test_polar_radius_bounds_the_orthonormality_error(degree, k, seed, signed):
+    """In exact-enough arithmetic (float64), any symmetric E with ‖E‖_F at the radius of
+    degree d gets ‖(I + E)p(E)² − I‖_F ≤ tol: the bound the degree choice relies on."""
+    g = torch.Generator().manual_seed(seed)
+    a = torch.randn(k, k, generator=g, dtype=torch.float64)
+    e = a @ a.T if not signed else a + a.T  # PSD (a tangent step's E) or indefinite
+    e = e * (polar_radius(degree) / torch.linalg.matrix_norm(e))
+    eye = torch.eye(k, dtype=torch.float64)
+    p = sum(float(c) * torch.linalg.matrix_power(e, j) for j, c in enumerate(_SERIES[: degree + 1]))
+    err = torch.linalg.matrix_norm((eye + e) @ p @ p - eye)
+    assert err <= POLAR_TOL * (1 + 1e-6)
+    # The radius is not needlessly small: 1.5× beyond it the bound no longer holds in general.
+    assert polar_radius(degree) * 1.5 > polar_radius(degree) and polar_degree(polar_radius(degree)) == degree
+
+
+def test_polar_radii_increase_and_fallback_beyond():
+    radii = [polar_radius(d) for d in range(1, POLAR_MAX_DEGREE + 1)]
+    assert all(a < b for a, b in zip(radii, radii[1:]))
+    assert polar_degree(0.0) == 1 and polar_degree(radii[-1] * 1.01) == 0
+    # The truncation error of degree d at its radius is about tol (the bound is tight).
+    d, tau = 5, radii[4]
+    f = (1 + tau) * sum(float(c) * tau ** j for j, c in enumerate(_SERIES[: d + 1])) ** 2 - 1
+    assert 0.5 * POLAR_TOL < abs(f) <= POLAR_TOL
+
+
+def test_polar_retraction_gradient_matches_householder():
+    """For a basis-invariant loss (probe energies) the gradient through the polar retraction
+    equals the one through Householder QR (same span as a function of Ū)."""
+    _, u_bar = tangent_update(20, 16, 4, 0.05, dtype=torch.float64)
+    probes = torch.randn(16, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    grads = {}
+    for method, tol in (("polar", 2e-6), ("polar", 1e-13), ("householder", None)):
+        x = u_bar.clone().requires_grad_(True)
+        if method == "polar":
+            qt, degree = polar_rows(x.transpose(1, 2), tol=tol)
+            q = qt.transpose(1, 2)
+            assert degree > 0
+        else:
+            q = qr_retraction(x)
+        (q.transpose(1, 2) @ probes).square().sum().backward()
+        grads[tol] = x.grad
+    exact, scale = grads[None], grads[None].abs().max()
+    # Equal up to the series' truncation, which the tolerance controls.
+    assert (grads[2e-6] - exact).abs().max() < 1e-4 * scale
+    assert (grads[1e-13] - exact).abs().max() < 1e-9 * scale
+
+
+def test_polar_retraction_handles_empty_and_non_finite_batches():
+    qt, degree = polar_rows(torch.zeros(0, 3, 8))
+    assert qt.shape == (0, 3, 8)
+    bad = torch.full((2, 3, 8), float("nan"))
+    _, degree = polar_rows(bad)
+    assert degree == 0  # no series bound for NaN: left to the Cholesky-QR path and its fallback
+
+
+@pytest.mark.parametrize("edges", ["hyper", "pairwise"])
+def test_every_retraction_gives_the_same_output(edges):
+    """Every consumer of the bases is a function of their span, so the polar, Cholesky-QR
+    and Householder retractions (different bases of the same subspaces) give the same GHN."""
+    features, positions, mask = scene(l=60, side=20.0)
+    nets = {r: small_ghn(retraction=r, edges=edges) for r in ("polar", "cholesky", "qr")}
+    for net in nets.values():
+        net.load_state_dict(nets["qr"].state_dict())
+    for route in range(3):
+        outs = {r: net(features, positions, mask, route) for r, net in nets.items()}
+        assert torch.allclose(outs["polar"], outs["qr"], atol=2e-5)
+        assert torch.allclose(outs["cholesky"], outs["qr"], atol=2e-5)
+        assert not torch.allclose(outs["qr"], features, atol=1e-3)  # the rounds did something
+        degrees = nets["polar"].last_stats.polar_degrees
+        assert degrees and 0 not in degrees and sum(degrees.values()) > 0
+        assert not nets["cholesky"].last_stats.polar_degrees
+
+
+@pytest.mark.parametrize("retraction", ["polar", "cholesky", "qr"])
 @pytest.mark.parametrize("edges", ["hyper", "pairwise"])
 def test_bases_orthonormal_after_every_round(retraction, edges):
     net = small_ghn(retraction=retraction, edges=edges)

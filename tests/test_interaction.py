@@ -7,7 +7,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from ehope.errors import ConfigError
 from ehope.model.interaction import KINDS, make_interaction
-from ehope.model.layers.grassmann import cholesky_qr_flops, householder_qr_flops, polish_flops
+from ehope.model.layers.grassmann import cholesky_qr_flops, householder_qr_flops, polar_flops, polish_flops
 
 
 def test_make_interaction_every_kind_keeps_the_interface():
@@ -47,6 +47,10 @@ def test_qr_flop_formulas():
     assert householder_qr_flops(64, 32) == 4 * 64 * 32 * 32 - 4 * 32 ** 3 // 3 == 218454
     assert cholesky_qr_flops(64, 32) == 2 * 64 * 1024 + 32768 // 3 + 64 * 1024 == 207530
     assert polish_flops(64, 32) == 4 * 64 * 1024 + 2 * 1024 + 2 * 64 * 32 == 268288
+    # Polar, degree 5: Gram 2nk², E = G − I k, size 2k², c₅E + c₄I 2k², 4 × (T·E + c_jI)
+    # (2k³ + k²), T·Ūᵀ 2nk²; degree 0 (Cholesky-QR on the same Gram): + k³/3 + nk².
+    assert polar_flops(64, 32, 5) == 131072 + 32 + 2048 + 2048 + 4 * (65536 + 1024) + 131072 == 532512
+    assert polar_flops(64, 32, 0) == 131072 + 32 + 2048 + 32768 // 3 + 65536 == 209610
 
 
 def test_ghn_flops_hand_computed():
@@ -67,9 +71,14 @@ def test_ghn_flops_hand_computed():
     # D = I − ηYᵀU (2nk² + k² per row) and D·Uᵀ (2nk² per row)
     assert f["tangent"] == (4 * 4 * 4 + 4) * 2 == 136
     assert f["update"] == 4 * 2 * 2 == 16  # + ηYᵀ in the second baddbmm
-    assert f["retraction"] == 50 * 2 == 100
+    assert f["retraction"] == 50 * 2 == 100  # Cholesky-QR (the default) on the two rows that ran
     assert f["readout"] == (32 + 8) * (3 + 3) + (4 + 16 + 4) * 3 == 312
     assert f["total"] == 216 + 414 + 128 + 40 + 256 + 16 + 136 + 16 + 100 + 312 == 1634
+    # Polar retraction at the nominal series degree 6: Gram 2nk² = 32, E = G − I 2, size
+    # check 2k² = 8, c₆E + c₅I 8, 5 × (T·E + c_jI) (2k³ + k² = 20), T·Ūᵀ 2nk² = 32: 182 per row.
+    polar = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2, retraction="polar")
+    assert polar.flops(3, 0, members=2)["retraction"] == (32 + 2 + 8 + 8 + 5 * 20 + 32) * 2 == 364
+    assert polar.flops(3, 0, members=2, polar_degree=1)["retraction"] == (32 + 2 + 8 + 8 + 32) * 2
     # Factored form: k = 1, m = 2 → m·k = 2 < n = 4: 4n(mk)² = 64 per hyperedge.
     thin = make_interaction("ghn", 4, n=4, routes=((1, 1),), h_max=2, probes=2).flops(4, 0, members=2)
     assert thin["message"] == 2 * 4 * 4 * 2 * 2 == 128
@@ -103,25 +112,30 @@ def test_attention_quadratic_ghn_linear():
     assert big["total"] - big["scale"] == 2 * (small["total"] - small["scale"])
 
 
-def _counted(route_k, n, c, p, rounds, agents, tally, final_rows):
-    # Rows that ran a round: the retraction tally is exactly cholesky_qr_flops per row.
+def _counted(route_k, n, c, p, rounds, agents, tally, final_rows, degrees):
     """The matmul part of our tally, i.e. what FlopCounterMode can see (it skips QR,
-    Cholesky, triangular solves and elementwise ops)."""
+    Cholesky, triangular solves and elementwise ops). ``degrees``: the polar series degrees
+    run ({degree: rows}); each row that ran a round has the tangent step's two matmuls and
+    the retraction's Gram, plus (polar) d − 1 k × k products and T·Ūᵀ."""
     k = route_k
     group_checked = tally.get("group", 0) // (2 * n * k * k + 2 * k * k)
+    rows = sum(degrees.values())
+    polar = sum(((d - 1) * 2 * k ** 3 + 2 * n * k * k) * count for d, count in degrees.items() if d > 0)
     return (2 * c * n * k * agents  # embedding (addmm)
             + 3 * 2 * n * k * k * agents  # first orthonormalisation: Cholesky-QR Gram, polish Gram and product
             + 2 * p * n * k * (agents + final_rows) + 2 * p * c * agents  # probes (start, end) + read-out linear
             + 2 * n * k * k * group_checked  # Grassmann tests
             + tally["phi"] + tally["message"]
-            + (4 * n * k * k + 2 * n * k * k) * tally.get("retraction", 0) // cholesky_qr_flops(n, k))  # tangent + Gram
+            + (4 * n * k * k + 2 * n * k * k) * rows + polar)  # tangent + Gram + the series
 
 
+@pytest.mark.parametrize("retraction", ["cholesky", "polar"])
 @pytest.mark.parametrize("edges", ["hyper", "pairwise"])
-def test_ghn_counted_flops_match_flop_counter_mode(edges):
+def test_ghn_counted_flops_match_flop_counter_mode(edges, retraction):
     torch.manual_seed(0)
     routes = ((2, 2), (2, 4), (3, 8))
-    net = make_interaction("ghn", 8, n=8, routes=routes, h_max=3, probes=4, eps_s=3.0, edges=edges)
+    net = make_interaction("ghn", 8, n=8, routes=routes, h_max=3, probes=4, eps_s=3.0, edges=edges,
+                           retraction=retraction)
     features = torch.randn(2, 30, 8)
     positions = torch.rand(2, 30, 2) * 8
     mask = torch.ones(2, 30, dtype=torch.bool)
@@ -133,15 +147,20 @@ def test_ghn_counted_flops_match_flop_counter_mode(edges):
         tally = net.last_stats.flops
         sizes = net.last_stats.sizes[0]
         final_rows = 50 if edges == "hyper" else 50 - sizes.get(1, 0)
-        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, 50, tally, final_rows)
+        degrees = net.last_stats.polar_degrees
+        if retraction == "cholesky":
+            assert not degrees
+            degrees = {0: tally["retraction"] // cholesky_qr_flops(8, k)}  # rows retracted, no series
+        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, 50, tally, final_rows, degrees)
         assert tally["total"] > counter.get_total_flops()  # QR, Cholesky, elementwise on top
 
 
-def test_ghn_analytic_flops_equal_measured_when_hyperedges_are_full():
+@pytest.mark.parametrize("retraction", ["cholesky", "polar", "qr"])
+def test_ghn_analytic_flops_equal_measured_when_hyperedges_are_full(retraction):
     """Agents placed in tight clusters of exactly h_max with identical features: every
     hyperedge is full and every member passes the Grassmann test, the analytic assumption."""
     net = make_interaction("ghn", 8, n=8, routes=((2, 2), (2, 4), (2, 8)), h_max=4, probes=4, eps_s=2.0,
-                           shift_grid=False)
+                           shift_grid=False, retraction=retraction)
     centres = torch.tensor([[0.3, 0.3], [10.3, 0.3], [0.3, 10.3], [10.3, 10.3]])
     positions = (centres.repeat_interleave(4, 0) + 0.01 * torch.arange(16).unsqueeze(1)).unsqueeze(0)
     features = torch.randn(1, 1, 8).expand(1, 16, 8).contiguous()
@@ -149,7 +168,11 @@ def test_ghn_analytic_flops_equal_measured_when_hyperedges_are_full():
     for route in range(3):
         net(features, positions, mask, route)
         assert all(sizes == {4: 4} for sizes in net.last_stats.sizes)
-        assert net.last_stats.flops == net.flops(16, route)
+        if retraction == "polar":
+            (degree,) = net.last_stats.polar_degrees  # one series degree for this input
+            assert net.last_stats.flops == net.flops(16, route, polar_degree=degree)
+        else:
+            assert net.last_stats.flops == net.flops(16, route)
 
 
 def test_transformer_linear_flops_match_flop_counter_mode():

@@ -3,7 +3,8 @@
 The GHN on each route and the Transformer baseline of equal depth and the same feature
 width, forward only, eval mode, ``torch.no_grad``, at constant agent density (positions
 uniform in a square whose area grows with L). Median latency after warm-up (wall clock, and the
-calling thread's CPU time beside it: on a shared machine the latter is the steadier), peak resident
+calling thread's CPU time beside it: on a shared machine the latter is the steadier), the
+configurations of one (threads, L) timed round-robin by default (``--interleave``), peak resident
 memory above the process baseline, and FLOPs per agent per round (the GHN's counted from the
 hyperedges of that very input, the Transformer's analytic). Writes ``NAME.csv``,
 ``NAME.json`` (ratios and target checks) and ``NAME.png`` (log-log) to ``--out``.
@@ -37,7 +38,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transformer-routes", type=int, nargs="+", default=[2],
                         help="Transformer depths to measure, by route (default: 2, i.e. 6 blocks = the deep GHN)")
     parser.add_argument("--qr-route", type=int, nargs="*", default=[2],
-                        help="routes also timed with Householder-QR retraction instead of Cholesky-QR (empty: none)")
+                        help="routes also timed with the Householder-QR retraction instead of the default "
+                             "Cholesky-QR (empty: none)")
+    parser.add_argument("--polar-route", type=int, nargs="*", default=[2],
+                        help="routes also timed with the polar retraction instead of the default Cholesky-QR: the same "
+                             "function (same span), batched GEMMs only (empty: none)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts")
     parser.add_argument("--dim", type=int, default=128, help="agent feature width C for both models")
     parser.add_argument("--density", type=float, default=0.05,
@@ -57,12 +62,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results"), help="output folder")
     parser.add_argument("--name", default="scaling", help="file name stem of the CSV/JSON/PNG outputs")
     parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    parser.add_argument("--interleave", action=argparse.BooleanOptionalAction, default=True,
+                        help="time the models and routes of one (threads, L) round-robin, one forward each in turn, "
+                             "so load drift and cache warmth affect all alike (default); --no-interleave: each "
+                             "configuration's repeats back to back")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 @dataclass
 class Row:
-    model: str  # "ghn", "ghn-qr", "transformer"
+    model: str  # "ghn" (Cholesky-QR retraction), "ghn-qr", "ghn-polar", "transformer"
     route: int
     depth: int  # rounds ℓ (GHN) or blocks (Transformer)
     k: int  # subspace dimension (0 for the Transformer)
@@ -136,47 +145,107 @@ def run_sweep(args) -> list[Row]:
     ghn = make_interaction("ghn", args.dim).eval()
     ghn_qr = make_interaction("ghn", args.dim, retraction="qr").eval()
     ghn_qr.load_state_dict(ghn.state_dict())
+    ghn_polar = make_interaction("ghn", args.dim, retraction="polar").eval()
+    ghn_polar.load_state_dict(ghn.state_dict())
     transformer = make_interaction("transformer", args.dim).eval()
     plan = []
     for threads in args.threads:
         for agents in args.agents:
             plan += [("ghn", ghn, r, threads, agents) for r in args.routes]
             plan += [("ghn-qr", ghn_qr, r, threads, agents) for r in args.qr_route]
+            plan += [("ghn-polar", ghn_polar, r, threads, agents) for r in args.polar_route]
             if args.transformer_max_agents is None or agents <= args.transformer_max_agents:
                 plan += [("transformer", transformer, r, threads, agents) for r in args.transformer_routes]
     rows: list[Row] = []
     old_threads = torch.get_num_threads()
+    # Configurations of one (threads, L) are timed together: back to back (each config's
+    # repeats in a row) or, with --interleave (the default), round-robin, one forward of
+    # each in turn, so that drifting machine load and cache warmth affect them alike.
+    groups: dict[tuple[int, int], list] = {}
+    for name, model, route, threads, agents in plan:
+        groups.setdefault((threads, agents), []).append((name, model, route))
+    bar = tqdm(total=len(plan), desc="scaling", disable=args.no_progress)
     try:
-        for name, model, route, threads, agents in tqdm(plan, desc="scaling", disable=args.no_progress):
+        for (threads, agents), configs in groups.items():
             torch.set_num_threads(threads)
             features, positions, mask = _inputs(agents, args.dim, args.density, args.seed)
 
-            def forward():
-                with torch.no_grad():
-                    model(features, positions, mask, route)
+            def forward_of(model, route):
+                def forward():
+                    with torch.no_grad():
+                        model(features, positions, mask, route)
+                return forward
 
-            times, cpu, peak = _measure(forward, args.repeats, args.warmup, args.max_seconds)
-            if name == "transformer":
-                depth, k = model.config.depths[route], 0
-                flops, mean_edge = model.flops(agents, route)["total"], 0.0
+            fns = [forward_of(model, route) for _, model, route in configs]
+            if args.interleave:
+                measured = _measure_interleaved(fns, args.repeats, args.warmup, args.max_seconds,
+                                                after=[lambda m=m: _stats(m) for _, m, _ in configs])
             else:
-                depth, k = model.config.routes[route]
-                stats = model.last_stats
-                flops = stats.flops["total"]
-                edges = sum(sum(h.values()) for h in stats.sizes)
-                mean_edge = agents * len(stats.sizes) / edges if edges else 0.0
-            rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times), 1e3 * min(times),
-                            len(times), round(peak, 1), int(flops), flops / (agents * depth), round(mean_edge, 3),
-                            1e3 * statistics.median(cpu)))
+                measured = []
+                for fn, (_, model, _) in zip(fns, configs):
+                    times, cpu, peak = _measure(fn, args.repeats, args.warmup, args.max_seconds)
+                    measured.append((times, cpu, peak, _stats(model)))
+            for (name, model, route), (times, cpu, peak, (flops_last, mean_edge)) in zip(configs, measured):
+                if name == "transformer":
+                    depth, k = model.config.depths[route], 0
+                    flops, mean_edge = model.flops(agents, route)["total"], 0.0
+                else:
+                    depth, k = model.config.routes[route]
+                    flops = flops_last
+                rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times),
+                                1e3 * min(times), len(times), round(peak, 1), int(flops), flops / (agents * depth),
+                                round(mean_edge, 3), 1e3 * statistics.median(cpu)))
+                bar.update(1)
     finally:
+        bar.close()
         torch.set_num_threads(old_threads)
     return rows
 
 
+def _stats(model) -> tuple[int, float]:
+    """(counted FLOPs, mean members per hyperedge) of a GHN's last forward; (0, 0) otherwise."""
+    stats = getattr(model, "last_stats", None)
+    if stats is None or not stats.flops:
+        return 0, 0.0
+    edges = sum(sum(h.values()) for h in stats.sizes)
+    return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0)
+
+
+def _measure_interleaved(fns, repeats: int, warmup: int, max_seconds: float, after) -> list[tuple]:
+    """``_measure`` for several calls timed round-robin: warm-up of each, one untimed call of
+    each for its peak RSS (and ``after[i]()``, read right after it), then rounds of one timed
+    call of each; a call stops repeating once its timed calls exceed ``max_seconds`` (after
+    at least one). Returns [(wall times, CPU times, peak MB, after value)] per call."""
+    out = []
+    for fn, read in zip(fns, after):
+        for _ in range(warmup):
+            fn()
+        baseline = _rss_kb("VmRSS")
+        can_peak = _reset_peak() and baseline is not None
+        fn()
+        peak = _rss_kb("VmHWM") if can_peak else None
+        peak_mb = max((peak - baseline) / 1024.0, 0.0) if peak is not None else float("nan")
+        out.append(([], [], peak_mb, read()))
+    spent = [0.0] * len(fns)
+    for _ in range(repeats):
+        for i, fn in enumerate(fns):
+            if out[i][0] and spent[i] >= max_seconds:
+                continue
+            t0, c0 = time.perf_counter(), time.thread_time()
+            fn()
+            wall = time.perf_counter() - t0
+            out[i][0].append(wall)
+            out[i][1].append(time.thread_time() - c0)
+            spent[i] += wall
+    return out
+
+
 def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k: int = 32) -> list[dict]:
-    """The retraction alone on the same tangent updates Ū = U + ηΨ, Householder QR (with the
-    sign fix) and Cholesky-QR timed alternately (so both see the same machine load)."""
-    from ehope.model.layers.grassmann import cholesky_qr_rows, qr_rows
+    """The retraction alone on the same tangent updates Ū = U + ηΨ (η = 0.5, ‖ŪᵀŪ − I‖_F ≈ 0.1,
+    like the rounds'), Householder QR (with the sign fix), Cholesky-QR and the polar series
+    timed alternately (so all see the same machine load), in tiles of 256 bases as the GHN
+    runs them."""
+    from ehope.model.layers.grassmann import cholesky_qr_rows, polar_rows, qr_rows
 
     out = []
     old = torch.get_num_threads()
@@ -186,17 +255,26 @@ def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k
             g = torch.Generator().manual_seed(agents)
             ut = qr_rows(torch.randn(agents, k, n, generator=g))
             y = torch.randn(agents, k, n, generator=g)
-            u_bar = ut + 0.5 * (y - (y @ ut.transpose(1, 2)) @ ut)
-            times = {"qr": [], "cholesky": []}
+            psi = y - (y @ ut.transpose(1, 2)) @ ut  # tangent (rows)
+            # Scale each step so that E = η²ΨᵀΨ has ‖E‖_F = 0.1, as in the rounds.
+            size = torch.linalg.matrix_norm(0.25 * psi @ psi.transpose(1, 2))
+            u_bar = ut + 0.5 * psi * (0.1 / size).sqrt()[:, None, None]
+            tiles = u_bar.split(256)
+            methods = {"qr": qr_rows, "cholesky": cholesky_qr_rows, "polar": lambda x: polar_rows(x)[0]}
+            times = {name: [] for name in methods}
             with torch.no_grad():
                 for _ in range(repeats):
-                    for name, fn in (("qr", qr_rows), ("cholesky", cholesky_qr_rows)):
+                    for name, fn in methods.items():
                         t0 = time.perf_counter()
-                        fn(u_bar)
+                        for tile in tiles:
+                            fn(tile)
                         times[name].append(time.perf_counter() - t0)
-            qr_ms, chol_ms = (1e3 * statistics.median(times[key]) for key in ("qr", "cholesky"))
+                degree = polar_rows(tiles[0])[1]
+            qr_ms, chol_ms, polar_ms = (1e3 * statistics.median(times[key]) for key in ("qr", "cholesky", "polar"))
             out.append({"agents": agents, "n": n, "k": k, "threads": threads, "householder_qr_ms": round(qr_ms, 3),
-                        "cholesky_qr_ms": round(chol_ms, 3), "qr_over_cholesky": round(qr_ms / chol_ms, 3)})
+                        "cholesky_qr_ms": round(chol_ms, 3), "polar_ms": round(polar_ms, 3), "polar_degree": degree,
+                        "qr_over_cholesky": round(qr_ms / chol_ms, 3),
+                        "cholesky_over_polar": round(chol_ms / polar_ms, 3)})
     finally:
         torch.set_num_threads(old)
     return out
@@ -299,9 +377,17 @@ def summarise(rows: list[Row]) -> dict:
             if route == 2 and agents == 384:
                 out["targets"].append({"check": "speed-up at L = 384 (paper: 7.4× on an A100; reported, not a target)",
                                        "threads": threads, "value": round(speed, 3), "pass": None})
-        if model == "ghn-qr" and ("ghn", route, threads, agents) in t:
-            out.setdefault("retraction", []).append({"route": route, "threads": threads, "agents": agents,
-                                                     "qr_over_cholesky": round(ms / t[("ghn", route, threads, agents)], 3)})
+        if model in ("ghn-qr", "ghn-polar") and ("ghn", route, threads, agents) in t:
+            out.setdefault("retraction", []).append({"variant": model.split("-")[1], "route": route, "threads": threads,
+                                                     "agents": agents,
+                                                     "over_cholesky": round(ms / t[("ghn", route, threads, agents)], 3)})
+            if model == "ghn-polar" and route == 2 and agents >= 1024 and ("transformer", route, threads, agents) in t:
+                # The same function as the default GHN (outputs equal to rounding), another numerical routine.
+                speed = t[("transformer", route, threads, agents)] / ms
+                need = 5.0 if agents == 16384 else 1.0
+                out["targets"].append({"check": f"deep GHN, polar retraction, ≥ {need}× faster than Transformer at "
+                                                f"L = {agents}", "threads": threads, "value": round(speed, 3),
+                                       "pass": speed >= need})
     return out
 
 
@@ -311,22 +397,33 @@ def plot(rows: list[Row], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.8))
-    colours = {("ghn", 0): "#9ecae1", ("ghn", 1): "#4292c6", ("ghn", 2): "#08519c", ("ghn-qr", 2): "#41ab5d"}
+    # (a) the default GHN's routes against the Transformer; (b) the deep route with each
+    # retraction; (c) the counted FLOPs per agent per round.
+    fig, (ax, rx, bx) = plt.subplots(1, 3, figsize=(16, 4.8))
+    colours = {("ghn", 0): "#9ecae1", ("ghn", 1): "#4292c6", ("ghn", 2): "#08519c", ("ghn-qr", 2): "#41ab5d",
+               ("ghn-polar", 2): "#ff7f00"}
+    names = {"ghn": "GHN", "ghn-qr": "GHN, Householder QR", "ghn-polar": "GHN, polar retraction"}
+    lowest = min(r.threads for r in rows)
     for key in sorted({(r.model, r.route, r.threads) for r in rows}):
         model, route, threads = key
         sel = sorted((r for r in rows if (r.model, r.route, r.threads) == key), key=lambda r: r.agents)
-        if not sel:
-            continue
-        colour = "#cb181d" if model == "transformer" else colours.get((model, route), "#6baed6")
-        style = "-" if threads == min(r.threads for r in rows) else "--"
+        colour = "#cb181d" if model == "transformer" else colours.get((model, route), "#fdae6b")
+        style = "-" if threads == lowest else "--"
         label = (f"Transformer {sel[0].depth} blocks" if model == "transformer"
-                 else f"{'GHN' if model == 'ghn' else 'GHN (Householder QR)'} ℓ={sel[0].depth} k={sel[0].k}") + f", {threads} thr"
+                 else f"{names.get(model, model)} ℓ={sel[0].depth} k={sel[0].k}") + f", {threads} thr"
         xs = [r.agents for r in sel]
-        ax.plot(xs, [r.median_ms for r in sel], style, marker="o", ms=3, color=colour, label=label)
-        if model != "ghn-qr":
-            bx.plot(xs, [r.flops_per_agent_round for r in sel], style, marker="o", ms=3, color=colour, label=label)
-    for a, ylabel in ((ax, "median latency per frame (ms)"), (bx, "FLOPs per agent per round")):
+        if model in ("ghn", "transformer"):
+            ax.plot(xs, [r.median_ms for r in sel], style, marker="o", ms=3, color=colour, label=label)
+        if model == "transformer" or route == 2:
+            rx.plot(xs, [r.median_ms for r in sel], style, marker="o", ms=3, color=colour, label=label)
+        if model != "ghn-qr" and (model != "ghn-polar" or route == 2):
+            bx.plot(xs, [r.flops_per_agent_round for r in sel], style if model != "ghn-polar" else ":", marker="o",
+                    ms=3, color=colour, label=label if threads == lowest else None)
+    rx.legend(fontsize=7)
+    bx.legend(fontsize=7)
+    rx.set_title("deep route: retraction (Cholesky-QR default, polar, Householder)", fontsize=9)
+    for a, ylabel in ((ax, "median latency per frame (ms)"), (rx, "median latency per frame (ms)"),
+                      (bx, "FLOPs per agent per round")):
         a.set_xscale("log")
         a.set_yscale("log")
         a.set_xlabel("agents L (constant density)")
@@ -347,7 +444,8 @@ def run(args: argparse.Namespace) -> int:
 
     if min(args.agents) < 1 or args.repeats < 1 or args.density <= 0 or min(args.threads) < 1:
         raise ConfigError("--agents, --repeats, --threads must be ≥ 1 and --density > 0")
-    if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)):
+    if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)
+           + list(args.polar_route)):
         raise ConfigError("routes must be 0, 1 or 2")
     out = Path(args.out)
     paths = {ext: out / f"{args.name}.{ext}" for ext in ("csv", "json", "png")}
@@ -381,12 +479,13 @@ def run(args: argparse.Namespace) -> int:
         mark = "n/a " if target["pass"] is None else ("PASS" if target["pass"] else "FAIL")
         print(f"[{mark}] {target['check']} ({target['threads']} thr): {target['value']}")
     for item in summary.get("retraction", []):
-        print(f"Householder QR / Cholesky-QR GHN latency, route {item['route']}, L={item['agents']}, "
-              f"{item['threads']} thr: {item['qr_over_cholesky']}")
+        print(f"GHN latency with {item['variant']} / with Cholesky-QR retraction, route {item['route']}, "
+              f"L={item['agents']}, {item['threads']} thr: {item['over_cholesky']}")
     for item in summary["retraction_micro"]:
         print(f"retraction alone, {item['agents']} agents (n={item['n']}, k={item['k']}), {item['threads']} thr: "
-              f"Householder QR {item['householder_qr_ms']} ms, Cholesky-QR {item['cholesky_qr_ms']} ms "
-              f"({item['qr_over_cholesky']}×)")
+              f"Householder QR {item['householder_qr_ms']} ms, Cholesky-QR {item['cholesky_qr_ms']} ms, "
+              f"polar {item['polar_ms']} ms (degree {item['polar_degree']}; Cholesky-QR / polar "
+              f"{item['cholesky_over_polar']}×)")
     for item in summary.get("versions", []):
         print(f"deep GHN, L={item['agents']}: commit {item['ref']} {item['ref_ms']} ms, this one {item['new_ms']} ms "
               f"({item['ref_over_new']}× faster; outputs differ by ≤ {item['max_abs_output_difference']:.1e})")
@@ -406,10 +505,14 @@ def _argv(args) -> list[str]:
     parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes),
              "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--dim", str(args.dim),
              "--density", str(args.density), "--max-seconds", str(args.max_seconds), "--name", args.name]
-    if not args.qr_route:
-        parts += ["--qr-route"]
+    if args.qr_route != [2]:
+        parts += ["--qr-route", *map(str, args.qr_route)]
+    if args.polar_route != [2]:
+        parts += ["--polar-route", *map(str, args.polar_route)]
     if args.transformer_max_agents is not None:
         parts += ["--transformer-max-agents", str(args.transformer_max_agents)]
+    if not args.interleave:
+        parts += ["--no-interleave"]
     if args.compare_ref:
         parts += ["--compare-ref", args.compare_ref, "--compare-agents", *map(str, args.compare_agents)]
     return parts

@@ -45,10 +45,16 @@ from ehope.model.layers.grassmann import (
     cholesky_qr_polished_rows,
     cholesky_qr_rows,
     householder_qr_flops,
+    polar_flops,
+    polar_rows,
+    POLAR_NOMINAL_DEGREE,
     polish_flops,
     qr_rows,
 )
 from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors, spatial_order
+
+
+RETRACTIONS = ("polar", "cholesky", "qr")
 
 
 @dataclass
@@ -65,7 +71,11 @@ class GHNConfig:
     shift_grid: bool = True  # shift the grid by half a cell on odd rounds
     probes: int = 64  # read-out probes P
     eta_init: float = 0.5  # initial step size η
-    retraction: str = "cholesky"  # "cholesky" (Cholesky-QR, same Q) or "qr" (Householder)
+    # Retraction inside the rounds: "cholesky" (Cholesky-QR, the same Q as QR; fewest FLOPs,
+    # fastest on one CPU thread), "polar" (Ū(ŪᵀŪ)^{-1/2} by a bounded series: same span, so the
+    # same outputs; batched GEMMs only, faster with several threads; ~2.9× the retraction
+    # FLOPs) or "qr" (Householder with the sign fix). See docs/ghn.md.
+    retraction: str = "cholesky"
     edges: str = "hyper"  # "hyper" (Eq. 2–3) or "pairwise" (radius graph, ablation d)
 
     def __post_init__(self) -> None:
@@ -75,8 +85,8 @@ class GHNConfig:
             raise ConfigError(f"GHNConfig.routes must be (ℓ ≥ 1, 1 ≤ k ≤ n={self.n}) pairs, got {self.routes}")
         if self.eps_s <= 0:
             raise ConfigError(f"GHNConfig.eps_s must be > 0 metres, got {self.eps_s}")
-        if self.retraction not in ("cholesky", "qr"):
-            raise ConfigError(f"GHNConfig.retraction must be 'cholesky' or 'qr', got {self.retraction!r}")
+        if self.retraction not in RETRACTIONS:
+            raise ConfigError(f"GHNConfig.retraction must be one of {RETRACTIONS}, got {self.retraction!r}")
         if self.edges not in ("hyper", "pairwise"):
             raise ConfigError(f"GHNConfig.edges must be 'hyper' or 'pairwise', got {self.edges!r}")
         self.routes = tuple((int(l), int(k)) for l, k in self.routes)
@@ -99,6 +109,9 @@ class InteractionStats:
     agents: int
     sizes: list[dict[int, int]] = field(default_factory=list)  # per round: {size m: count}
     flops: dict[str, int] = field(default_factory=dict)
+    # Polar retraction: {series degree: bases retracted with it} over all rounds (0 = the
+    # Cholesky-QR fallback); empty for the other retractions.
+    polar_degrees: dict[int, int] = field(default_factory=dict)
 
 
 def _add(tally: dict[str, int], key: str, value: int) -> None:
@@ -204,13 +217,16 @@ class GrassmannRound(nn.Module):
         return gram.transpose(1, 2) @ w_nb
 
     @staticmethod
-    def _step(ut, yt, retraction: str, tally: dict[str, int], ws=_none_ws) -> torch.Tensor:
+    def _step(ut, yt, retraction: str, tally: dict[str, int], ws=_none_ws,
+              degrees: dict[int, int] | None = None) -> torch.Tensor:
         """Eq. 3 and the retraction for rows ``ut`` with messages ``yt`` = η·Y.
 
         Ū = U + ηΨ with Ψ = (I − UUᵀ)Y is, in rows, Ūᵀ = ηYᵀ + (I − ηYᵀU)Uᵀ: two batched
         matmuls (the k × k factor D and D·Uᵀ + ηYᵀ) and no elementwise pass over the bases.
         Without autograd both Ū and the retracted basis overwrite ``yt`` (a scratch the
-        caller owns): no copies in or out of the GEMM and the triangular solve."""
+        caller owns): no copies in or out of the GEMM and the triangular solve (the polar
+        retraction returns its own scratch, ``polar_q``). ``degrees`` collects the polar
+        series degrees used ({degree: rows})."""
         rows, k, n = ut.shape
         inplace = not torch.is_grad_enabled()
         eye = torch.eye(k, dtype=ut.dtype, device=ut.device)
@@ -218,6 +234,12 @@ class GrassmannRound(nn.Module):
         u_bar = torch.baddbmm(yt, d, ut, out=yt if inplace else None)
         _add(tally, "tangent", (4 * n * k * k + k * k) * rows)
         _add(tally, "update", n * k * rows)
+        if retraction == "polar":
+            q, degree = polar_rows(u_bar, ws=ws)
+            _add(tally, "retraction", polar_flops(n, k, degree) * rows)
+            if degrees is not None:
+                degrees[degree] = degrees.get(degree, 0) + rows
+            return q
         if retraction == "cholesky":
             _add(tally, "retraction", cholesky_qr_flops(n, k) * rows)
             return cholesky_qr_rows(u_bar, out=u_bar if inplace else None, gram_out=ws("gram", (rows, k, k), ut))
@@ -239,7 +261,7 @@ class GrassmannRound(nn.Module):
         return torch.mm(ut.reshape(rows * k, n), a_t, out=ws("w", (rows * k, n), ut)).reshape(rows, k, n)
 
     def forward(self, ut, graph, eta, retraction: str, tally: dict[str, int], perm: torch.Tensor | None = None,
-                ws=_none_ws) -> torch.Tensor:
+                ws=_none_ws, degrees: dict[int, int] | None = None) -> torch.Tensor:
         """One round on all rows ``ut`` (row i stays agent i). ``graph`` is a neighbour table
         (pairwise) or the [(m, E_m)] blocks of the size-sorted agent order ``perm``
         (hyperedges). Singletons (m = 1) have no neighbour and keep U (Eq. 3 with an empty
@@ -251,7 +273,7 @@ class GrassmannRound(nn.Module):
             if ut.shape[0] == 0:
                 return ut
             yt = self.pairwise_messages(ut, self._phi(ut, self._scaled_a(eta.sqrt(), tally), tally), graph, tally)
-            return self._step(ut, yt, retraction, tally)
+            return self._step(ut, yt, retraction, tally, degrees=degrees)
         rows, k, n = ut.shape
         # Gathers go through the 2-D (rows, k·n) view: index_select copies whole rows there
         # (~7× faster than on the 3-D tensor).
@@ -274,7 +296,7 @@ class GrassmannRound(nn.Module):
                 index = perm[start:stop]
                 block = torch.index_select(flat, 0, index, out=ws("block", (stop - start, k * n), ut)).view(-1, k, n)
                 yt = self.hyperedge_messages(block, self._phi(block, a_t, tally, ws), m, tally, ws)
-                q = self._step(block, yt, retraction, tally, ws=ws).reshape(-1, k * n)
+                q = self._step(block, yt, retraction, tally, ws=ws, degrees=degrees).reshape(-1, k * n)
                 if grad:
                     rows_done.append(index)
                     pieces.append(q)
@@ -403,7 +425,7 @@ class GrassmannHypergraphNet(nn.Module):
                 if current.numel():
                     sizes[int(neighbors.shape[1]) + 1] = int(current.numel())  # computed slots incl. self
                 stats.sizes.append(sizes)
-                ut = self.rounds[t](ut, graph, eta[t], c.retraction, tally)
+                ut = self.rounds[t](ut, graph, eta[t], c.retraction, tally, degrees=stats.polar_degrees)
                 continue
             offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
             with torch.no_grad():
@@ -415,7 +437,8 @@ class GrassmannHypergraphNet(nn.Module):
             stats.sizes.append(edges.size_histogram())
             perm, buckets = edges.size_sorted()
             # Row i of ``ut`` stays agent i: the round updates the rows of its hyperedges.
-            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm, ws=self.workspace.get)
+            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm, ws=self.workspace.get,
+                                degrees=stats.polar_degrees)
         r_final = self._probe_energy(ut, tally)
         if neighbors is not None:
             r_final = r0.index_copy(0, current, r_final)
@@ -455,7 +478,8 @@ class GrassmannHypergraphNet(nn.Module):
         ut = out if out is not None else torch.cat(bases)
         return ut, torch.cat(energies) if len(energies) > 1 else energies[0]
 
-    def flops(self, num_agents: int, route: int, members: int | None = None) -> dict[str, int]:
+    def flops(self, num_agents: int, route: int, members: int | None = None,
+              polar_degree: int = POLAR_NOMINAL_DEGREE) -> dict[str, int]:
         """Analytic FLOPs of one forward on ``num_agents`` real agents.
 
         Assumes every hyperedge has ``members`` members (default ``h_max``, the worst case
@@ -463,7 +487,10 @@ class GrassmannHypergraphNet(nn.Module):
         passes the Grassmann test at the first anchor. For the pairwise variant, every agent
         has h_max − 1 neighbours. Matmuls count 2 FLOPs per multiply-add; QR, Cholesky and
         the triangular solve use the textbook counts in layers/grassmann.py; elementwise ops
-        1 per element; index/gather/sort ops move data and count 0.
+        1 per element; index/gather/sort ops move data and count 0. The polar retraction's
+        series degree depends on the data (on ‖ŪᵀŪ − I‖_F); the count assumes
+        ``polar_degree`` (default 6, enough for ‖ŪᵀŪ − I‖_F ≤ 0.17, which covers the
+        shipped detector's frames: 99th percentile 0.15); ``last_stats`` has the degrees run.
         """
         c = self.config
         if not 0 <= route < len(c.routes):
@@ -485,7 +512,8 @@ class GrassmannHypergraphNet(nn.Module):
         edges = sum(hist.values())
         # Singletons (members = 1) have no neighbour and skip the rounds (Ū = U).
         active = big_n - hist.get(1, 0) if c.edges == "hyper" else (big_n if c.h_max > 1 else 0)
-        retraction = cholesky_qr_flops(n, k) if c.retraction == "cholesky" else householder_qr_flops(n, k)
+        retraction = {"polar": polar_flops(n, k, polar_degree), "cholesky": cholesky_qr_flops(n, k),
+                      "qr": householder_qr_flops(n, k)}[c.retraction]
         for _ in range(rounds):
             if c.edges == "hyper":
                 _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))

@@ -14,8 +14,25 @@ the sign fix (tested in tests/test_ghn.py; which one is faster is measured by
 ``ehope bench scaling``). The first orthonormalisation of the embedding is one Cholesky-QR
 pass plus one Newton–Schulz step (``cholesky_qr_polished_rows``): same span, orthonormal to
 working precision, and two matmuls instead of CholeskyQR2's second LAPACK pass.
+
+Polar retraction (``polar_rows``, the default inside the rounds). Q = Ū(ŪᵀŪ)^{-1/2}, the
+closest orthonormal matrix to Ū, spans the same subspace as Ū and hence as QR's Q; it is a
+different basis of it (Q_polar = Q_qr·R' for an orthogonal R'), which nothing downstream
+can see: φ, ψ, the Grassmann test and the read-out are all functions of the span (φ(UR) =
+φ(U), ψ(M, UR) = ψ(M, U)R, ‖(UR)ᵀV‖_F = ‖UᵀV‖_F). Because Ψ is tangent, G = ŪᵀŪ = I + E
+with E = η²ΨᵀΨ symmetric positive semi-definite and small (‖E‖_F ≈ 0.02–0.2 in practice), so
+(I + E)^{-1/2} is a rapidly converging binomial series in E, evaluated by Horner's rule as
+batched k × k matmuls. Unlike LAPACK's Cholesky and triangular solve, which run one small
+matrix at a time on one thread, every step is a batched GEMM (measured: ``ehope bench
+scaling``'s retraction micro-benchmark). The degree is chosen per batch from ‖E‖_F with a
+proven bound on the orthonormality error (``polar_radius``); a batch whose ‖E‖_F is beyond
+the largest degree's radius falls back to Cholesky-QR.
 """
 from __future__ import annotations
+
+import functools
+import math
+from fractions import Fraction
 
 import torch
 
@@ -49,6 +66,11 @@ def cholesky_qr_rows(xt: torch.Tensor, out: torch.Tensor | None = None, gram_out
     then runs in place, with no copy of xt); ``gram_out`` (3-D, no autograd) is scratch
     for the Gram matrices."""
     gram = xt @ xt.transpose(-2, -1) if gram_out is None else torch.bmm(xt, xt.transpose(-2, -1), out=gram_out)
+    return _cholesky_qr_from_gram(xt, gram, out)
+
+
+def _cholesky_qr_from_gram(xt: torch.Tensor, gram: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
+    """The rest of ``cholesky_qr_rows`` once the Gram matrices xᵀx are known."""
     lower, info = torch.linalg.cholesky_ex(gram)
     if bool((info != 0).any()):
         q = qr_rows(xt)
@@ -109,6 +131,127 @@ def cholesky_qr_polished_rows(xt: torch.Tensor, ws=_no_scratch, out: torch.Tenso
     if polished is None:
         return cholesky_qr_rows(q, out=out), False
     return polished, True
+
+
+# The polar retraction's series: (1 + x)^(-1/2) = Σ_j c_j x^j, c_j = C(2j, j)·(−1/4)^j.
+POLAR_MAX_DEGREE = 10
+POLAR_TOL = 2e-6  # float32 bound on ‖QᵀQ − I‖_F from truncating the series (rounding adds ~1e-6)
+# Per dtype: the truncation stays below that dtype's own rounding of the result.
+_POLAR_TOLS = {torch.float64: 1e-13, torch.float32: POLAR_TOL, torch.bfloat16: 1e-2, torch.float16: 1e-3}
+POLAR_NOMINAL_DEGREE = 6  # what the analytic FLOP count assumes (‖E‖_F ≤ 0.17; see GrassmannHypergraphNet.flops)
+_SERIES = tuple(Fraction((-1) ** j * math.comb(2 * j, j), 4 ** j) for j in range(POLAR_MAX_DEGREE + 1))
+
+
+def _residual_coefficients(degree: int) -> list[Fraction]:
+    """Exact coefficients h_i of f(x) = (1 + x)·p(x)² − 1 = x^{d+1}·Σ_i h_i x^i for the
+    degree-d truncation p of the series (f's lower coefficients vanish identically)."""
+    p = _SERIES[: degree + 1]
+    square = [Fraction(0)] * (2 * degree + 1)
+    for i, a in enumerate(p):
+        for j, b in enumerate(p):
+            square[i + j] += a * b
+    f = [Fraction(0)] * (2 * degree + 2)
+    for i, a in enumerate(square):
+        f[i] += a
+        f[i + 1] += a
+    f[0] -= 1
+    assert all(c == 0 for c in f[: degree + 1])
+    return f[degree + 1:]
+
+
+@functools.lru_cache(maxsize=None)
+def polar_radius(degree: int, tol: float = POLAR_TOL) -> float:
+    """Largest τ such that every symmetric E with ‖E‖_F ≤ τ gets ‖QᵀQ − I‖_F ≤ ``tol``
+    from the degree-d series, Q = Ū·p(E).
+
+    Why it holds: QᵀQ − I = (I + E)p(E)² − I = f(E), whose eigenvalues are f(x_i) for
+    the eigenvalues x_i of E, |x_i| ≤ ‖E‖_F. With f(x) = x^{d+1}h(x) and H(τ) = max_{|x|≤τ}|h|,
+    ‖f(E)‖_F² = Σ f(x_i)² ≤ H² Σ x_i^{2(d+1)} ≤ H² (Σ x_i²)^{d+1} = H²‖E‖_F^{2(d+1)}, so
+    H(τ)·τ^{d+1} ≤ tol suffices. H is the maximum of |h| on a 121-point grid of [−τ, τ]
+    that includes both ends, where it is attained for every degree ≤ 10 (checked against a
+    20,001-point grid); the result is shrunk by 0.1 % for safety. Radii for tol = 2e-6:
+    0.0016, 0.015, 0.044, 0.083, 0.127, 0.172, 0.215, 0.256, 0.294, 0.329 (d = 1 … 10)."""
+    if degree < 1:
+        raise ValueError(f"degree must be ≥ 1, got {degree}")
+    h = [float(c) for c in _residual_coefficients(degree)]
+
+    def bound(tau: float) -> float:
+        grid = (tau * (i / 60.0 - 1.0) for i in range(121))
+        worst = max(abs(sum(c * x ** i for i, c in enumerate(h))) for x in grid)
+        return worst * tau ** (degree + 1)
+
+    lo, hi = 0.0, 0.9
+    for _ in range(32):  # bound(τ) is increasing in τ
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if bound(mid) <= tol else (lo, mid)
+    return lo * 0.999
+
+
+def polar_degree(size: float, tol: float = POLAR_TOL, max_degree: int = POLAR_MAX_DEGREE) -> int:
+    """Smallest series degree whose ``polar_radius`` covers ‖E‖_F = ``size``; 0 if none does."""
+    for degree in range(1, max_degree + 1):
+        if size <= polar_radius(degree, tol):
+            return degree
+    return 0
+
+
+def polar_rows(xt: torch.Tensor, ws=_no_scratch, tol: float | None = None,
+               max_degree: int = POLAR_MAX_DEGREE) -> tuple[torch.Tensor, int]:
+    """Polar retraction for bases stored as rows: xt = Ūᵀ (B, k, n) → Qᵀ with Q = Ū(ŪᵀŪ)^{-1/2}.
+
+    G = ŪᵀŪ = I + E; (I + E)^{-1/2} ≈ p(E) = Σ_{j≤d} c_j E^j by Horner's rule
+    (T ← T·E + c_j I, one batched k × k matmul per degree above 1), then Qᵀ = p(E)·Ūᵀ
+    (p(E) is symmetric). The degree d is the smallest whose ``polar_radius`` covers the
+    batch's largest ‖E‖_F, which bounds ‖QᵀQ − I‖_F by ``tol`` (plus float rounding; default
+    per dtype: 2e-6 for float32, 1e-13 for float64). Q = Ū·p(E)
+    is Ū times an invertible k × k matrix, so its span is exactly span(Ū). Where even
+    ``max_degree`` is not enough (Ū far from orthonormal, e.g. a huge step) the batch falls
+    back to Cholesky-QR, reusing G. Returns (Qᵀ, d), d = 0 for the fallback. ``ws(name,
+    shape, like)`` may supply scratch tensors (no autograd); the result is then the
+    ``polar_q`` scratch, which must not be xt."""
+    batch, k, n = xt.shape
+    grad = torch.is_grad_enabled()
+    tol = _POLAR_TOLS.get(xt.dtype, POLAR_TOL) if tol is None else tol
+    gram = torch.bmm(xt, xt.transpose(1, 2), out=ws("polar_gram", (batch, k, k), xt))
+    eye = torch.eye(k, dtype=xt.dtype, device=xt.device)
+    if grad:
+        e = gram - eye
+    else:
+        e = gram
+        e.diagonal(dim1=1, dim2=2).sub_(1.0)  # E = G − I in place (k numbers per basis)
+    size = float(torch.linalg.vector_norm(e.detach().reshape(batch, k * k), dim=1).max()) if batch else 0.0
+    degree = polar_degree(size, tol, max_degree) if math.isfinite(size) else 0
+    if degree == 0:
+        if not grad:
+            e.diagonal(dim1=1, dim2=2).add_(1.0)  # back to G
+        return _cholesky_qr_from_gram(xt, gram, None), 0
+    c = [float(v) for v in _SERIES[: degree + 1]]
+    buffers = [ws("polar_t0", (batch, k, k), xt), ws("polar_t1", (batch, k, k), xt)]
+    # c_j·I is added on the diagonal only (k numbers per basis): a full (k × k) addend in
+    # baddbmm costs ~20 % more than the matmul and this add together.
+    t = torch.mul(e, c[degree], out=buffers[0])
+    _add_diagonal(t, c[degree - 1])
+    for step, j in enumerate(range(degree - 2, -1, -1)):
+        t = torch.bmm(t, e, out=buffers[(step + 1) % 2])
+        _add_diagonal(t, c[j])
+    return torch.bmm(t, xt, out=ws("polar_q", (batch, k, n), xt)), degree
+
+
+def _add_diagonal(t: torch.Tensor, value: float) -> None:
+    """t ← t + value·I for each matrix of the batch, in place (autograd records it: t is a
+    fresh matmul output that nothing has saved yet)."""
+    t.diagonal(dim1=-2, dim2=-1).add_(value)
+
+
+def polar_flops(n: int, k: int, degree: int) -> int:
+    """``polar_rows`` per basis: Gram 2nk², E = G − I (k), the size check 2k², the first
+    Horner term c_d·E + c_{d−1}·I (2k²), d − 1 steps T·E + c_j·I (2k³ + k² each), and
+    Qᵀ = T·Ūᵀ (2nk²). Degree 0 (the Cholesky-QR fallback on the same Gram) adds the
+    Cholesky k³/3 and the triangular solve nk² instead of the series."""
+    common = 2 * n * k * k + k + 2 * k * k
+    if degree == 0:
+        return common + k ** 3 // 3 + n * k * k
+    return common + 2 * k * k + (degree - 1) * (2 * k ** 3 + k * k) + 2 * n * k * k
 
 
 def polish_flops(n: int, k: int) -> int:
