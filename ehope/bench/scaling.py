@@ -43,7 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--polar-route", type=int, nargs="*", default=[2],
                         help="routes also timed with the polar retraction instead of the default Cholesky-QR: the same "
                              "function (same span), batched GEMMs only (empty: none)")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch intra-op thread counts")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2],
+                        help="torch intra-op thread counts (on a GPU they only affect the host side)")
+    parser.add_argument("--device", default="cpu",
+                        help="where both models run: cpu (default) or cuda / cuda:N; on a GPU every forward is "
+                             "followed by torch.cuda.synchronize and the peak memory is the CUDA allocator's")
     parser.add_argument("--dim", type=int, default=128, help="agent feature width C for both models")
     parser.add_argument("--density", type=float, default=0.05,
                         help="agents per square metre (0.05: L = 384 fills an 88 m square)")
@@ -108,12 +112,41 @@ def _reset_peak() -> bool:
         return False
 
 
-def _measure(fn, repeats: int, warmup: int, max_seconds: float) -> tuple[list[float], list[float], float]:
-    """Wall and thread-CPU seconds of each timed call, and the peak RSS above the start (MB)."""
+class _PeakMemory:
+    """Peak memory above the level at ``start()``, in MB: the process's resident set on a CPU
+    (kernel high-water mark), the CUDA caching allocator's peak on a GPU; NaN where unknown."""
+
+    def __init__(self, device: torch.device):
+        self.device = device
+        self.cuda = device.type == "cuda"
+        self.base: int | None = None
+        self.ok = False
+
+    def start(self) -> None:
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+            torch.cuda.reset_peak_memory_stats(self.device)
+            self.base, self.ok = torch.cuda.memory_allocated(self.device), True
+            return
+        self.base = _rss_kb("VmRSS")
+        self.ok = _reset_peak() and self.base is not None
+
+    def stop(self) -> float:
+        if not self.ok:
+            return float("nan")
+        if self.cuda:
+            return max(torch.cuda.max_memory_allocated(self.device) - self.base, 0) / 2 ** 20
+        peak = _rss_kb("VmHWM")
+        return max((peak - self.base) / 1024.0, 0.0) if peak is not None else float("nan")
+
+
+def _measure(fn, repeats: int, warmup: int, max_seconds: float,
+             peak: _PeakMemory | None = None) -> tuple[list[float], list[float], float]:
+    """Wall and thread-CPU seconds of each timed call, and the peak memory above the start (MB)."""
     for _ in range(warmup):
         fn()
-    baseline = _rss_kb("VmRSS")
-    can_peak = _reset_peak() and baseline is not None
+    peak = peak or _PeakMemory(torch.device("cpu"))
+    peak.start()
     times: list[float] = []
     cpu: list[float] = []
     start = time.perf_counter()
@@ -122,18 +155,17 @@ def _measure(fn, repeats: int, warmup: int, max_seconds: float) -> tuple[list[fl
         fn()
         times.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
-    peak = _rss_kb("VmHWM") if can_peak else None
-    peak_mb = (peak - baseline) / 1024.0 if peak is not None else float("nan")
-    return times, cpu, max(peak_mb, 0.0) if peak_mb == peak_mb else peak_mb
+    return times, cpu, peak.stop()
 
 
-def _inputs(agents: int, dim: int, density: float, seed: int):
+def _inputs(agents: int, dim: int, density: float, seed: int, device: torch.device | str = "cpu"):
     g = torch.Generator().manual_seed(seed + agents)
     side = math.sqrt(agents / density)
     features = torch.randn(1, agents, dim, generator=g)
     positions = torch.rand(1, agents, 2, generator=g) * side
     mask = torch.ones(1, agents, dtype=torch.bool)
-    return features, positions, mask
+    # Drawn on the CPU, so every device times the same inputs.
+    return features.to(device), positions.to(device), mask.to(device)
 
 
 def run_sweep(args) -> list[Row]:
@@ -141,6 +173,7 @@ def run_sweep(args) -> list[Row]:
 
     from ehope.model.interaction import make_interaction
 
+    device = torch.device(args.device)
     torch.manual_seed(args.seed)
     ghn = make_interaction("ghn", args.dim).eval()
     ghn_qr = make_interaction("ghn", args.dim, retraction="qr").eval()
@@ -148,6 +181,9 @@ def run_sweep(args) -> list[Row]:
     ghn_polar = make_interaction("ghn", args.dim, retraction="polar").eval()
     ghn_polar.load_state_dict(ghn.state_dict())
     transformer = make_interaction("transformer", args.dim).eval()
+    for model in (ghn, ghn_qr, ghn_polar, transformer):
+        model.to(device)
+    peak = _PeakMemory(device)
     plan = []
     for threads in args.threads:
         for agents in args.agents:
@@ -168,24 +204,26 @@ def run_sweep(args) -> list[Row]:
     try:
         for (threads, agents), configs in groups.items():
             torch.set_num_threads(threads)
-            features, positions, mask = _inputs(agents, args.dim, args.density, args.seed)
+            features, positions, mask = _inputs(agents, args.dim, args.density, args.seed, device)
 
             def forward_of(model, route):
                 def forward():
                     with torch.no_grad():
                         model(features, positions, mask, route)
+                    if device.type == "cuda":
+                        torch.cuda.synchronize(device)  # time the kernels, not their launch
                 return forward
 
             fns = [forward_of(model, route) for _, model, route in configs]
             if args.interleave:
                 measured = _measure_interleaved(fns, args.repeats, args.warmup, args.max_seconds,
-                                                after=[lambda m=m: _stats(m) for _, m, _ in configs])
+                                                after=[lambda m=m: _stats(m) for _, m, _ in configs], peak=peak)
             else:
                 measured = []
                 for fn, (_, model, _) in zip(fns, configs):
-                    times, cpu, peak = _measure(fn, args.repeats, args.warmup, args.max_seconds)
-                    measured.append((times, cpu, peak, _stats(model)))
-            for (name, model, route), (times, cpu, peak, (flops_last, mean_edge)) in zip(configs, measured):
+                    times, cpu, peak_mb = _measure(fn, args.repeats, args.warmup, args.max_seconds, peak)
+                    measured.append((times, cpu, peak_mb, _stats(model)))
+            for (name, model, route), (times, cpu, peak_mb, (flops_last, mean_edge)) in zip(configs, measured):
                 if name == "transformer":
                     depth, k = model.config.depths[route], 0
                     flops, mean_edge = model.flops(agents, route)["total"], 0.0
@@ -193,7 +231,7 @@ def run_sweep(args) -> list[Row]:
                     depth, k = model.config.routes[route]
                     flops = flops_last
                 rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times),
-                                1e3 * min(times), len(times), round(peak, 1), int(flops), flops / (agents * depth),
+                                1e3 * min(times), len(times), round(peak_mb, 1), int(flops), flops / (agents * depth),
                                 round(mean_edge, 3), 1e3 * statistics.median(cpu)))
                 bar.update(1)
     finally:
@@ -211,21 +249,20 @@ def _stats(model) -> tuple[int, float]:
     return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0)
 
 
-def _measure_interleaved(fns, repeats: int, warmup: int, max_seconds: float, after) -> list[tuple]:
+def _measure_interleaved(fns, repeats: int, warmup: int, max_seconds: float, after,
+                         peak: _PeakMemory | None = None) -> list[tuple]:
     """``_measure`` for several calls timed round-robin: warm-up of each, one untimed call of
     each for its peak RSS (and ``after[i]()``, read right after it), then rounds of one timed
     call of each; a call stops repeating once its timed calls exceed ``max_seconds`` (after
     at least one). Returns [(wall times, CPU times, peak MB, after value)] per call."""
     out = []
+    peak = peak or _PeakMemory(torch.device("cpu"))
     for fn, read in zip(fns, after):
         for _ in range(warmup):
             fn()
-        baseline = _rss_kb("VmRSS")
-        can_peak = _reset_peak() and baseline is not None
+        peak.start()
         fn()
-        peak = _rss_kb("VmHWM") if can_peak else None
-        peak_mb = max((peak - baseline) / 1024.0, 0.0) if peak is not None else float("nan")
-        out.append(([], [], peak_mb, read()))
+        out.append(([], [], peak.stop(), read()))
     spent = [0.0] * len(fns)
     for _ in range(repeats):
         for i, fn in enumerate(fns):
@@ -240,7 +277,8 @@ def _measure_interleaved(fns, repeats: int, warmup: int, max_seconds: float, aft
     return out
 
 
-def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k: int = 32) -> list[dict]:
+def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k: int = 32,
+                     device: torch.device | str = "cpu") -> list[dict]:
     """The retraction alone on the same tangent updates Ū = U + ηΨ (η = 0.5, ‖ŪᵀŪ − I‖_F ≈ 0.1,
     like the rounds'), Householder QR (with the sign fix), Cholesky-QR and the polar series
     timed alternately (so all see the same machine load), in tiles of 256 bases as the GHN
@@ -253,8 +291,8 @@ def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k
     try:
         for agents in agents_list:
             g = torch.Generator().manual_seed(agents)
-            ut = qr_rows(torch.randn(agents, k, n, generator=g))
-            y = torch.randn(agents, k, n, generator=g)
+            ut = qr_rows(torch.randn(agents, k, n, generator=g)).to(device)
+            y = torch.randn(agents, k, n, generator=g).to(device)
             psi = y - (y @ ut.transpose(1, 2)) @ ut  # tangent (rows)
             # Scale each step so that E = η²ΨᵀΨ has ‖E‖_F = 0.1, as in the rounds.
             size = torch.linalg.matrix_norm(0.25 * psi @ psi.transpose(1, 2))
@@ -268,6 +306,8 @@ def retraction_micro(agents_list, threads: int, repeats: int = 7, n: int = 64, k
                         t0 = time.perf_counter()
                         for tile in tiles:
                             fn(tile)
+                        if u_bar.is_cuda:
+                            torch.cuda.synchronize(u_bar.device)
                         times[name].append(time.perf_counter() - t0)
                 degree = polar_rows(tiles[0])[1]
             qr_ms, chol_ms, polar_ms = (1e3 * statistics.median(times[key]) for key in ("qr", "cholesky", "polar"))
@@ -444,6 +484,16 @@ def run(args: argparse.Namespace) -> int:
 
     if min(args.agents) < 1 or args.repeats < 1 or args.density <= 0 or min(args.threads) < 1:
         raise ConfigError("--agents, --repeats, --threads must be ≥ 1 and --density > 0")
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as err:
+        raise ConfigError(f"--device {args.device!r}: {err}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device must be cpu or cuda[:N], got {args.device!r}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {args.device}: no CUDA device is available here (torch.cuda.is_available() is False)")
+    if args.compare_ref and device.type != "cpu":
+        raise ConfigError("--compare-ref times CPU code only; drop it or use --device cpu")
     if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)
            + list(args.polar_route)):
         raise ConfigError("routes must be 0, 1 or 2")
@@ -459,12 +509,15 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         writer.writerow(asdict(row))
     atomic_write_text(paths["csv"], buf.getvalue())
-    machine = f"{platform.processor() or platform.machine()}, torch {torch.__version__}, CPU"
+    device = torch.device(args.device)
+    machine = (f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}, CUDA {torch.version.cuda}"
+               if device.type == "cuda" else f"{platform.processor() or platform.machine()}, torch {torch.__version__}, CPU")
     summary = {"machine": machine, "cpus": os.cpu_count(), "load_average_before_after": [load_before, _load()],
-               "dim": args.dim, "density": args.density, "repeats": args.repeats,
+               "device": str(device), "dim": args.dim, "density": args.density, "repeats": args.repeats,
                "command": "ehope bench scaling " + " ".join(_argv(args)), **summarise(rows)}
     summary["retraction_micro"] = [item for threads in args.threads
-                                   for item in retraction_micro(sorted({min(a, 16384) for a in args.agents}), threads)]
+                                   for item in retraction_micro(sorted({min(a, 16384) for a in args.agents}), threads,
+                                                                device=device)]
     if args.compare_ref:
         summary["versions"] = compare_versions(args.compare_ref, args.compare_agents, args.dim, args.density, args.seed,
                                                args.repeats)
@@ -502,7 +555,7 @@ def _load() -> float | None:
 
 
 def _argv(args) -> list[str]:
-    parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes),
+    parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes), "--device", str(args.device),
              "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--dim", str(args.dim),
              "--density", str(args.density), "--max-seconds", str(args.max_seconds), "--name", args.name]
     if args.qr_route != [2]:
