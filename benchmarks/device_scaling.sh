@@ -5,8 +5,9 @@
 #   device run:  bash benchmarks/device_scaling.sh          (writes under $OUT, which comes back)
 #   locally:     DEVICE=cpu AGENTS="192 384" OUT=/tmp/x bash benchmarks/device_scaling.sh
 #
-# Uses the machine's own python3 and PyTorch (no install: PYTHONPATH points at this tree);
-# the CPU baseline of the same run is the `cpu` row set, so ratios compare like with like.
+# Uses the machine's own python3 and PyTorch (no install: PYTHONPATH points at this tree). The
+# Transformer baseline runs on the same device in the same run, so the ratios compare like with
+# like; for a CPU baseline on that machine, run it again with DEVICE=cpu.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1

@@ -177,8 +177,20 @@ def test_polar_radius_bounds_the_orthonormality_error(degree, k, seed, signed):
     p = sum(float(c) * torch.linalg.matrix_power(e, j) for j, c in enumerate(_SERIES[: degree + 1]))
     err = torch.linalg.matrix_norm((eye + e) @ p @ p - eye)
     assert err <= POLAR_TOL * (1 + 1e-6)
-    # The radius is not needlessly small: 1.5× beyond it the bound no longer holds in general.
-    assert polar_radius(degree) * 1.5 > polar_radius(degree) and polar_degree(polar_radius(degree)) == degree
+    assert polar_degree(polar_radius(degree)) == degree
+
+
+@pytest.mark.parametrize("degree", range(1, POLAR_MAX_DEGREE + 1))
+def test_polar_radius_is_not_needlessly_small(degree):
+    """1.5× beyond the radius some E (a single eigenvalue of either sign) breaks the tolerance:
+    the degree choice does not spend more Horner steps than the bound needs."""
+    eye = torch.eye(3, dtype=torch.float64)
+    worst = 0.0
+    for sign in (1.0, -1.0):
+        e = torch.diag(torch.tensor([sign * 1.5 * polar_radius(degree), 0.0, 0.0], dtype=torch.float64))
+        p = sum(float(c) * torch.linalg.matrix_power(e, j) for j, c in enumerate(_SERIES[: degree + 1]))
+        worst = max(worst, float(torch.linalg.matrix_norm((eye + e) @ p @ p - eye)))
+    assert worst > POLAR_TOL
 
 
 def test_polar_radii_increase_and_fallback_beyond():
@@ -211,6 +223,13 @@ def test_polar_retraction_gradient_matches_householder():
     # Equal up to the series' truncation, which the tolerance controls.
     assert (grads[2e-6] - exact).abs().max() < 1e-4 * scale
     assert (grads[1e-13] - exact).abs().max() < 1e-9 * scale
+
+
+def test_polar_degree_limits_name_the_problem():
+    with pytest.raises(ValueError, match="max_degree"):
+        polar_rows(torch.zeros(2, 3, 8), max_degree=POLAR_MAX_DEGREE + 2)
+    with pytest.raises(ValueError, match="degree"):
+        polar_radius(0)
 
 
 def test_polar_retraction_handles_empty_and_non_finite_batches():

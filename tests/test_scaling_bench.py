@@ -44,7 +44,9 @@ def test_scaling_bench_back_to_back_gives_the_same_table(tmp_path):
         with open(tmp_path / f"{name}.csv") as fh:
             tables.append({(r["model"], r["route"]): (r["flops"], r["repeats"]) for r in csv.DictReader(fh)})
     assert tables[0] == tables[1] and len(tables[0]) == 3
-    assert "--no-interleave" in json.loads((tmp_path / "b.json").read_text())["command"]
+    command = json.loads((tmp_path / "b.json").read_text())["command"]
+    for option in ("--no-interleave", "--transformer-routes 2", "--warmup 1", "--seed 0", "--device cpu"):
+        assert option in command  # the recorded command reproduces the run
 
 
 def test_scaling_bench_device_errors_name_the_option(tmp_path, capsys):
@@ -53,6 +55,8 @@ def test_scaling_bench_device_errors_name_the_option(tmp_path, capsys):
     base = ["bench", "scaling", "--agents", "40", "--threads", "1", "--no-progress", "--out", str(tmp_path)]
     assert main(base + ["--device", "tpu"]) == 2
     assert "--device" in capsys.readouterr().err
+    assert main(base + ["--device", "cpu:3"]) == 2
+    assert "no index" in capsys.readouterr().err
     if not torch.cuda.is_available():
         assert main(base + ["--device", "cuda"]) == 2
         assert "no CUDA device" in capsys.readouterr().err

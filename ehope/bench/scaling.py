@@ -492,6 +492,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--device must be cpu or cuda[:N], got {args.device!r}")
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"--device {args.device}: no CUDA device is available here (torch.cuda.is_available() is False)")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ConfigError(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if device.type == "cpu" and device.index not in (None, 0):
+        raise ConfigError(f"--device {args.device}: a CPU device has no index; use --device cpu")
     if args.compare_ref and device.type != "cpu":
         raise ConfigError("--compare-ref times CPU code only; drop it or use --device cpu")
     if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)
@@ -556,8 +560,10 @@ def _load() -> float | None:
 
 def _argv(args) -> list[str]:
     parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes), "--device", str(args.device),
-             "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--dim", str(args.dim),
-             "--density", str(args.density), "--max-seconds", str(args.max_seconds), "--name", args.name]
+             "--transformer-routes", *map(str, args.transformer_routes),
+             "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
+             "--dim", str(args.dim), "--density", str(args.density), "--max-seconds", str(args.max_seconds),
+             "--seed", str(args.seed), "--name", args.name]
     if args.qr_route != [2]:
         parts += ["--qr-route", *map(str, args.qr_route)]
     if args.polar_route != [2]:

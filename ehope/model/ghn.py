@@ -73,8 +73,8 @@ class GHNConfig:
     eta_init: float = 0.5  # initial step size η
     # Retraction inside the rounds: "cholesky" (Cholesky-QR, the same Q as QR; fewest FLOPs,
     # fastest on one CPU thread), "polar" (Ū(ŪᵀŪ)^{-1/2} by a bounded series: same span, so the
-    # same outputs; batched GEMMs only, faster with several threads; ~2.9× the retraction
-    # FLOPs) or "qr" (Householder with the sign fix). See docs/ghn.md.
+    # same outputs; batched GEMMs only: faster alone on 2 threads, not end to end on this CPU;
+    # 2.2–2.9× the retraction FLOPs) or "qr" (Householder with the sign fix). See docs/ghn.md.
     retraction: str = "cholesky"
     edges: str = "hyper"  # "hyper" (Eq. 2–3) or "pairwise" (radius graph, ablation d)
 
@@ -237,7 +237,7 @@ class GrassmannRound(nn.Module):
         if retraction == "polar":
             q, degree = polar_rows(u_bar, ws=ws)
             _add(tally, "retraction", polar_flops(n, k, degree) * rows)
-            if degrees is not None:
+            if degrees is not None and rows:
                 degrees[degree] = degrees.get(degree, 0) + rows
             return q
         if retraction == "cholesky":
@@ -489,8 +489,8 @@ class GrassmannHypergraphNet(nn.Module):
         the triangular solve use the textbook counts in layers/grassmann.py; elementwise ops
         1 per element; index/gather/sort ops move data and count 0. The polar retraction's
         series degree depends on the data (on ‖ŪᵀŪ − I‖_F); the count assumes
-        ``polar_degree`` (default 6, enough for ‖ŪᵀŪ − I‖_F ≤ 0.17, which covers the
-        shipped detector's frames: 99th percentile 0.15); ``last_stats`` has the degrees run.
+        ``polar_degree`` (default 6, enough for ‖ŪᵀŪ − I‖_F ≤ 0.17: the shipped detector's
+        99th percentile is 0.15, its largest 0.19 needs 7); ``last_stats`` has the degrees run.
         """
         c = self.config
         if not 0 <= route < len(c.routes):

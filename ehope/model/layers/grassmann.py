@@ -15,7 +15,7 @@ the sign fix (tested in tests/test_ghn.py; which one is faster is measured by
 pass plus one Newton–Schulz step (``cholesky_qr_polished_rows``): same span, orthonormal to
 working precision, and two matmuls instead of CholeskyQR2's second LAPACK pass.
 
-Polar retraction (``polar_rows``, the default inside the rounds). Q = Ū(ŪᵀŪ)^{-1/2}, the
+Polar retraction (``polar_rows``, ``GHNConfig(retraction="polar")``). Q = Ū(ŪᵀŪ)^{-1/2}, the
 closest orthonormal matrix to Ū, spans the same subspace as Ū and hence as QR's Q; it is a
 different basis of it (Q_polar = Q_qr·R' for an orthogonal R'), which nothing downstream
 can see: φ, ψ, the Grassmann test and the read-out are all functions of the span (φ(UR) =
@@ -155,7 +155,8 @@ def _residual_coefficients(degree: int) -> list[Fraction]:
         f[i] += a
         f[i + 1] += a
     f[0] -= 1
-    assert all(c == 0 for c in f[: degree + 1])
+    if any(c != 0 for c in f[: degree + 1]):  # the series' defining property; cannot fail for exact C(2j, j)
+        raise ArithmeticError(f"series residual of degree {degree} has low-order terms")
     return f[degree + 1:]
 
 
@@ -171,8 +172,8 @@ def polar_radius(degree: int, tol: float = POLAR_TOL) -> float:
     that includes both ends, where it is attained for every degree ≤ 10 (checked against a
     20,001-point grid); the result is shrunk by 0.1 % for safety. Radii for tol = 2e-6:
     0.0016, 0.015, 0.044, 0.083, 0.127, 0.172, 0.215, 0.256, 0.294, 0.329 (d = 1 … 10)."""
-    if degree < 1:
-        raise ValueError(f"degree must be ≥ 1, got {degree}")
+    if not 1 <= degree <= POLAR_MAX_DEGREE:
+        raise ValueError(f"polar series degree must be in 1..{POLAR_MAX_DEGREE}, got {degree}")
     h = [float(c) for c in _residual_coefficients(degree)]
 
     def bound(tau: float) -> float:
@@ -209,6 +210,8 @@ def polar_rows(xt: torch.Tensor, ws=_no_scratch, tol: float | None = None,
     back to Cholesky-QR, reusing G. Returns (Qᵀ, d), d = 0 for the fallback. ``ws(name,
     shape, like)`` may supply scratch tensors (no autograd); the result is then the
     ``polar_q`` scratch, which must not be xt."""
+    if not 1 <= max_degree <= POLAR_MAX_DEGREE:
+        raise ValueError(f"max_degree must be in 1..{POLAR_MAX_DEGREE} (the stored series), got {max_degree}")
     batch, k, n = xt.shape
     grad = torch.is_grad_enabled()
     tol = _POLAR_TOLS.get(xt.dtype, POLAR_TOL) if tol is None else tol
