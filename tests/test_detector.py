@@ -133,8 +133,9 @@ def test_hard_routing_straight_through_reaches_router(frames):
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.backbone.parameters())
 
 
-def test_tiny_model_overfits_synthetic_frames(frames):
-    model = make_model("none")
+@pytest.mark.parametrize("kind", ["none", "ghn"])
+def test_tiny_model_overfits_synthetic_frames(frames, kind):
+    model = make_model(kind)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     batch = collate_frames(frames)
     history = []
@@ -153,6 +154,52 @@ def test_tiny_model_overfits_synthetic_frames(frames):
         assert (dist.min(axis=1) < 0.5).all(), dist.min(axis=1)
         assert (confident.label[nearest] == gt.label).all()
         np.testing.assert_allclose(confident.size[nearest], gt.size, rtol=0.25)
+
+
+def moving_frame(seed: int, direction: float = 1.0, sweeps: int = 3, lag: float = 0.1) -> Frame:
+    """Boxes moving at 3–7 m/s seen over ``sweeps`` stacked sweeps: sweep j (time lag j·lag s,
+    the fifth point column) sees each box where it was j·lag seconds before the key sweep.
+    ``direction`` −1 reverses every velocity; the key sweep's points are the same either way."""
+    frame = synthetic_frame(seed, n_boxes=3)
+    rng = np.random.default_rng(1000 + seed)
+    heading = rng.uniform(-np.pi, np.pi, len(frame.boxes))
+    speed = rng.uniform(3.0, 7.0, len(frame.boxes))
+    velocity = direction * np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)
+    b = frame.boxes
+    boxes = Boxes(center=b.center, size=b.size, yaw=b.yaw, label=b.label, velocity=velocity)
+    parts = []
+    for j in range(sweeps):
+        shift = np.concatenate([velocity * (j * lag), np.zeros((len(b), 1))], axis=1)
+        xyz = np.concatenate([surface_points(c - d, s, y, 200, rng)
+                              for c, d, s, y in zip(b.center, shift, b.size, b.yaw)])
+        parts.append(np.concatenate([xyz, np.full((len(xyz), 1), 50.0), np.full((len(xyz), 1), j * lag)], axis=1))
+    ground = frame.points[frame.points[:, 2] <= GROUND_Z + 1e-3]
+    points = np.concatenate(parts + [ground]).astype(np.float32)
+    return dataclasses.replace(frame, points=points, boxes=boxes, sample_token=f"{frame.sample_token}/{direction:+.0f}")
+
+
+def test_velocity_is_learned_from_stacked_sweeps():
+    """Velocity comes from the older sweeps: each frame is paired with its mirror image in
+    time (every velocity reversed), whose key sweep is the same point set, so nothing but
+    the older sweeps tells the two apart. After overfitting, both get their own velocities
+    to within 1 m/s (a model blind to the sweeps could at best predict 0 for both, 3–7 m/s off)."""
+    frames = [moving_frame(seed, direction) for seed in range(2) for direction in (1.0, -1.0)]
+    assert np.array_equal(frames[0].points[:600, :3], frames[1].points[:600, :3])  # same key sweep
+    model = make_model("none")
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    batch = collate_frames(frames)
+    for _ in range(600):  # the velocity code weighs 0.2 in the loss: it converges last (~500 steps)
+        losses = model.training_loss(batch)
+        opt.zero_grad()
+        losses["loss"].backward()
+        opt.step()
+    for frame, det in zip(frames, model.predict(frames)):
+        confident = det.boxes.subset(det.boxes.score > 0.3)
+        gt = frame.boxes
+        dist = np.linalg.norm(gt.center[:, None, :2] - confident.center[None, :, :2], axis=-1)
+        assert (dist.min(axis=1) < 0.5).all(), dist.min(axis=1)
+        error = np.linalg.norm(confident.velocity[dist.argmin(axis=1)] - gt.velocity, axis=1)
+        assert (error < 1.0).all(), (error, np.linalg.norm(gt.velocity, axis=1))
 
 
 def test_predict_contract(frames):
