@@ -49,6 +49,22 @@ def test_hand_computed_micro_config():
     assert s["box_head"].dense == 2 * 4 * 16 * 16 + 2 * 4 * 16 * 16 + 2 * 4 * 16 * 20
     assert s["pillars.scatter"].other == 20 * 8 and s["interaction"].total == 0
     assert s["decode"].other == 4 * 10 * 5 + 4 * 16
+    # What FlopCounterMode misses, by hand (LayerNorm 8, ReLU 1, sigmoid 4 per element):
+    # PFN: 5 offsets + the mean's index_add (3) per point, the means' division (3 per pillar),
+    # per point channel norm + ReLU + the scatter_reduce max-pool (1).
+    assert s["pillars.pfn"].other == 100 * (5 + 3) + 20 * 3 + 100 * 8 * (8 + 1 + 1) == 8860
+    # norm + ReLU after the strided conv and after each block: stage 1 (1 block, 8 ch, 4x4),
+    # stage 2 (2 blocks, 16 ch, 2x2); the neck's two 8-channel 4x4 outputs.
+    assert s["backbone.stage1"].other == 2 * 8 * 16 * 9 == 2304
+    assert s["backbone.stage2"].other == 3 * 16 * 4 * 9 == 1728
+    assert s["backbone.neck"].other == 2 * 8 * 16 * 9 == 2304
+    # head: the shared conv's norm + ReLU, the two branches' ReLUs (8 ch on 4x4).
+    assert s["head"].other == 8 * 16 * 9 + 2 * 8 * 16 == 1408
+    # agents: sigmoid of the 10 heatmaps twice, class max, 3x3 max-pool, top-k pass (16 cells);
+    # per agent the token MLP's ReLU + norm (8 wide) and 20 for decoding its code.
+    assert s["agents"].other == 2 * 10 * 16 * 4 + 10 * 16 + 9 * 16 + 16 + 4 * 8 * 9 + 4 * 20 == 1968
+    # box head: two ReLUs of 16, the 10-code add, 10 class sigmoids and 20 decoding per agent.
+    assert s["box_head"].other == 4 * (2 * 16 + 10 + 10 * 4 + 20) == 408
     shallow = count_flops(cfg, 0, 100, 20, 4)
     assert shallow.stages["backbone.stage1"].dense == 2 * 8 * 8 * 9 * 16
     assert shallow.total < count_flops(cfg, 1, 100, 20, 4).total < r.total
@@ -78,14 +94,20 @@ def test_dense_counts_match_flop_counter(route):
         assert counted(lambda: model.box_head(agents.features, agents)) == s["box_head"].dense
 
 
-def test_interaction_counts_come_from_the_module():
+@pytest.mark.parametrize("kind", ["ghn", "transformer", "euclidean", "pairwise"])
+def test_interaction_counts_come_from_the_module(kind):
+    """The detector's interaction stage is the module's own analytic count (hand-checked per
+    module in tests/test_interaction.py, fused attention and QR included)."""
     cfg = micro_config()
-    cfg.interaction.kind = "ghn"
-    cfg.interaction.options = {"n": 32}
+    cfg.interaction.kind = kind
+    cfg.interaction.options = {"n": 32} if kind != "transformer" else {"heads": 2}
     model = EnhancedHOPE(cfg)
     for route in range(3):
         r = count_flops(cfg, route, 100, 20, 4, interaction=model.interaction)
         assert r.stages["interaction"].total == model.interaction.flops(4, route)["total"] > 0
+    if kind == "transformer":
+        # 4 agents, C = 8, 2 heads, depth 6 on the deep route: QKᵀ and A·V, 2·L²·C each per block.
+        assert model.interaction.flops(4, 2)["attention"] == 6 * (2 * 16 * 8 + 2 * 16 * 8)
 
 
 def test_model_flops_uses_the_frames_own_counts():

@@ -378,6 +378,65 @@ def test_padding_agents_do_not_affect_real_ones(kind):
         assert torch.equal(out2[~mask], other_f[~mask])  # padding comes back unchanged
 
 
+@pytest.mark.parametrize("kind", ["transformer", "euclidean"])
+def test_baselines_run_only_their_route_depth(kind):
+    """The Transformer runs its first depths[route] blocks, the Euclidean network its first ℓ
+    rounds (A_t) and read-out r; nothing else runs or receives a gradient."""
+    torch.manual_seed(0)
+    options = {"depths": (2, 4, 6), "heads": 2} if kind == "transformer" else {"n": 16, "routes": SMALL_ROUTES}
+    net = make_interaction(kind, DIM, **options)
+    features, positions, mask = scene()
+    ran = []
+    if kind == "transformer":
+        for i, block in enumerate(net.blocks):
+            block.register_forward_hook(lambda mod, inp, out, i=i: ran.append(i))
+    for route, depth in enumerate((2, 4, 6)):
+        ran.clear()
+        net.zero_grad(set_to_none=True)
+        net(features, positions, mask, route).square().sum().backward()
+        if kind == "transformer":
+            assert ran == list(range(depth))
+            for i, block in enumerate(net.blocks):
+                assert all((p.grad is not None) == (i < depth) for p in block.parameters())
+        else:
+            for t, a in enumerate(net.A):
+                assert (a.grad is not None) == (t < depth)
+            for r, head in enumerate(net.readout):
+                assert (head.weight.grad is not None) == (r == route)
+
+
+@pytest.mark.parametrize("edges", ["hyper", "pairwise"])
+def test_no_tensor_is_agents_by_agents(edges):
+    """O(L) memory, checked on every operator's output (TorchDispatchMode): no tensor of the
+    forward has two dimensions of L/2 or more, i.e. nothing L × L (a matrix, mask or distance
+    table) is ever formed, on any route."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    agents = 1200
+    shapes = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in out if isinstance(out, (tuple, list)) else (out,):
+                if isinstance(t, torch.Tensor):
+                    shapes.append((str(func), tuple(t.shape)))
+            return out
+
+    net = make_interaction("ghn", DIM, n=16, probes=8, routes=SMALL_ROUTES, edges=edges)
+    g = torch.Generator().manual_seed(0)
+    positions = uniform_positions(agents, 0.05).unsqueeze(0)
+    features = torch.randn(1, agents, DIM, generator=g)
+    mask = torch.ones(1, agents, dtype=torch.bool)
+    with torch.no_grad(), Record():
+        for route in range(3):
+            net(features, positions, mask, route)
+    assert len(shapes) > 100
+    big = [(op, shape) for op, shape in shapes if sum(d >= agents // 2 for d in shape) >= 2]
+    assert not big, big[:5]
+    assert any(agents in shape for _, shape in shapes)  # the per-agent tensors were seen
+
+
 def test_each_route_runs_only_its_path():
     net = small_ghn()
     calls = {"rounds": [], "readout": [], "k": []}

@@ -61,3 +61,25 @@ def test_scaling_bench_device_errors_name_the_option(tmp_path, capsys):
         assert main(base + ["--device", "cuda"]) == 2
         assert "no CUDA device" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_scaling_bench_reports_the_memory_a_forward_needs(tmp_path):
+    """The GHN's reused buffers are freed before the peak is taken and reported as held
+    memory, which grows linearly with L (O(L) state); the Transformer holds none."""
+    args = ["bench", "scaling", "--agents", "1024", "4096", "--routes", "0", "--transformer-routes", "0",
+            "--threads", "1", "--repeats", "1", "--qr-route", "--polar-route", "--no-progress",
+            "--out", str(tmp_path), "--name", "mem"]
+    assert main(args) == 0
+    with open(tmp_path / "mem.csv") as fh:
+        rows = {(r["model"], int(r["agents"])): r for r in csv.DictReader(fh)}
+    held = {a: float(rows[("ghn", a)]["held_mb"]) for a in (1024, 4096)}
+    # Shallow route (k = 8, n = 64): the bases, k·n float32 per agent, plus tile-sized scratch
+    # that does not grow with L: 3072 more agents add at least their bases and at most a few
+    # such per-agent arrays.
+    bases_mb = 8 * 64 * 4 / 2 ** 20  # per agent
+    assert held[1024] >= 1024 * bases_mb
+    assert 3072 * bases_mb <= held[4096] - held[1024] <= 3 * 3072 * bases_mb
+    assert float(rows[("transformer", 1024)]["held_mb"]) == 0.0
+    for r in rows.values():
+        peak = float(r["peak_mem_mb"])
+        assert math.isnan(peak) or peak >= 0.0

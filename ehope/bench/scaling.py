@@ -84,11 +84,15 @@ class Row:
     median_ms: float
     min_ms: float
     repeats: int
-    peak_mem_mb: float  # resident-set high-water mark above the pre-run level (NaN if unknown)
+    # Peak memory of one forward above the level before it, the model's reusable buffers freed
+    # first: resident set on a CPU (the allocator may serve it from memory it already holds, so
+    # this can read low), CUDA allocator on a GPU; NaN if unknown.
+    peak_mem_mb: float
     flops: int  # one forward
     flops_per_agent_round: float  # flops / (agents · depth)
     mean_hyperedge: float  # mean members per hyperedge over the rounds (GHN), 0 otherwise
     median_cpu_ms: float = float("nan")  # CPU time of this thread: what a shared machine's waits do not inflate
+    held_mb: float = 0.0  # buffers the model keeps between forwards after one at this L (GHN Workspace)
 
 
 def _rss_kb(field: str) -> int | None:
@@ -140,13 +144,30 @@ class _PeakMemory:
         return max((peak - self.base) / 1024.0, 0.0) if peak is not None else float("nan")
 
 
+def _peak_of(fn, peak: _PeakMemory, release=None) -> float:
+    """Peak memory (MB) of one call of ``fn`` above the level before it, after ``release()``
+    has freed what the model keeps between calls (the GHN's reused buffers), so the figure is
+    what one forward needs, not only what it adds to buffers already held."""
+    if release is not None:
+        release()
+    peak.start()
+    fn()
+    return peak.stop()
+
+
+def _release(model):
+    """The model's reusable inference buffers, freed (GHN ``Workspace``); None if it has none."""
+    workspace = getattr(model, "workspace", None)
+    return workspace.clear if workspace is not None else None
+
+
 def _measure(fn, repeats: int, warmup: int, max_seconds: float,
-             peak: _PeakMemory | None = None) -> tuple[list[float], list[float], float]:
-    """Wall and thread-CPU seconds of each timed call, and the peak memory above the start (MB)."""
+             peak: _PeakMemory | None = None, release=None) -> tuple[list[float], list[float], float]:
+    """Wall and thread-CPU seconds of each timed call (after ``warmup`` calls and one untimed
+    call for the peak memory, ``_peak_of``), and that peak (MB)."""
     for _ in range(warmup):
         fn()
-    peak = peak or _PeakMemory(torch.device("cpu"))
-    peak.start()
+    peak_mb = _peak_of(fn, peak or _PeakMemory(torch.device("cpu")), release)
     times: list[float] = []
     cpu: list[float] = []
     start = time.perf_counter()
@@ -155,7 +176,7 @@ def _measure(fn, repeats: int, warmup: int, max_seconds: float,
         fn()
         times.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
-    return times, cpu, peak.stop()
+    return times, cpu, peak_mb
 
 
 def _inputs(agents: int, dim: int, density: float, seed: int, device: torch.device | str = "cpu"):
@@ -217,13 +238,15 @@ def run_sweep(args) -> list[Row]:
             fns = [forward_of(model, route) for _, model, route in configs]
             if args.interleave:
                 measured = _measure_interleaved(fns, args.repeats, args.warmup, args.max_seconds,
-                                                after=[lambda m=m: _stats(m) for _, m, _ in configs], peak=peak)
+                                                after=[lambda m=m: _stats(m) for _, m, _ in configs], peak=peak,
+                                                releases=[_release(m) for _, m, _ in configs])
             else:
                 measured = []
                 for fn, (_, model, _) in zip(fns, configs):
-                    times, cpu, peak_mb = _measure(fn, args.repeats, args.warmup, args.max_seconds, peak)
+                    times, cpu, peak_mb = _measure(fn, args.repeats, args.warmup, args.max_seconds, peak,
+                                                   _release(model))
                     measured.append((times, cpu, peak_mb, _stats(model)))
-            for (name, model, route), (times, cpu, peak_mb, (flops_last, mean_edge)) in zip(configs, measured):
+            for (name, model, route), (times, cpu, peak_mb, (flops_last, mean_edge, held)) in zip(configs, measured):
                 if name == "transformer":
                     depth, k = model.config.depths[route], 0
                     flops, mean_edge = model.flops(agents, route)["total"], 0.0
@@ -232,7 +255,7 @@ def run_sweep(args) -> list[Row]:
                     flops = flops_last
                 rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times),
                                 1e3 * min(times), len(times), round(peak_mb, 1), int(flops), flops / (agents * depth),
-                                round(mean_edge, 3), 1e3 * statistics.median(cpu)))
+                                round(mean_edge, 3), 1e3 * statistics.median(cpu), round(held, 1)))
                 bar.update(1)
     finally:
         bar.close()
@@ -240,29 +263,32 @@ def run_sweep(args) -> list[Row]:
     return rows
 
 
-def _stats(model) -> tuple[int, float]:
-    """(counted FLOPs, mean members per hyperedge) of a GHN's last forward; (0, 0) otherwise."""
+def _stats(model) -> tuple[int, float, float]:
+    """(counted FLOPs, mean members per hyperedge, MB of reused buffers held) of a GHN's last
+    forward; zeros otherwise."""
+    workspace = getattr(model, "workspace", None)
+    held = workspace.nbytes() / 2 ** 20 if workspace is not None else 0.0
     stats = getattr(model, "last_stats", None)
     if stats is None or not stats.flops:
-        return 0, 0.0
+        return 0, 0.0, held
     edges = sum(sum(h.values()) for h in stats.sizes)
-    return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0)
+    return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0), held
 
 
 def _measure_interleaved(fns, repeats: int, warmup: int, max_seconds: float, after,
-                         peak: _PeakMemory | None = None) -> list[tuple]:
+                         peak: _PeakMemory | None = None, releases=None) -> list[tuple]:
     """``_measure`` for several calls timed round-robin: warm-up of each, one untimed call of
-    each for its peak RSS (and ``after[i]()``, read right after it), then rounds of one timed
-    call of each; a call stops repeating once its timed calls exceed ``max_seconds`` (after
-    at least one). Returns [(wall times, CPU times, peak MB, after value)] per call."""
+    each for its peak memory (``_peak_of`` with ``releases[i]``; ``after[i]()`` is read right
+    after it), then rounds of one timed call of each; a call stops repeating once its timed
+    calls exceed ``max_seconds`` (after at least one). Returns [(wall times, CPU times, peak
+    MB, after value)] per call."""
     out = []
     peak = peak or _PeakMemory(torch.device("cpu"))
-    for fn, read in zip(fns, after):
+    releases = releases or [None] * len(fns)
+    for fn, read, release in zip(fns, after, releases):
         for _ in range(warmup):
             fn()
-        peak.start()
-        fn()
-        out.append(([], [], peak.stop(), read()))
+        out.append(([], [], _peak_of(fn, peak, release), read()))
     spent = [0.0] * len(fns)
     for _ in range(repeats):
         for i, fn in enumerate(fns):
@@ -528,10 +554,10 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_json(paths["json"], summary, indent=2)
     plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
     print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'cpu ms':>10} "
-          f"{'peak MB':>8} {'FLOPs/agent/round':>18}")
+          f"{'peak MB':>8} {'held MB':>8} {'FLOPs/agent/round':>18}")
     for r in rows:
         print(f"{r.model:12} {r.route:5d} {r.depth:2d} {r.k:3d} {r.agents:6d} {r.threads:3d} {r.median_ms:10.2f} "
-              f"{r.median_cpu_ms:10.2f} {r.peak_mem_mb:8.1f} {r.flops_per_agent_round:18.0f}")
+              f"{r.median_cpu_ms:10.2f} {r.peak_mem_mb:8.1f} {r.held_mb:8.1f} {r.flops_per_agent_round:18.0f}")
     for target in summary["targets"]:
         mark = "n/a " if target["pass"] is None else ("PASS" if target["pass"] else "FAIL")
         print(f"[{mark}] {target['check']} ({target['threads']} thr): {target['value']}")

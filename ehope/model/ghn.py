@@ -158,6 +158,10 @@ class Workspace:
     def clear(self) -> None:
         self._buffers.clear()
 
+    def nbytes(self) -> int:
+        """Bytes held between forwards (what ``clear()`` would free)."""
+        return sum(buf.numel() * buf.element_size() for buf in self._buffers.values())
+
 
 def _none_ws(name, shape, like):
     return None
