@@ -185,10 +185,16 @@ def test_velocity_is_learned_from_stacked_sweeps():
     to within 1 m/s (a model blind to the sweeps could at best predict 0 for both, 3–7 m/s off)."""
     frames = [moving_frame(seed, direction) for seed in range(2) for direction in (1.0, -1.0)]
     assert np.array_equal(frames[0].points[:600, :3], frames[1].points[:600, :3])  # same key sweep
-    model = make_model("none")
+    config = small_config("none")
+    # The default velocity weight (0.2, CenterPoint's) makes velocity converge last and the
+    # step at which it does vary with thread scheduling (300 to > 600 steps); at 1.0 every
+    # run tried (1 and 2 threads, 3 seeds) is within 0.5 m/s by step 300.
+    config.loss.code_weights = [1.0] * 10
+    torch.manual_seed(0)
+    model = EnhancedHOPE(config)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     batch = collate_frames(frames)
-    for _ in range(600):  # the velocity code weighs 0.2 in the loss: it converges last (~500 steps)
+    for _ in range(400):
         losses = model.training_loss(batch)
         opt.zero_grad()
         losses["loss"].backward()
