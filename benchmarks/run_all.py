@@ -6,9 +6,10 @@
 
 The figures the README quotes live in ``benchmarks/results/`` and were made by the commands
 printed beside them; this runner writes elsewhere (default ``runs/bench/``, its own output
-folder, refreshed on each run), so it never overwrites them. ``routing`` times the shipped
-detector on the demo's data set: it is skipped, with a message, until ``make demo`` has made
-it (or pass ``--routing-dataroot``). Exit status: 0 if every benchmark that ran succeeded.
+folder, refreshed on each run) and refuses ``--out`` inside ``benchmarks/results/``, so it never
+overwrites them. ``routing`` times the shipped detector on the demo's data set: it is skipped,
+with a message, until ``make demo`` has made it (or pass ``--routing-dataroot``, which must
+exist). Exit status: 0 if every benchmark that ran succeeded, 2 for bad arguments.
 """
 from __future__ import annotations
 
@@ -42,11 +43,23 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+RECORDED = Path(__file__).resolve().parent / "results"
+
+
 def main(argv=None) -> int:
     from ehope.cli import main as ehope
 
     args = parse_args(argv)
     names = args.only or list(BENCHMARKS)
+    out = args.out.resolve()
+    if out == RECORDED or RECORDED in out.parents:
+        print(f"run_all: --out {args.out} is the recorded results folder ({RECORDED}); this runner replaces its "
+              "outputs on every run, so it writes elsewhere. Re-record a figure with its own `ehope bench` command "
+              "(printed in the README), which refuses to overwrite without --force.", file=sys.stderr)
+        return 2
+    if args.routing_dataroot is not None and not args.routing_dataroot.is_dir() and "routing" in names:
+        print(f"run_all: --routing-dataroot {args.routing_dataroot} is not a folder", file=sys.stderr)
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     results: list[tuple[str, str, float]] = []
     for name in names:

@@ -157,13 +157,15 @@ def test_tiny_model_overfits_synthetic_frames(frames, kind):
 
 
 def moving_frame(seed: int, direction: float = 1.0, sweeps: int = 3, lag: float = 0.1) -> Frame:
-    """Boxes moving at 3–7 m/s seen over ``sweeps`` stacked sweeps: sweep j (time lag j·lag s,
-    the fifth point column) sees each box where it was j·lag seconds before the key sweep.
-    ``direction`` −1 reverses every velocity; the key sweep's points are the same either way."""
+    """Boxes moving at (3–7 m/s)·0.1/``lag`` seen over ``sweeps`` stacked sweeps: sweep j (time
+    lag j·lag s, the fifth point column) sees each box where it was j·lag seconds before the
+    key sweep. ``direction`` −1 reverses every velocity; the key sweep's points are the same
+    either way. The displacement between sweeps does not depend on ``lag``, so frames that
+    differ only in ``lag`` have the same points and differ in the time-lag column alone."""
     frame = synthetic_frame(seed, n_boxes=3)
     rng = np.random.default_rng(1000 + seed)
     heading = rng.uniform(-np.pi, np.pi, len(frame.boxes))
-    speed = rng.uniform(3.0, 7.0, len(frame.boxes))
+    speed = rng.uniform(3.0, 7.0, len(frame.boxes)) * (0.1 / lag)
     velocity = direction * np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)
     b = frame.boxes
     boxes = Boxes(center=b.center, size=b.size, yaw=b.yaw, label=b.label, velocity=velocity)
@@ -175,16 +177,21 @@ def moving_frame(seed: int, direction: float = 1.0, sweeps: int = 3, lag: float 
         parts.append(np.concatenate([xyz, np.full((len(xyz), 1), 50.0), np.full((len(xyz), 1), j * lag)], axis=1))
     ground = frame.points[frame.points[:, 2] <= GROUND_Z + 1e-3]
     points = np.concatenate(parts + [ground]).astype(np.float32)
-    return dataclasses.replace(frame, points=points, boxes=boxes, sample_token=f"{frame.sample_token}/{direction:+.0f}")
+    return dataclasses.replace(frame, points=points, boxes=boxes,
+                               sample_token=f"{frame.sample_token}/{direction:+.0f}/{lag}")
 
 
 def test_velocity_is_learned_from_stacked_sweeps():
-    """Velocity comes from the older sweeps: each frame is paired with its mirror image in
-    time (every velocity reversed), whose key sweep is the same point set, so nothing but
-    the older sweeps tells the two apart. After overfitting, both get their own velocities
-    to within 1 m/s (a model blind to the sweeps could at best predict 0 for both, 3–7 m/s off)."""
-    frames = [moving_frame(seed, direction) for seed in range(2) for direction in (1.0, -1.0)]
-    assert np.array_equal(frames[0].points[:600, :3], frames[1].points[:600, :3])  # same key sweep
+    """Velocity comes from the older sweeps and their time lags. Each frame has two twins:
+    its mirror in time (every velocity reversed; the same key sweep), which only the older
+    sweeps' points tell apart, and the same points with every time lag doubled (half the
+    velocity), which only the time-lag column tells apart. After overfitting, all three get
+    their own velocities to within 1 m/s (the twins' velocities differ by 1.5–14 m/s)."""
+    frames = [moving_frame(seed, direction, lag=lag) for seed in range(2)
+              for direction, lag in ((1.0, 0.1), (-1.0, 0.1), (1.0, 0.2))]
+    assert np.array_equal(frames[0].points[:600], frames[1].points[:600])  # same key sweep
+    assert np.array_equal(frames[0].points[:, :4], frames[2].points[:, :4])  # same points, other lags
+    assert not np.array_equal(frames[0].points[:, 4], frames[2].points[:, 4])
     config = small_config("none")
     # The default velocity weight (0.2, CenterPoint's) makes velocity converge last and the
     # step at which it does vary with thread scheduling (300 to > 600 steps); at 1.0 every

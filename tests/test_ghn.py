@@ -407,34 +407,44 @@ def test_baselines_run_only_their_route_depth(kind):
 
 @pytest.mark.parametrize("edges", ["hyper", "pairwise"])
 def test_no_tensor_is_agents_by_agents(edges):
-    """O(L) memory, checked on every operator's output (TorchDispatchMode): no tensor of the
-    forward has two dimensions of L/2 or more, i.e. nothing L × L (a matrix, mask or distance
-    table) is ever formed, on any route."""
+    """O(L) memory, checked on every operator's output (TorchDispatchMode), with and without
+    autograd, on every route: no tensor has two dimensions of L/2 or more (nothing L × L: a
+    matrix, mask or distance table), and the largest tensor grows in proportion to L (which
+    also rules out flattened all-pairs lists). The pairwise variant's KD-tree query (scipy,
+    outside torch) returns at most h_max − 1 neighbours per agent by construction."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    agents = 1200
-    shapes = []
-
     class Record(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.shapes = []
+
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             out = func(*args, **(kwargs or {}))
             for t in out if isinstance(out, (tuple, list)) else (out,):
                 if isinstance(t, torch.Tensor):
-                    shapes.append((str(func), tuple(t.shape)))
+                    self.shapes.append((str(func), tuple(t.shape)))
             return out
 
     net = make_interaction("ghn", DIM, n=16, probes=8, routes=SMALL_ROUTES, edges=edges)
-    g = torch.Generator().manual_seed(0)
-    positions = uniform_positions(agents, 0.05).unsqueeze(0)
-    features = torch.randn(1, agents, DIM, generator=g)
-    mask = torch.ones(1, agents, dtype=torch.bool)
-    with torch.no_grad(), Record():
-        for route in range(3):
-            net(features, positions, mask, route)
-    assert len(shapes) > 100
-    big = [(op, shape) for op, shape in shapes if sum(d >= agents // 2 for d in shape) >= 2]
-    assert not big, big[:5]
-    assert any(agents in shape for _, shape in shapes)  # the per-agent tensors were seen
+    largest = {}
+    for agents in (400, 800):
+        g = torch.Generator().manual_seed(0)
+        positions = uniform_positions(agents, 0.05).unsqueeze(0)
+        features = torch.randn(1, agents, DIM, generator=g)
+        mask = torch.ones(1, agents, dtype=torch.bool)
+        record = Record()
+        with record:
+            for route in range(3):
+                with torch.no_grad():
+                    net(features, positions, mask, route)
+                net(features, positions, mask, route).sum().backward()
+        shapes = record.shapes
+        assert len(shapes) > 100 and any(agents in shape for _, shape in shapes)
+        big = [(op, shape) for op, shape in shapes if sum(d >= agents // 2 for d in shape) >= 2]
+        assert not big, big[:5]
+        largest[agents] = max(math.prod(shape) for _, shape in shapes)
+    assert largest[800] <= 2.5 * largest[400], largest
 
 
 def test_each_route_runs_only_its_path():

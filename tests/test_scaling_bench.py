@@ -80,6 +80,33 @@ def test_scaling_bench_reports_the_memory_a_forward_needs(tmp_path):
     assert held[1024] >= 1024 * bases_mb
     assert 3072 * bases_mb <= held[4096] - held[1024] <= 3 * 3072 * bases_mb
     assert float(rows[("transformer", 1024)]["held_mb"]) == 0.0
-    for r in rows.values():
-        peak = float(r["peak_mem_mb"])
-        assert math.isnan(peak) or peak >= 0.0
+    # The peak is taken with the buffers freed first, so the forward must allocate them again
+    # (without the release it reads ~0: the buffers are already there).
+    for agents in (1024, 4096):
+        peak = float(rows[("ghn", agents)]["peak_mem_mb"])
+        assert math.isnan(peak) or peak >= 0.5 * held[agents], (agents, peak, held[agents])
+
+
+def test_peak_is_taken_after_the_release():
+    """``_peak_of`` frees the model's buffers before it starts the peak counter."""
+    from ehope.bench import scaling
+
+    events = []
+
+    class FakePeak:
+        cuda = False
+
+        def start(self):
+            events.append("start")
+
+        def stop(self):
+            events.append("stop")
+            return 1.5
+
+    assert scaling._peak_of(lambda: events.append("call"), FakePeak(), lambda: events.append("release")) == 1.5
+    assert events == ["release", "start", "call", "stop"]
+    from ehope.model.ghn import Workspace
+
+    holder = type("Holder", (), {})()
+    holder.workspace = Workspace()
+    assert scaling._release(holder) == holder.workspace.clear and scaling._release(object()) is None

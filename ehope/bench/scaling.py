@@ -85,8 +85,8 @@ class Row:
     min_ms: float
     repeats: int
     # Peak memory of one forward above the level before it, the model's reusable buffers freed
-    # first: resident set on a CPU (the allocator may serve it from memory it already holds, so
-    # this can read low), CUDA allocator on a GPU; NaN if unknown.
+    # and the C heap trimmed first: resident set on a CPU (a lower bound: freed memory the
+    # allocator keeps can still serve part of it), CUDA allocator on a GPU; NaN if unknown.
     peak_mem_mb: float
     flops: int  # one forward
     flops_per_agent_round: float  # flops / (agents · depth)
@@ -144,12 +144,28 @@ class _PeakMemory:
         return max((peak - self.base) / 1024.0, 0.0) if peak is not None else float("nan")
 
 
+def _trim_heap() -> None:
+    """Return the C heap's free memory to the OS (glibc ``malloc_trim``; a no-op elsewhere), so
+    that a resident-set peak counts what the next call allocates instead of reusing memory an
+    earlier configuration freed."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _peak_of(fn, peak: _PeakMemory, release=None) -> float:
     """Peak memory (MB) of one call of ``fn`` above the level before it, after ``release()``
-    has freed what the model keeps between calls (the GHN's reused buffers), so the figure is
-    what one forward needs, not only what it adds to buffers already held."""
+    has freed what the model keeps between calls (the GHN's reused buffers) and the C heap has
+    been trimmed, so the figure is what one forward needs, not what it adds to buffers already
+    held or takes from memory freed earlier."""
     if release is not None:
         release()
+    if not peak.cuda:
+        _trim_heap()
     peak.start()
     fn()
     return peak.stop()
