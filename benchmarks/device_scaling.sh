@@ -5,7 +5,9 @@
 #   device run:  bash benchmarks/device_scaling.sh          (writes under $OUT, which comes back)
 #   locally:     DEVICE=cpu AGENTS="192 384" OUT=/tmp/x bash benchmarks/device_scaling.sh
 #
-# Uses the machine's own python3 and PyTorch (no install: PYTHONPATH points at this tree). The
+# Uses the machine's own python3 and PyTorch (no install: PYTHONPATH points at this tree; checked
+# here with DEVICE=cpu in a bare venv of torch 2.13, numpy 2.4, scipy, tqdm, pyyaml, matplotlib,
+# safetensors, the packages the device image has). The
 # Transformer baseline runs on the same device in the same run, so the ratios compare like with
 # like; for a CPU baseline on that machine, run it again with DEVICE=cpu.
 set -euo pipefail
