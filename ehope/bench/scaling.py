@@ -177,24 +177,6 @@ def _release(model):
     return workspace.clear if workspace is not None else None
 
 
-def _measure(fn, repeats: int, warmup: int, max_seconds: float,
-             peak: _PeakMemory | None = None, release=None) -> tuple[list[float], list[float], float]:
-    """Wall and thread-CPU seconds of each timed call (after ``warmup`` calls and one untimed
-    call for the peak memory, ``_peak_of``), and that peak (MB)."""
-    for _ in range(warmup):
-        fn()
-    peak_mb = _peak_of(fn, peak or _PeakMemory(torch.device("cpu")), release)
-    times: list[float] = []
-    cpu: list[float] = []
-    start = time.perf_counter()
-    while len(times) < repeats and (not times or time.perf_counter() - start < max_seconds):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        fn()
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    return times, cpu, peak_mb
-
-
 def _inputs(agents: int, dim: int, density: float, seed: int, device: torch.device | str = "cpu"):
     g = torch.Generator().manual_seed(seed + agents)
     side = math.sqrt(agents / density)
@@ -252,16 +234,14 @@ def run_sweep(args) -> list[Row]:
                 return forward
 
             fns = [forward_of(model, route) for _, model, route in configs]
+            reads = [lambda m=m: _stats(m) for _, m, _ in configs]
+            releases = [_release(m) for _, m, _ in configs]
+            timing = (args.repeats, args.warmup, args.max_seconds)
             if args.interleave:
-                measured = _measure_interleaved(fns, args.repeats, args.warmup, args.max_seconds,
-                                                after=[lambda m=m: _stats(m) for _, m, _ in configs], peak=peak,
-                                                releases=[_release(m) for _, m, _ in configs])
-            else:
-                measured = []
-                for fn, (_, model, _) in zip(fns, configs):
-                    times, cpu, peak_mb = _measure(fn, args.repeats, args.warmup, args.max_seconds, peak,
-                                                   _release(model))
-                    measured.append((times, cpu, peak_mb, _stats(model)))
+                measured = _measure(fns, *timing, after=reads, peak=peak, releases=releases)
+            else:  # one configuration at a time
+                measured = [_measure([fn], *timing, after=[read], peak=peak, releases=[release])[0]
+                            for fn, read, release in zip(fns, reads, releases)]
             for (name, model, route), (times, cpu, peak_mb, (flops_last, mean_edge, held)) in zip(configs, measured):
                 if name == "transformer":
                     depth, k = model.config.depths[route], 0
@@ -291,13 +271,13 @@ def _stats(model) -> tuple[int, float, float]:
     return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0), held
 
 
-def _measure_interleaved(fns, repeats: int, warmup: int, max_seconds: float, after,
-                         peak: _PeakMemory | None = None, releases=None) -> list[tuple]:
-    """``_measure`` for several calls timed round-robin: warm-up of each, one untimed call of
-    each for its peak memory (``_peak_of`` with ``releases[i]``; ``after[i]()`` is read right
-    after it), then rounds of one timed call of each; a call stops repeating once its timed
-    calls exceed ``max_seconds`` (after at least one). Returns [(wall times, CPU times, peak
-    MB, after value)] per call."""
+def _measure(fns, repeats: int, warmup: int, max_seconds: float, after,
+             peak: _PeakMemory | None = None, releases=None) -> list[tuple]:
+    """Time several calls round-robin: warm-up of each, one untimed call of each for its peak
+    memory (``_peak_of`` with ``releases[i]``; ``after[i]()`` is read right after it), then
+    rounds of one timed call (wall and thread-CPU seconds) of each; a call stops repeating
+    once its timed calls exceed ``max_seconds`` (after at least one). With one call this is
+    plain back-to-back timing. Returns [(wall times, CPU times, peak MB, after value)] per call."""
     out = []
     peak = peak or _PeakMemory(torch.device("cpu"))
     releases = releases or [None] * len(fns)

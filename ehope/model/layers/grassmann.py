@@ -155,8 +155,6 @@ def _residual_coefficients(degree: int) -> list[Fraction]:
         f[i] += a
         f[i + 1] += a
     f[0] -= 1
-    if any(c != 0 for c in f[: degree + 1]):  # the series' defining property; cannot fail for exact C(2j, j)
-        raise ArithmeticError(f"series residual of degree {degree} has low-order terms")
     return f[degree + 1:]
 
 
@@ -213,21 +211,14 @@ def polar_rows(xt: torch.Tensor, ws=_no_scratch, tol: float | None = None,
     if not 1 <= max_degree <= POLAR_MAX_DEGREE:
         raise ValueError(f"max_degree must be in 1..{POLAR_MAX_DEGREE} (the stored series), got {max_degree}")
     batch, k, n = xt.shape
-    grad = torch.is_grad_enabled()
     tol = _POLAR_TOLS.get(xt.dtype, POLAR_TOL) if tol is None else tol
-    gram = torch.bmm(xt, xt.transpose(1, 2), out=ws("polar_gram", (batch, k, k), xt))
-    eye = torch.eye(k, dtype=xt.dtype, device=xt.device)
-    if grad:
-        e = gram - eye
-    else:
-        e = gram
-        e.diagonal(dim1=1, dim2=2).sub_(1.0)  # E = G − I in place (k numbers per basis)
+    e = torch.bmm(xt, xt.transpose(1, 2), out=ws("polar_gram", (batch, k, k), xt))
+    _add_diagonal(e, -1.0)  # E = G − I in place (k numbers per basis)
     size = float(torch.linalg.vector_norm(e.detach().reshape(batch, k * k), dim=1).max()) if batch else 0.0
     degree = polar_degree(size, tol, max_degree) if math.isfinite(size) else 0
     if degree == 0:
-        if not grad:
-            e.diagonal(dim1=1, dim2=2).add_(1.0)  # back to G
-        return _cholesky_qr_from_gram(xt, gram, None), 0
+        _add_diagonal(e, 1.0)  # back to G
+        return _cholesky_qr_from_gram(xt, e, None), 0
     c = [float(v) for v in _SERIES[: degree + 1]]
     buffers = [ws("polar_t0", (batch, k, k), xt), ws("polar_t1", (batch, k, k), xt)]
     # c_j·I is added on the diagonal only (k numbers per basis): a full (k × k) addend in
