@@ -378,6 +378,24 @@ def test_padding_agents_do_not_affect_real_ones(kind):
         assert torch.equal(out2[~mask], other_f[~mask])  # padding comes back unchanged
 
 
+@pytest.mark.parametrize("kind", ["ghn", "pairwise", "euclidean", "transformer"])
+def test_appending_padding_changes_nothing(kind):
+    """A frame without padding (the Transformer then runs without a key mask) gives the
+    same real outputs as the same frame with padding slots appended (masked path)."""
+    torch.manual_seed(0)
+    net = make_interaction(kind, DIM, **({} if kind == "transformer" else {"n": 16, "probes": 8, "eps_s": 6.0, "routes": SMALL_ROUTES}))
+    features, positions, mask = scene()
+    assert bool(mask.all())
+    padded_f = torch.cat([features, torch.randn(features.shape[0], 7, DIM)], dim=1)
+    padded_p = torch.cat([positions, positions[:, :7]], dim=1)
+    padded_m = torch.cat([mask, torch.zeros(mask.shape[0], 7, dtype=torch.bool)], dim=1)
+    with torch.no_grad():
+        for route in range(3):
+            out = net(features, positions, mask, route)
+            out_padded = net(padded_f, padded_p, padded_m, route)
+            assert torch.allclose(out, out_padded[:, : features.shape[1]], atol=1e-5)
+
+
 @pytest.mark.parametrize("kind", ["transformer", "euclidean"])
 def test_baselines_run_only_their_route_depth(kind):
     """The Transformer runs its first depths[route] blocks, the Euclidean network its first ℓ

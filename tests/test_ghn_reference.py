@@ -146,7 +146,8 @@ def test_matches_reference_across_tiles():
         assert max(max(h) for h in net.last_stats.sizes) >= 3
 
 
-def test_round_in_place_touches_only_hyperedge_rows():
+@pytest.mark.parametrize("retraction", ["polar", "cholesky"])
+def test_round_in_place_touches_only_hyperedge_rows(retraction):
     """Without autograd a round overwrites the rows of its hyperedges (≥ 2 members) and
     nothing else; with autograd it returns a new tensor with the same numbers."""
     torch.manual_seed(0)
@@ -159,13 +160,13 @@ def test_round_in_place_touches_only_hyperedge_rows():
     eta = torch.tensor(0.5)
     with torch.no_grad():
         inplace = ut.clone()
-        out = layer(inplace, graph, eta, "cholesky", {}, perm=perm, ws=net.workspace.get)
+        out = layer(inplace, graph, eta, retraction, {}, perm=perm, ws=net.workspace.get)
     assert out.data_ptr() == inplace.data_ptr()
     singles = perm[:6]
     assert torch.equal(out[singles], ut[singles])
     moved = perm[6:]
     assert bool(((out[moved] - ut[moved]).abs().amax(dim=(1, 2)) > 1e-4).all())
     copy = ut.clone().requires_grad_(True)
-    grad_out = layer(copy, graph, eta, "cholesky", {}, perm=perm)
+    grad_out = layer(copy, graph, eta, retraction, {}, perm=perm)
     assert grad_out.data_ptr() != copy.data_ptr() and torch.equal(grad_out.detach(), out)
     assert torch.equal(copy.detach(), ut)  # the input is left as it was

@@ -26,8 +26,11 @@ from pathlib import Path
 import torch
 
 from ehope.io import atomic_write_bytes, atomic_write_json, atomic_write_text, check_writable
+from ehope.model.ghn import GHNConfig
 
 DEFAULT_AGENTS = (32, 64, 128, 192, 256, 384, 1024, 4096, 16384)
+DEFAULT_RETRACTION = GHNConfig.retraction  # what the "ghn" rows use
+RETRACTION_NAMES = {"polar": "polar", "cholesky": "Cholesky-QR", "qr": "Householder QR"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,11 +41,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--transformer-routes", type=int, nargs="+", default=[2],
                         help="Transformer depths to measure, by route (default: 2, i.e. 6 blocks = the deep GHN)")
     parser.add_argument("--qr-route", type=int, nargs="*", default=[2],
-                        help="routes also timed with the Householder-QR retraction instead of the default "
-                             "Cholesky-QR (empty: none)")
-    parser.add_argument("--polar-route", type=int, nargs="*", default=[2],
-                        help="routes also timed with the polar retraction instead of the default Cholesky-QR: the same "
-                             "function (same span), batched GEMMs only (empty: none)")
+                        help="routes also timed with the Householder-QR retraction (the paper's) instead of the "
+                             f"default ({DEFAULT_RETRACTION}); the same function (same span); empty: none")
+    parser.add_argument("--cholesky-route", type=int, nargs="*", default=[2],
+                        help="routes also timed with the Cholesky-QR retraction instead of the default "
+                             f"({DEFAULT_RETRACTION}); empty: none")
+    parser.add_argument("--polar-route", type=int, nargs="*", default=[],
+                        help="routes also timed with the polar retraction (the default: then these rows are "
+                             "the 'ghn' rows and nothing more is timed); empty: none")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                         help="torch intra-op thread counts (on a GPU they only affect the host side)")
     parser.add_argument("--device", default="cpu",
@@ -75,7 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class Row:
-    model: str  # "ghn" (Cholesky-QR retraction), "ghn-qr", "ghn-polar", "transformer"
+    model: str  # "ghn" (the default retraction), "ghn-<retraction>" (another one), "transformer"
     route: int
     depth: int  # rounds ℓ (GHN) or blocks (Transformer)
     k: int  # subspace dimension (0 for the Transformer)
@@ -195,20 +201,21 @@ def run_sweep(args) -> list[Row]:
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
     ghn = make_interaction("ghn", args.dim).eval()
-    ghn_qr = make_interaction("ghn", args.dim, retraction="qr").eval()
-    ghn_qr.load_state_dict(ghn.state_dict())
-    ghn_polar = make_interaction("ghn", args.dim, retraction="polar").eval()
-    ghn_polar.load_state_dict(ghn.state_dict())
+    # The other retractions, on the same weights: the same function by another numerical routine.
+    variants = {}
+    for retraction, routes in variant_routes(args).items():
+        variants[retraction] = (make_interaction("ghn", args.dim, retraction=retraction).eval(), routes)
+        variants[retraction][0].load_state_dict(ghn.state_dict())
     transformer = make_interaction("transformer", args.dim).eval()
-    for model in (ghn, ghn_qr, ghn_polar, transformer):
+    for model in (ghn, transformer, *(m for m, _ in variants.values())):
         model.to(device)
     peak = _PeakMemory(device)
     plan = []
     for threads in args.threads:
         for agents in args.agents:
             plan += [("ghn", ghn, r, threads, agents) for r in args.routes]
-            plan += [("ghn-qr", ghn_qr, r, threads, agents) for r in args.qr_route]
-            plan += [("ghn-polar", ghn_polar, r, threads, agents) for r in args.polar_route]
+            for retraction, (model, routes) in variants.items():
+                plan += [(f"ghn-{retraction}", model, r, threads, agents) for r in routes]
             if args.transformer_max_agents is None or agents <= args.transformer_max_agents:
                 plan += [("transformer", transformer, r, threads, agents) for r in args.transformer_routes]
     rows: list[Row] = []
@@ -257,6 +264,12 @@ def run_sweep(args) -> list[Row]:
         bar.close()
         torch.set_num_threads(old_threads)
     return rows
+
+
+def variant_routes(args) -> dict[str, list[int]]:
+    """{retraction: routes} timed besides the default GHN (the default's own flag adds nothing)."""
+    chosen = {"qr": args.qr_route, "cholesky": args.cholesky_route, "polar": args.polar_route}
+    return {name: list(routes) for name, routes in chosen.items() if routes and name != DEFAULT_RETRACTION}
 
 
 def _stats(model) -> tuple[int, float, float]:
@@ -439,17 +452,11 @@ def summarise(rows: list[Row]) -> dict:
             if route == 2 and agents == 384:
                 out["targets"].append({"check": "speed-up at L = 384 (paper: 7.4× on an A100; reported, not a target)",
                                        "threads": threads, "value": round(speed, 3), "pass": None})
-        if model in ("ghn-qr", "ghn-polar") and ("ghn", route, threads, agents) in t:
-            out.setdefault("retraction", []).append({"variant": model.split("-")[1], "route": route, "threads": threads,
-                                                     "agents": agents,
-                                                     "over_cholesky": round(ms / t[("ghn", route, threads, agents)], 3)})
-            if model == "ghn-polar" and route == 2 and agents >= 1024 and ("transformer", route, threads, agents) in t:
-                # The same function as the default GHN (outputs equal to rounding), another numerical routine.
-                speed = t[("transformer", route, threads, agents)] / ms
-                need = 5.0 if agents == 16384 else 1.0
-                out["targets"].append({"check": f"deep GHN, polar retraction, ≥ {need}× faster than Transformer at "
-                                                f"L = {agents}", "threads": threads, "value": round(speed, 3),
-                                       "pass": speed >= need})
+        if model.startswith("ghn-") and ("ghn", route, threads, agents) in t:
+            # The same function as the default GHN (outputs equal to rounding), another numerical routine.
+            out.setdefault("retraction", []).append({"variant": model.split("-", 1)[1], "default": DEFAULT_RETRACTION,
+                                                     "route": route, "threads": threads, "agents": agents,
+                                                     "over_default": round(ms / t[("ghn", route, threads, agents)], 3)})
     return out
 
 
@@ -463,8 +470,9 @@ def plot(rows: list[Row], path: Path, title: str) -> None:
     # retraction; (c) the counted FLOPs per agent per round.
     fig, (ax, rx, bx) = plt.subplots(1, 3, figsize=(16, 4.8))
     colours = {("ghn", 0): "#9ecae1", ("ghn", 1): "#4292c6", ("ghn", 2): "#08519c", ("ghn-qr", 2): "#41ab5d",
-               ("ghn-polar", 2): "#ff7f00"}
-    names = {"ghn": "GHN", "ghn-qr": "GHN, Householder QR", "ghn-polar": "GHN, polar retraction"}
+               ("ghn-cholesky", 2): "#ff7f00", ("ghn-polar", 2): "#984ea3"}
+    names = {"ghn": f"GHN ({RETRACTION_NAMES[DEFAULT_RETRACTION]})",
+             **{f"ghn-{key}": f"GHN, {name}" for key, name in RETRACTION_NAMES.items()}}
     lowest = min(r.threads for r in rows)
     for key in sorted({(r.model, r.route, r.threads) for r in rows}):
         model, route, threads = key
@@ -478,12 +486,13 @@ def plot(rows: list[Row], path: Path, title: str) -> None:
             ax.plot(xs, [r.median_ms for r in sel], style, marker="o", ms=3, color=colour, label=label)
         if model == "transformer" or route == 2:
             rx.plot(xs, [r.median_ms for r in sel], style, marker="o", ms=3, color=colour, label=label)
-        if model != "ghn-qr" and (model != "ghn-polar" or route == 2):
-            bx.plot(xs, [r.flops_per_agent_round for r in sel], style if model != "ghn-polar" else ":", marker="o",
+        if model != "ghn-qr":
+            bx.plot(xs, [r.flops_per_agent_round for r in sel], style if not model.startswith("ghn-") else ":", marker="o",
                     ms=3, color=colour, label=label if threads == lowest else None)
     rx.legend(fontsize=7)
     bx.legend(fontsize=7)
-    rx.set_title("deep route: retraction (Cholesky-QR default, polar, Householder)", fontsize=9)
+    rx.set_title(f"deep route: retraction ({RETRACTION_NAMES[DEFAULT_RETRACTION]} default, others on the same "
+                 "weights)", fontsize=9)
     for a, ylabel in ((ax, "median latency per frame (ms)"), (rx, "median latency per frame (ms)"),
                       (bx, "FLOPs per agent per round")):
         a.set_xscale("log")
@@ -521,7 +530,7 @@ def run(args: argparse.Namespace) -> int:
     if args.compare_ref and device.type != "cpu":
         raise ConfigError("--compare-ref times CPU code only; drop it or use --device cpu")
     if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)
-           + list(args.polar_route)):
+           + list(args.cholesky_route) + list(args.polar_route)):
         raise ConfigError("routes must be 0, 1 or 2")
     out = Path(args.out)
     paths = {ext: out / f"{args.name}.{ext}" for ext in ("csv", "json", "png")}
@@ -558,8 +567,9 @@ def run(args: argparse.Namespace) -> int:
         mark = "n/a " if target["pass"] is None else ("PASS" if target["pass"] else "FAIL")
         print(f"[{mark}] {target['check']} ({target['threads']} thr): {target['value']}")
     for item in summary.get("retraction", []):
-        print(f"GHN latency with {item['variant']} / with Cholesky-QR retraction, route {item['route']}, "
-              f"L={item['agents']}, {item['threads']} thr: {item['over_cholesky']}")
+        print(f"GHN latency with {RETRACTION_NAMES[item['variant']]} / with the default "
+              f"({RETRACTION_NAMES[item['default']]}) retraction, route {item['route']}, "
+              f"L={item['agents']}, {item['threads']} thr: {item['over_default']}")
     for item in summary["retraction_micro"]:
         print(f"retraction alone, {item['agents']} agents (n={item['n']}, k={item['k']}), {item['threads']} thr: "
               f"Householder QR {item['householder_qr_ms']} ms, Cholesky-QR {item['cholesky_qr_ms']} ms, "
@@ -588,7 +598,9 @@ def _argv(args) -> list[str]:
              "--seed", str(args.seed), "--name", args.name]
     if args.qr_route != [2]:
         parts += ["--qr-route", *map(str, args.qr_route)]
-    if args.polar_route != [2]:
+    if args.cholesky_route != [2]:
+        parts += ["--cholesky-route", *map(str, args.cholesky_route)]
+    if args.polar_route:
         parts += ["--polar-route", *map(str, args.polar_route)]
     if args.transformer_max_agents is not None:
         parts += ["--transformer-max-agents", str(args.transformer_max_agents)]

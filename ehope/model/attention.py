@@ -53,7 +53,7 @@ class AttentionBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, ffn_mult * dim, dim)
 
-    def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None) -> torch.Tensor:
         b, l, c = x.shape
         q, k, v = self.qkv(self.norm1(x)).reshape(b, l, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
@@ -77,9 +77,11 @@ class AgentSelfAttention(nn.Module):
         if features.shape[-1] != c.dim:
             raise ValueError(f"features have width {features.shape[-1]}, the attention was built for dim={c.dim}")
         # Frames without any real agent attend to their padding (their output is discarded)
-        # so that no softmax row is empty.
+        # so that no softmax row is empty. Without any padding the mask is dropped: the
+        # masked attention kernel is 10-25 % slower (measured on CPU, L = 1024-4096) and the
+        # baseline should not pay for what it does not need.
         keys = mask | ~mask.any(dim=1, keepdim=True)
-        key_mask = keys[:, None, None, :]
+        key_mask = None if bool(keys.all()) else keys[:, None, None, :]
         x = features + self.pos_embed(positions.to(features.dtype) / c.pos_scale)
         for block in self.blocks[: c.depths[route]]:
             x = block(x, key_mask)

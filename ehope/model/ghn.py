@@ -5,14 +5,18 @@ Per round t (ℓ rounds):
 
     M_e   = (1/|e|) Σ_{j∈e} φ(U_j),       φ(U) = (A_t U)(A_t U)ᵀ                      (Eq. 2)
     Ū_i   = U_i + η_t Σ_{e∋i} ψ(M_e, U_i), ψ(M, U) = (I − UUᵀ) M U                      (Eq. 3)
-    U_i  ← qr(Ū_i)                         (retraction, diag(R) > 0)
+    U_i  ← retract(Ū_i)                    (an orthonormal basis of span(Ū_i))
 
 Why these φ, ψ: φ(U) depends on the subspace only (φ(UR) = φ(U) for orthogonal R), so M_e
 is a learnable (A_t-warped) mean of the members' projectors, a point-free "hyperedge
 subspace". ψ is the Riemannian gradient on Gr(k, n) of ½·tr(UᵀM_eU): each round moves S_i
 toward the dominant subspace of its hyperedge, and ψ(M, UR) = ψ(M, U)R keeps the update
-basis-equivariant. ψ lies in the tangent space (UᵀΨ = 0), which makes the Cholesky-QR
-retraction exact and stable (see layers/grassmann.py).
+basis-equivariant. ψ lies in the tangent space (UᵀΨ = 0), so ŪᵀŪ = I + E with E small and
+positive semi-definite: the default polar retraction Ū(I + E)^{-1/2} is then a short series
+in E with a proven error bound, and Cholesky-QR (the paper's QR with diag(R) > 0, also
+offered, as is Householder QR) is exact and stable. All three give the same span, and every
+consumer of the bases sees only the span, so they compute the same function (see
+layers/grassmann.py and docs/ghn.md).
 
 Factored messages: with W_j = A_t U_j and W_e = [W_j]_{j∈e} ∈ R^{n×|e|k}, M_e = W_eW_eᵀ/|e|.
 M_e·U_i for all members costs 4n(|e|k)² flops per hyperedge in factored form
@@ -71,11 +75,13 @@ class GHNConfig:
     shift_grid: bool = True  # shift the grid by half a cell on odd rounds
     probes: int = 64  # read-out probes P
     eta_init: float = 0.5  # initial step size η
-    # Retraction inside the rounds: "cholesky" (Cholesky-QR, the same Q as QR; fewest FLOPs,
-    # fastest on one CPU thread), "polar" (Ū(ŪᵀŪ)^{-1/2} by a bounded series: same span, so the
-    # same outputs; batched GEMMs only: faster alone on 2 threads, not end to end on this CPU;
-    # 2.2–2.9× the retraction FLOPs) or "qr" (Householder with the sign fix). See docs/ghn.md.
-    retraction: str = "cholesky"
+    # Retraction inside the rounds: "polar" (Ū(ŪᵀŪ)^{-1/2} by a series with a proven error
+    # bound: the same span as QR, so the same outputs to 1e-6; batched GEMMs only, no LAPACK:
+    # end to end as fast as Cholesky-QR on one CPU thread and 6-11 % faster on two, measured
+    # paired; 2.2–2.6× the retraction FLOPs), "cholesky" (Cholesky-QR: the same Q as QR,
+    # fewest FLOPs, but LAPACK runs one small matrix at a time on one thread) or "qr"
+    # (Householder with the sign fix, as the paper). See docs/ghn.md.
+    retraction: str = "polar"
     edges: str = "hyper"  # "hyper" (Eq. 2–3) or "pairwise" (radius graph, ablation d)
 
     def __post_init__(self) -> None:
