@@ -56,7 +56,7 @@ def test_qr_flop_formulas():
 def test_ghn_flops_hand_computed():
     """C = 4, n = 4, one route (ℓ = 1, k = 2), h_max = 2, P = 2 probes, 3 agents in hyperedges
     of 2 + 1 members. Every term worked out by hand:"""
-    net = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2, retraction="cholesky")
+    net = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2)
     f = net.flops(3, 0, members=2)
     assert f["embed"] == (2 * 4 * 4 * 2 + 4 * 2) * 3 == 216
     # One Cholesky-QR pass (2nk² + k³/3 + nk² = 50) and one Newton–Schulz polish step
@@ -71,13 +71,12 @@ def test_ghn_flops_hand_computed():
     # D = I − ηYᵀU (2nk² + k² per row) and D·Uᵀ (2nk² per row)
     assert f["tangent"] == (4 * 4 * 4 + 4) * 2 == 136
     assert f["update"] == 4 * 2 * 2 == 16  # + ηYᵀ in the second baddbmm
-    assert f["retraction"] == 50 * 2 == 100  # Cholesky-QR on the two rows that ran
+    assert f["retraction"] == 50 * 2 == 100  # Cholesky-QR (the default) on the two rows that ran
     assert f["readout"] == (32 + 8) * (3 + 3) + (4 + 16 + 4) * 3 == 312
     assert f["total"] == 216 + 414 + 128 + 40 + 256 + 16 + 136 + 16 + 100 + 312 == 1634
     # Polar retraction at the nominal series degree 6: Gram 2nk² = 32, E = G − I 2, size
     # check 2k² = 8, c₆E + c₅I 8, 5 × (T·E + c_jI) (2k³ + k² = 20), T·Ūᵀ 2nk² = 32: 182 per row.
-    polar = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2)  # the default
-    assert polar.config.retraction == "polar"
+    polar = make_interaction("ghn", 4, n=4, routes=((1, 2),), h_max=2, probes=2, retraction="polar")
     assert polar.flops(3, 0, members=2)["retraction"] == (32 + 2 + 8 + 8 + 5 * 20 + 32) * 2 == 364
     assert polar.flops(3, 0, members=2, polar_degree=1)["retraction"] == (32 + 2 + 8 + 8 + 32) * 2
     # Factored form: k = 1, m = 2 → m·k = 2 < n = 4: 4n(mk)² = 64 per hyperedge.

@@ -10,13 +10,13 @@ from ehope.cli import main
 
 def test_scaling_bench_tiny_sweep(tmp_path):
     args = ["bench", "scaling", "--agents", "48", "96", "--routes", "0", "2", "--threads", "1", "--repeats", "2",
-            "--qr-route", "--cholesky-route", "2", "--no-progress", "--out", str(tmp_path), "--name", "tiny"]
+            "--qr-route", "--polar-route", "2", "--no-progress", "--out", str(tmp_path), "--name", "tiny"]
     assert main(args) == 0
     with open(tmp_path / "tiny.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert {(r["model"], r["route"], r["agents"]) for r in rows} == {
         (m, route, a) for a in ("48", "96")
-        for m, route in (("ghn", "0"), ("ghn", "2"), ("ghn-cholesky", "2"), ("transformer", "2"))}
+        for m, route in (("ghn", "0"), ("ghn", "2"), ("ghn-polar", "2"), ("transformer", "2"))}
     for r in rows:
         wall, cpu = float(r["median_ms"]), float(r["median_cpu_ms"])
         assert wall > 0 and math.isfinite(cpu) and cpu > 0
@@ -24,8 +24,8 @@ def test_scaling_bench_tiny_sweep(tmp_path):
     speed = [s for s in summary["speedup"] if s["route"] == 2]
     assert len(speed) == 2 and all(s["transformer_over_ghn"] > 0 and s["transformer_over_ghn_cpu"] > 0 for s in speed)
     variants = summary["retraction"]
-    assert [(v["variant"], v["agents"]) for v in variants] == [("cholesky", 48), ("cholesky", 96)]
-    assert all(v["over_default"] > 0 and v["default"] == "polar" for v in variants)
+    assert [(v["variant"], v["agents"]) for v in variants] == [("polar", 48), ("polar", 96)]
+    assert all(v["over_default"] > 0 and v["default"] == "cholesky" for v in variants)
     micro = summary["retraction_micro"]
     assert [m["agents"] for m in micro] == [48, 96]
     assert all(m["polar_degree"] > 0 and m["polar_ms"] > 0 and m["cholesky_qr_ms"] > 0 for m in micro)
@@ -36,7 +36,7 @@ def test_scaling_bench_tiny_sweep(tmp_path):
 def test_scaling_bench_back_to_back_gives_the_same_table(tmp_path):
     """--no-interleave times each configuration's repeats in a row; same rows and counted FLOPs."""
     base = ["bench", "scaling", "--agents", "40", "--routes", "0", "2", "--threads", "1", "--repeats", "2",
-            "--qr-route", "--cholesky-route", "--no-progress", "--out", str(tmp_path)]
+            "--qr-route", "--polar-route", "--no-progress", "--out", str(tmp_path)]
     assert main(base + ["--name", "a"]) == 0
     assert main(base + ["--name", "b", "--no-interleave"]) == 0
     tables = []
@@ -67,7 +67,7 @@ def test_scaling_bench_reports_the_memory_a_forward_needs(tmp_path):
     """The GHN's reused buffers are freed before the peak is taken and reported as held
     memory, which grows linearly with L (O(L) state); the Transformer holds none."""
     args = ["bench", "scaling", "--agents", "1024", "4096", "--routes", "0", "--transformer-routes", "0",
-            "--threads", "1", "--repeats", "1", "--qr-route", "--cholesky-route", "--no-progress",
+            "--threads", "1", "--repeats", "1", "--qr-route", "--polar-route", "--no-progress",
             "--out", str(tmp_path), "--name", "mem"]
     assert main(args) == 0
     with open(tmp_path / "mem.csv") as fh:

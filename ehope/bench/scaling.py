@@ -44,11 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="routes also timed with the Householder-QR retraction (the paper's) instead of the "
                              f"default ({DEFAULT_RETRACTION}); the same function (same span); empty: none")
     parser.add_argument("--cholesky-route", type=int, nargs="*", default=[2],
-                        help="routes also timed with the Cholesky-QR retraction instead of the default "
-                             f"({DEFAULT_RETRACTION}); empty: none")
-    parser.add_argument("--polar-route", type=int, nargs="*", default=[],
-                        help="routes also timed with the polar retraction (the default: then these rows are "
-                             "the 'ghn' rows and nothing more is timed); empty: none")
+                        help="routes also timed with the Cholesky-QR retraction if it is not the default "
+                             f"({DEFAULT_RETRACTION}; the default's own rows are the 'ghn' rows); empty: none")
+    parser.add_argument("--polar-route", type=int, nargs="*", default=[2],
+                        help="routes also timed with the polar retraction instead of the default "
+                             f"({DEFAULT_RETRACTION}): the same function (same span), batched GEMMs only; empty: none")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                         help="torch intra-op thread counts (on a GPU they only affect the host side)")
     parser.add_argument("--device", default="cpu",
@@ -600,7 +600,7 @@ def _argv(args) -> list[str]:
         parts += ["--qr-route", *map(str, args.qr_route)]
     if args.cholesky_route != [2]:
         parts += ["--cholesky-route", *map(str, args.cholesky_route)]
-    if args.polar_route:
+    if args.polar_route != [2]:
         parts += ["--polar-route", *map(str, args.polar_route)]
     if args.transformer_max_agents is not None:
         parts += ["--transformer-max-agents", str(args.transformer_max_agents)]

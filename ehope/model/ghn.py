@@ -12,9 +12,9 @@ is a learnable (A_t-warped) mean of the members' projectors, a point-free "hyper
 subspace". ψ is the Riemannian gradient on Gr(k, n) of ½·tr(UᵀM_eU): each round moves S_i
 toward the dominant subspace of its hyperedge, and ψ(M, UR) = ψ(M, U)R keeps the update
 basis-equivariant. ψ lies in the tangent space (UᵀΨ = 0), so ŪᵀŪ = I + E with E small and
-positive semi-definite: the default polar retraction Ū(I + E)^{-1/2} is then a short series
-in E with a proven error bound, and Cholesky-QR (the paper's QR with diag(R) > 0, also
-offered, as is Householder QR) is exact and stable. All three give the same span, and every
+positive semi-definite: the default Cholesky-QR (the Q of the paper's QR with diag(R) > 0)
+is then exact and stable, and the polar retraction Ū(I + E)^{-1/2} (an option, as is
+Householder QR) a short series in E with a proven error bound. All three give the same span, and every
 consumer of the bases sees only the span, so they compute the same function (see
 layers/grassmann.py and docs/ghn.md).
 
@@ -75,13 +75,13 @@ class GHNConfig:
     shift_grid: bool = True  # shift the grid by half a cell on odd rounds
     probes: int = 64  # read-out probes P
     eta_init: float = 0.5  # initial step size η
-    # Retraction inside the rounds: "polar" (Ū(ŪᵀŪ)^{-1/2} by a series with a proven error
-    # bound: the same span as QR, so the same outputs to 1e-6; batched GEMMs only, no LAPACK:
-    # end to end as fast as Cholesky-QR on one CPU thread and 6-11 % faster on two, measured
-    # paired; 2.2–2.6× the retraction FLOPs), "cholesky" (Cholesky-QR: the same Q as QR,
-    # fewest FLOPs, but LAPACK runs one small matrix at a time on one thread) or "qr"
-    # (Householder with the sign fix, as the paper). See docs/ghn.md.
-    retraction: str = "polar"
+    # Retraction inside the rounds: "cholesky" (Cholesky-QR: the same Q as QR with diag(R) > 0,
+    # fewest FLOPs; fastest at the detector's L ≈ 128 and on the shallow routes), "polar"
+    # (Ū(ŪᵀŪ)^{-1/2} by a series with a proven error bound: the same span, so the same outputs
+    # to 1e-6; batched GEMMs only, no LAPACK: faster on the deep route with 2 threads at
+    # L ≥ 4096, slower below; 2.2–2.6× the retraction FLOPs) or "qr" (Householder with the
+    # sign fix, as the paper). Measured in docs/ghn.md.
+    retraction: str = "cholesky"
     edges: str = "hyper"  # "hyper" (Eq. 2–3) or "pairwise" (radius graph, ablation d)
 
     def __post_init__(self) -> None:
