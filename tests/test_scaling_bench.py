@@ -110,3 +110,28 @@ def test_peak_is_taken_after_the_release():
     holder = type("Holder", (), {})()
     holder.workspace = Workspace()
     assert scaling._release(holder) == holder.workspace.clear and scaling._release(object()) is None
+
+
+def test_summary_checks_the_targets_for_the_default_and_each_retraction():
+    """Growth and speed-up targets from hand-made rows: the default GHN's and, beside them,
+    every other retraction's (the same function) on the deep route."""
+    from ehope.bench.scaling import Row, summarise
+
+    def row(model, route, agents, threads, ms):
+        return Row(model, route, 6, 32, agents, threads, ms, ms, 1, 0.0, 1, 1.0, 1.5, ms)
+
+    rows = []
+    for threads in (1, 2):
+        rows += [row("ghn", 2, a, threads, ms) for a, ms in ((192, 10.0), (384, 20.0), (1024, 60.0),
+                                                              (4096, 100.0), (16384, 450.0))]
+        rows += [row("ghn-polar", 2, a, threads, ms) for a, ms in ((1024, 40.0), (16384, 400.0))]
+        rows += [row("transformer", 2, a, threads, ms) for a, ms in ((1024, 50.0), (4096, 200.0), (16384, 2100.0))]
+    checks = {(t["check"], t["threads"]): t for t in summarise(rows)["targets"]}
+    assert checks[("GHN route 2 t(384)/t(192) ≤ 2.1", 1)]["pass"]  # 2.0
+    assert not checks[("GHN route 2 t(16384)/t(4096) ≤ 4.4", 1)]["pass"]  # 4.5
+    assert not checks[("deep GHN ≥ 1.0× faster than Transformer at L = 1024", 2)]["pass"]  # 50/60
+    assert checks[("deep GHN ≥ 1.0× faster than Transformer at L = 4096", 2)]["pass"]  # 2.0
+    assert not checks[("deep GHN ≥ 5.0× faster than Transformer at L = 16384", 1)]["pass"]  # 4.67
+    polar = checks[("deep GHN, polar retraction, ≥ 5.0× faster than Transformer at L = 16384", 1)]
+    assert polar["pass"] and polar["value"] == 5.25
+    assert checks[("deep GHN, polar retraction, ≥ 1.0× faster than Transformer at L = 1024", 1)]["pass"]  # 1.25

@@ -454,9 +454,17 @@ def summarise(rows: list[Row]) -> dict:
                                        "threads": threads, "value": round(speed, 3), "pass": None})
         if model.startswith("ghn-") and ("ghn", route, threads, agents) in t:
             # The same function as the default GHN (outputs equal to rounding), another numerical routine.
-            out.setdefault("retraction", []).append({"variant": model.split("-", 1)[1], "default": DEFAULT_RETRACTION,
+            variant = model.split("-", 1)[1]
+            out.setdefault("retraction", []).append({"variant": variant, "default": DEFAULT_RETRACTION,
                                                      "route": route, "threads": threads, "agents": agents,
                                                      "over_default": round(ms / t[("ghn", route, threads, agents)], 3)})
+            if route == 2 and agents >= 1024 and ("transformer", route, threads, agents) in t:
+                # Reported beside the default's: the same function, another numerical routine.
+                speed = t[("transformer", route, threads, agents)] / ms
+                need = 5.0 if agents == 16384 else 1.0
+                out["targets"].append({"check": f"deep GHN, {RETRACTION_NAMES[variant]} retraction, ≥ {need}× faster "
+                                                f"than Transformer at L = {agents}", "threads": threads,
+                                       "value": round(speed, 3), "pass": speed >= need})
     return out
 
 
