@@ -60,7 +60,25 @@ def test_scaling_bench_device_errors_name_the_option(tmp_path, capsys):
     if not torch.cuda.is_available():
         assert main(base + ["--device", "cuda"]) == 2
         assert "no CUDA device" in capsys.readouterr().err
+    assert main(base + ["--ghn-n", "16"]) == 2  # below the deep route's k = 32
+    assert "--ghn-n" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_scaling_bench_times_another_ambient_dimension(tmp_path):
+    """--ghn-n builds the GHN on Gr(k, R^n) for that n (a what-if timing): fewer FLOPs per agent
+    for a smaller n, and the n recorded in the JSON and its command."""
+    tables = {}
+    for n in (64, 40):
+        args = ["bench", "scaling", "--agents", "64", "--routes", "2", "--threads", "1", "--repeats", "1",
+                "--qr-route", "--polar-route", "--ghn-n", str(n), "--no-progress", "--out", str(tmp_path),
+                "--name", f"n{n}"]
+        assert main(args) == 0
+        with open(tmp_path / f"n{n}.csv") as fh:
+            tables[n] = {r["model"]: float(r["flops_per_agent_round"]) for r in csv.DictReader(fh)}
+        summary = json.loads((tmp_path / f"n{n}.json").read_text())
+        assert summary["ghn_n"] == n and f"--ghn-n {n}" in summary["command"]
+    assert tables[40]["ghn"] < tables[64]["ghn"] and tables[40]["transformer"] == tables[64]["transformer"]
 
 
 def test_scaling_bench_reports_the_memory_a_forward_needs(tmp_path):

@@ -55,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where both models run: cpu (default) or cuda / cuda:N; on a GPU every forward is "
                              "followed by torch.cuda.synchronize and the peak memory is the CUDA allocator's")
     parser.add_argument("--dim", type=int, default=128, help="agent feature width C for both models")
+    parser.add_argument("--ghn-n", type=int, default=GHNConfig.n,
+                        help="ambient dimension n of the GHN's Gr(k, R^n) (default %(default)s, as DESIGN.md and the "
+                             "shipped detector; another n is a different, untrained model: for what-if timings only)")
     parser.add_argument("--density", type=float, default=0.05,
                         help="agents per square metre (0.05: L = 384 fills an 88 m square)")
     parser.add_argument("--repeats", type=int, default=5, help="timed forwards per configuration (median reported)")
@@ -200,11 +203,11 @@ def run_sweep(args) -> list[Row]:
 
     device = torch.device(args.device)
     torch.manual_seed(args.seed)
-    ghn = make_interaction("ghn", args.dim).eval()
+    ghn = make_interaction("ghn", args.dim, n=args.ghn_n).eval()
     # The other retractions, on the same weights: the same function by another numerical routine.
     variants = {}
     for retraction, routes in variant_routes(args).items():
-        variants[retraction] = (make_interaction("ghn", args.dim, retraction=retraction).eval(), routes)
+        variants[retraction] = (make_interaction("ghn", args.dim, n=args.ghn_n, retraction=retraction).eval(), routes)
         variants[retraction][0].load_state_dict(ghn.state_dict())
     transformer = make_interaction("transformer", args.dim).eval()
     for model in (ghn, transformer, *(m for m, _ in variants.values())):
@@ -523,6 +526,8 @@ def run(args: argparse.Namespace) -> int:
 
     if min(args.agents) < 1 or args.repeats < 1 or args.density <= 0 or min(args.threads) < 1:
         raise ConfigError("--agents, --repeats, --threads must be ≥ 1 and --density > 0")
+    if args.ghn_n < GHNConfig().max_k:
+        raise ConfigError(f"--ghn-n must be ≥ {GHNConfig().max_k}, the deep route's subspace dimension k; got {args.ghn_n}")
     try:
         device = torch.device(args.device)
     except RuntimeError as err:
@@ -556,7 +561,8 @@ def run(args: argparse.Namespace) -> int:
     machine = (f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}, CUDA {torch.version.cuda}"
                if device.type == "cuda" else f"{platform.processor() or platform.machine()}, torch {torch.__version__}, CPU")
     summary = {"machine": machine, "cpus": os.cpu_count(), "load_average_before_after": [load_before, _load()],
-               "device": str(device), "dim": args.dim, "density": args.density, "repeats": args.repeats,
+               "device": str(device), "dim": args.dim, "ghn_n": args.ghn_n, "density": args.density,
+               "repeats": args.repeats,
                "command": "ehope bench scaling " + " ".join(_argv(args)), **summarise(rows)}
     summary["retraction_micro"] = [item for threads in args.threads
                                    for item in retraction_micro(sorted({min(a, 16384) for a in args.agents}), threads,
@@ -565,7 +571,7 @@ def run(args: argparse.Namespace) -> int:
         summary["versions"] = compare_versions(args.compare_ref, args.compare_agents, args.dim, args.density, args.seed,
                                                args.repeats)
     atomic_write_json(paths["json"], summary, indent=2)
-    plot(rows, paths["png"], f"agent interaction, C={args.dim}, ρ={args.density}/m², {machine}")
+    plot(rows, paths["png"], f"agent interaction, C={args.dim}, n={args.ghn_n}, ρ={args.density}/m², {machine}")
     print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'cpu ms':>10} "
           f"{'peak MB':>8} {'held MB':>8} {'FLOPs/agent/round':>18}")
     for r in rows:
@@ -602,7 +608,8 @@ def _argv(args) -> list[str]:
     parts = ["--agents", *map(str, args.agents), "--routes", *map(str, args.routes), "--device", str(args.device),
              "--transformer-routes", *map(str, args.transformer_routes),
              "--threads", *map(str, args.threads), "--repeats", str(args.repeats), "--warmup", str(args.warmup),
-             "--dim", str(args.dim), "--density", str(args.density), "--max-seconds", str(args.max_seconds),
+             "--dim", str(args.dim), "--ghn-n", str(args.ghn_n), "--density", str(args.density),
+             "--max-seconds", str(args.max_seconds),
              "--seed", str(args.seed), "--name", args.name]
     if args.qr_route != [2]:
         parts += ["--qr-route", *map(str, args.qr_route)]
