@@ -135,11 +135,13 @@ def test_hard_routing_straight_through_reaches_router(frames):
 
 @pytest.mark.parametrize("kind", ["none", "ghn"])
 def test_tiny_model_overfits_synthetic_frames(frames, kind):
+    # 240 steps, not fewer: at 160 the box sizes were still within a few % of the 25 %
+    # tolerance, so float rounding (tile composition, thread scheduling) could decide.
     model = make_model(kind)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     batch = collate_frames(frames)
     history = []
-    for _ in range(160):
+    for _ in range(240):
         losses = model.training_loss(batch)
         opt.zero_grad()
         losses["loss"].backward()

@@ -585,3 +585,46 @@ def test_workspace_reuse_does_not_leak_between_forwards():
     assert torch.equal(first, kept)  # the second forward did not overwrite the first output
     assert torch.equal(again, kept)  # and a repeat gives the same numbers
     assert not torch.equal(second[:, :50], first[:, :50])
+
+
+def test_shares_a_cell_on_either_grid():
+    """Cells of side ε_s/√2 = 2 m (ε_s = 2√2): agents 0 and 1 share a cell of the unshifted grid,
+    agent 2 shares one with agent 3 only on the grid shifted by 1 m, agent 4 is alone on both,
+    agent 5 is in another frame on top of agent 0."""
+    from ehope.model.layers.hyperedges import shares_a_cell
+
+    eps = 2.0 * math.sqrt(2.0)
+    positions = torch.tensor([[0.5, 0.5], [1.5, 1.5], [5.9, 0.5], [6.1, 0.5], [20.5, 20.5], [0.5, 0.5]])
+    frames = torch.tensor([0, 0, 0, 0, 0, 1])
+    assert shares_a_cell(positions, frames, eps, [0.0]).tolist() == [True, True, False, False, False, False]
+    assert shares_a_cell(positions, frames, eps, [0.0, 1.0]).tolist() == [True, True, True, True, False, False]
+    assert shares_a_cell(positions[:0], frames[:0], eps, [0.0]).shape == (0,)
+
+
+@pytest.mark.parametrize("retraction", ["cholesky", "polar"])
+def test_agents_alone_in_their_cell_are_left_out_exactly(retraction):
+    """An agent alone in its grid cell on every grid of the route is a singleton in every
+    round: its output is its input (bit for bit), nothing is computed for it, and adding such
+    agents far away changes nobody else's output."""
+    net = small_ghn(retraction=retraction)
+    features, positions, mask = scene(b=1, l=40, side=25.0)
+    far = torch.tensor([[300.0, 300.0], [340.0, 300.0], [300.0, 340.0]]).unsqueeze(0)
+    extra_f = torch.randn(1, 3, DIM)
+    with torch.no_grad():
+        for route, (rounds, _) in enumerate(SMALL_ROUTES):
+            base = net(features, positions, mask, route)
+            base_isolated = net.last_stats.isolated
+            out = net(torch.cat([features, extra_f], 1), torch.cat([positions, far], 1),
+                      torch.ones(1, 43, dtype=torch.bool), route)
+            stats = net.last_stats
+            assert stats.agents == 43 and stats.isolated == base_isolated + 3
+            assert torch.equal(out[:, 40:], extra_f)
+            assert torch.allclose(out[:, :40], base, atol=1e-6)
+            # The size histograms still partition every agent, the left-out ones as singletons.
+            assert all(sum(m * count for m, count in sizes.items()) == 43 for sizes in stats.sizes)
+            assert len(stats.sizes) == rounds
+    # All agents alone: the input comes back, with an empty FLOP tally.
+    with torch.no_grad():
+        out = net(extra_f, far, torch.ones(1, 3, dtype=torch.bool), 2)
+    assert torch.equal(out, extra_f) and net.last_stats.flops["total"] == 0
+    assert net.last_stats.sizes == [{1: 3}] * SMALL_ROUTES[2][0]

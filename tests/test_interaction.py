@@ -146,12 +146,15 @@ def test_ghn_counted_flops_match_flop_counter_mode(edges, retraction):
             net(features, positions, mask, route)
         tally = net.last_stats.flops
         sizes = net.last_stats.sizes[0]
-        final_rows = 50 if edges == "hyper" else 50 - sizes.get(1, 0)
+        # Agents alone in their cell on both grids are left out before the embedding (hyper).
+        computed = 50 - net.last_stats.isolated
+        assert net.last_stats.isolated == 0 or edges == "hyper"
+        final_rows = computed if edges == "hyper" else 50 - sizes.get(1, 0)
         degrees = net.last_stats.polar_degrees
         if retraction == "cholesky":
             assert not degrees
             degrees = {0: tally["retraction"] // cholesky_qr_flops(8, k)}  # rows retracted, no series
-        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, 50, tally, final_rows, degrees)
+        assert counter.get_total_flops() == _counted(k, 8, 8, 4, rounds, computed, tally, final_rows, degrees)
         assert tally["total"] > counter.get_total_flops()  # QR, Cholesky, elementwise on top
 
 

@@ -92,11 +92,11 @@ def test_scaling_bench_reports_the_memory_a_forward_needs(tmp_path):
         rows = {(r["model"], int(r["agents"])): r for r in csv.DictReader(fh)}
     held = {a: float(rows[("ghn", a)]["held_mb"]) for a in (1024, 4096)}
     # Shallow route (k = 8, n = 64): the bases, k·n float32 per agent, plus tile-sized scratch
-    # that does not grow with L: 3072 more agents add at least their bases and at most a few
-    # such per-agent arrays.
+    # that does not grow with L: 3072 more agents add their bases (but for the ~6 % alone in
+    # their grid cell on both grids, which need none) and at most a few such per-agent arrays.
     bases_mb = 8 * 64 * 4 / 2 ** 20  # per agent
-    assert held[1024] >= 1024 * bases_mb
-    assert 3072 * bases_mb <= held[4096] - held[1024] <= 3 * 3072 * bases_mb
+    assert held[1024] >= 0.85 * 1024 * bases_mb
+    assert 0.85 * 3072 * bases_mb <= held[4096] - held[1024] <= 3 * 3072 * bases_mb
     assert float(rows[("transformer", 1024)]["held_mb"]) == 0.0
     # The peak is taken with the buffers freed first, so the forward must allocate them again
     # (without the release it reads ~0: the buffers are already there).

@@ -55,7 +55,13 @@ from ehope.model.layers.grassmann import (
     polish_flops,
     qr_rows,
 )
-from ehope.model.layers.hyperedges import Hyperedges, build_hyperedges, radius_neighbors, spatial_order
+from ehope.model.layers.hyperedges import (
+    Hyperedges,
+    build_hyperedges,
+    radius_neighbors,
+    shares_a_cell,
+    spatial_order,
+)
 
 
 RETRACTIONS = ("polar", "cholesky", "qr")
@@ -118,6 +124,10 @@ class InteractionStats:
     # Polar retraction: {series degree: bases retracted with it} over all rounds (0 = the
     # Cholesky-QR fallback); empty for the other retractions.
     polar_degrees: dict[int, int] = field(default_factory=dict)
+    # Agents alone in their grid cell on every grid the route uses: singletons in every round
+    # by construction, so their output is their input and nothing is computed for them (they
+    # are counted in ``sizes`` as hyperedges of one member).
+    isolated: int = 0
 
 
 def _add(tally: dict[str, int], key: str, value: int) -> None:
@@ -340,7 +350,7 @@ class _Flattened:
     (positions, frames → permutation) lists them in another order, gathering the features
     once (the residual still lands on each agent's own slot)."""
 
-    def __init__(self, features, positions, mask, order=None):
+    def __init__(self, features, positions, mask, order=None, keep=None):
         b, l, c = features.shape
         self.shape = (b, l, c)
         self.index = mask.reshape(-1).nonzero().squeeze(1)
@@ -351,6 +361,11 @@ class _Flattened:
         if order is not None:
             perm = order(self.pos, self.frame)
             self.index, self.pos, self.frame = (t.index_select(0, perm) for t in (self.index, self.pos, self.frame))
+        self.total = int(self.index.numel())  # real agents, kept or not
+        if keep is not None:
+            rows = keep(self.pos, self.frame).nonzero().squeeze(1)
+            if rows.numel() < self.total:
+                self.index, self.pos, self.frame = (t.index_select(0, rows) for t in (self.index, self.pos, self.frame))
         self.x = features.reshape(b * l, c).index_select(0, self.index)
 
     def scatter_residual(self, features, delta):
@@ -403,13 +418,23 @@ class GrassmannHypergraphNet(nn.Module):
         if features.shape[-1] != c.dim:
             raise ValueError(f"features have width {features.shape[-1]}, the GHN was built for dim={c.dim}")
         rounds, k = c.routes[route]
-        # Hyperedge-grid order: a hyperedge's members, and neighbouring cells, in nearby rows.
-        order = (lambda pos, frame: spatial_order(pos, frame, c.eps_s)) if c.edges == "hyper" else None
-        agents = _Flattened(features, positions, mask, order=order)
+        side = c.eps_s / math.sqrt(2.0)
+        order = keep = None
+        if c.edges == "hyper":
+            # Hyperedge-grid order: a hyperedge's members, and neighbouring cells, in nearby rows.
+            order = lambda pos, frame: spatial_order(pos, frame, c.eps_s)  # noqa: E731
+            # Agents alone in their cell on every grid of this route are singletons in every
+            # round (Eq. 3 with an empty sum): U stays U⁰, the read-out difference is 0 and the
+            # output is the input. They are left out before the embedding.
+            offsets = {0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0 for t in range(rounds)}
+            keep = lambda pos, frame: shares_a_cell(pos, frame, c.eps_s, offsets)  # noqa: E731
+        agents = _Flattened(features, positions, mask, order=order, keep=keep)
         n_agents = agents.x.shape[0]
         tally: dict[str, int] = {}
-        stats = InteractionStats(route=route, agents=n_agents)
+        stats = InteractionStats(route=route, agents=agents.total, isolated=agents.total - n_agents)
         if n_agents == 0:
+            stats.sizes = [{1: agents.total} for _ in range(rounds)] if agents.total and c.edges == "hyper" else []
+            stats.flops = _finish(tally) if agents.total else {}
             self.last_stats = stats
             return features
         ut, r0 = self._initial_bases(agents.x, k, tally)
@@ -427,7 +452,6 @@ class GrassmannHypergraphNet(nn.Module):
             # Compute only as many neighbour slots as the densest agent needs.
             neighbors = neighbors[:, : int((neighbors >= 0).sum(dim=1).max()) if current.numel() else 0]
             ut = ut.index_select(0, current)
-        side = c.eps_s / math.sqrt(2.0)
         for t in range(rounds):
             if neighbors is not None:
                 graph = neighbors
@@ -444,7 +468,10 @@ class GrassmannHypergraphNet(nn.Module):
                                          min_overlap=c.overlap_ratio * k / c.n, passes=c.grassmann_passes,
                                          workspace=self.workspace.get)
             _add(tally, "group", (2 * c.n * k * k + 2 * k * k) * edges.checked)
-            stats.sizes.append(edges.size_histogram())
+            sizes = edges.size_histogram()
+            if stats.isolated:
+                sizes[1] = sizes.get(1, 0) + stats.isolated
+            stats.sizes.append(sizes)
             perm, buckets = edges.size_sorted()
             # Row i of ``ut`` stays agent i: the round updates the rows of its hyperedges.
             ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm, ws=self.workspace.get,

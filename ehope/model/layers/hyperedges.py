@@ -142,6 +142,21 @@ def _grid_cells(positions: torch.Tensor, batch: torch.Tensor, side: float, offse
     return (batch.long() * span_x + cx) * span_y + cy, key
 
 
+def shares_a_cell(positions: torch.Tensor, batch: torch.Tensor, eps: float, offsets) -> torch.Tensor:
+    """(N,) bool: does the agent share its grid cell (side ε_s/√2) with another agent of its
+    frame on any of the grids shifted by ``offsets``? An agent that never does is a singleton
+    hyperedge in every round whatever the bases are (grouping starts from the cells), so it
+    neither changes nor is tested against anyone. One sort-based hash per offset: O(L)."""
+    out = torch.zeros(positions.shape[0], dtype=torch.bool, device=positions.device)
+    if positions.shape[0] == 0:
+        return out
+    for offset in sorted(set(float(o) for o in offsets)):
+        cell_key, _ = _grid_cells(positions, batch, eps / math.sqrt(2.0), offset)
+        _, inverse, counts = torch.unique(cell_key, return_inverse=True, return_counts=True)
+        out |= counts[inverse] > 1
+    return out
+
+
 def spatial_order(positions: torch.Tensor, batch: torch.Tensor, eps: float) -> torch.Tensor:
     """A permutation listing the agents cell by cell of the unshifted hyperedge grid (frame,
     column, row, then corner distance). Nothing depends on the order agents are listed in;
