@@ -142,12 +142,19 @@ def test_detector_ddp_ranks_stay_identical(tmp_path):
     train(single, FrameDataset(FRAMES), _cfg(tmp_path / "single", steps=3, batch_size=2, router_warmup=0.4),
           collate_fn=collate_frames)
     # Adam scales every step to about lr whatever the gradient's size, so float-level
-    # differences in the all-reduced sums show up on parameters whose gradient is nearly zero
-    # (the deep-only blocks): allow a quarter of one lr step there, and demand 1e-5 elsewhere.
-    diffs = {k: float((v - r0[k]).abs().max()) for k, v in single.state_dict().items() if v.is_floating_point()}
-    assert max(diffs.values()) < 0.25 * 2e-3, sorted(diffs.items(), key=lambda kv: -kv[1])[:5]
-    close = [d < 1e-5 for d in diffs.values()]
-    assert sum(close) >= 0.95 * len(close), sorted(diffs.items(), key=lambda kv: -kv[1])[:10]
+    # differences in the all-reduced sums (the summation order differs from one process's, and
+    # from one CPU's kernels to another's) move single elements whose gradient nearly cancels by
+    # a fraction of lr. So: no element off by a quarter of one lr step; each tensor within 1 % of
+    # its own update (a rank that dropped or double-counted a frame is off by tens of per cent);
+    # 99 % of all elements within 1e-5.
+    floats = {k: v for k, v in single.state_dict().items() if v.is_floating_point()}
+    worst = max(float((v - r0[k]).abs().max()) for k, v in floats.items())
+    assert worst < 0.25 * 2e-3, worst
+    rel = {k: float((v - r0[k]).norm() / (v - start[k]).norm()) for k, v in floats.items()
+           if float((v - start[k]).norm()) > 0}
+    assert max(rel.values()) < 1e-2, sorted(rel.items(), key=lambda kv: -kv[1])[:5]
+    close = sum(int(((v - r0[k]).abs() < 1e-5).sum()) for k, v in floats.items())
+    assert close >= 0.99 * sum(v.numel() for v in floats.values())
 
 
 def test_clips_are_one_scene_in_time_order():
