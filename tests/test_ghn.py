@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ehope.model.ghn import GHNConfig, GrassmannHypergraphNet
+from ehope.model.ghn import AUTO_POLAR_MIN_AGENTS, GHNConfig, GrassmannHypergraphNet, resolve_retraction
 from ehope.model.interaction import make_interaction
 from ehope.model.layers.grassmann import (
     POLAR_MAX_DEGREE,
@@ -245,17 +245,66 @@ def test_every_retraction_gives_the_same_output(edges):
     """Every consumer of the bases is a function of their span, so the polar, Cholesky-QR
     and Householder retractions (different bases of the same subspaces) give the same GHN."""
     features, positions, mask = scene(l=60, side=20.0)
-    nets = {r: small_ghn(retraction=r, edges=edges) for r in ("polar", "cholesky", "qr")}
+    nets = {r: small_ghn(retraction=r, edges=edges) for r in ("polar", "cholesky", "qr", "auto")}
     for net in nets.values():
         net.load_state_dict(nets["qr"].state_dict())
     for route in range(3):
         outs = {r: net(features, positions, mask, route) for r, net in nets.items()}
         assert torch.allclose(outs["polar"], outs["qr"], atol=2e-5)
         assert torch.allclose(outs["cholesky"], outs["qr"], atol=2e-5)
+        assert torch.equal(outs["auto"], outs["cholesky"])  # a small batch: "auto" is Cholesky-QR
         assert not torch.allclose(outs["qr"], features, atol=1e-3)  # the rounds did something
         degrees = nets["polar"].last_stats.polar_degrees
         assert degrees and 0 not in degrees and sum(degrees.values()) > 0
         assert not nets["cholesky"].last_stats.polar_degrees
+
+
+def test_auto_retraction_rule():
+    """"auto" is polar only for big batches on the k = 32 route with ≥ 2 CPU threads (where it
+    measured faster); Cholesky-QR otherwise; explicit choices pass through."""
+    big, small = AUTO_POLAR_MIN_AGENTS, AUTO_POLAR_MIN_AGENTS - 1
+    assert resolve_retraction("auto", big, 32, threads=2) == "polar"
+    assert resolve_retraction("auto", 16384, 64, threads=8) == "polar"
+    assert resolve_retraction("auto", small, 32, threads=2) == "cholesky"
+    assert resolve_retraction("auto", big, 16, threads=2) == "cholesky"
+    assert resolve_retraction("auto", big, 32, threads=1) == "cholesky"
+    assert resolve_retraction("auto", big, 32, "meta", threads=2) == "cholesky"
+    for name in ("polar", "cholesky", "qr"):
+        assert resolve_retraction(name, 4, 2, threads=1) == name
+    assert GHNConfig().retraction == "auto"
+
+
+def test_auto_retraction_runs_what_it_resolves_to():
+    """On 1024 agents, route k = 32: with 2 threads the rounds run polar (the same outputs as
+    Cholesky-QR to rounding), with 1 thread exactly the Cholesky-QR network; the analytic
+    count follows the same rule."""
+    torch.manual_seed(0)
+    nets = {r: make_interaction("ghn", DIM, routes=((1, 8), (1, 32)), retraction=r) for r in ("auto", "cholesky")}
+    nets["auto"].load_state_dict(nets["cholesky"].state_dict())
+    g = torch.Generator().manual_seed(3)
+    count = AUTO_POLAR_MIN_AGENTS
+    features = torch.randn(1, count, DIM, generator=g)
+    positions = torch.rand(1, count, 2, generator=g) * math.sqrt(count / 0.05)
+    mask = torch.ones(1, count, dtype=torch.bool)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            ref = nets["cholesky"](features, positions, mask, 1)
+            assert torch.equal(nets["auto"](features, positions, mask, 1), ref)
+            assert nets["auto"].last_stats.retraction == "cholesky" and not nets["auto"].last_stats.polar_degrees
+            flops_1 = nets["auto"].flops(count, 1)["retraction"]
+            torch.set_num_threads(2)
+            out = nets["auto"](features, positions, mask, 1)
+            assert nets["auto"].last_stats.retraction == "polar" and nets["auto"].last_stats.polar_degrees
+            assert torch.allclose(out, ref, atol=2e-5) and not torch.equal(out, ref)
+            nets["auto"](features[:, :100], positions[:, :100], mask[:, :100], 1)
+            assert nets["auto"].last_stats.retraction == "cholesky"  # a small batch
+            nets["auto"](features, positions, mask, 0)
+            assert nets["auto"].last_stats.retraction == "cholesky"  # k = 8
+        assert nets["auto"].flops(count, 1, threads=2)["retraction"] > flops_1 == nets["cholesky"].flops(count, 1)["retraction"]
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("retraction", ["polar", "cholesky", "qr"])

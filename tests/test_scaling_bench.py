@@ -10,7 +10,7 @@ from ehope.cli import main
 
 def test_scaling_bench_tiny_sweep(tmp_path):
     args = ["bench", "scaling", "--agents", "48", "96", "--routes", "0", "2", "--threads", "1", "--repeats", "2",
-            "--qr-route", "--polar-route", "2", "--no-progress", "--out", str(tmp_path), "--name", "tiny"]
+            "--qr-route", "--cholesky-route", "--polar-route", "2", "--no-progress", "--out", str(tmp_path), "--name", "tiny"]
     assert main(args) == 0
     with open(tmp_path / "tiny.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -20,12 +20,14 @@ def test_scaling_bench_tiny_sweep(tmp_path):
     for r in rows:
         wall, cpu = float(r["median_ms"]), float(r["median_cpu_ms"])
         assert wall > 0 and math.isfinite(cpu) and cpu > 0
+        # What the rounds ran: "auto" on 1 thread is Cholesky-QR.
+        assert r["retraction"] == {"ghn": "cholesky", "ghn-polar": "polar", "transformer": ""}[r["model"]]
     summary = json.loads((tmp_path / "tiny.json").read_text())
     speed = [s for s in summary["speedup"] if s["route"] == 2]
     assert len(speed) == 2 and all(s["transformer_over_ghn"] > 0 and s["transformer_over_ghn_cpu"] > 0 for s in speed)
     variants = summary["retraction"]
     assert [(v["variant"], v["agents"]) for v in variants] == [("polar", 48), ("polar", 96)]
-    assert all(v["over_default"] > 0 and v["default"] == "cholesky" for v in variants)
+    assert all(v["over_default"] > 0 and v["default"] == "auto" for v in variants)
     micro = summary["retraction_micro"]
     assert [m["agents"] for m in micro] == [48, 96]
     assert all(m["polar_degree"] > 0 and m["polar_ms"] > 0 and m["cholesky_qr_ms"] > 0 for m in micro)
@@ -36,7 +38,7 @@ def test_scaling_bench_tiny_sweep(tmp_path):
 def test_scaling_bench_back_to_back_gives_the_same_table(tmp_path):
     """--no-interleave times each configuration's repeats in a row; same rows and counted FLOPs."""
     base = ["bench", "scaling", "--agents", "40", "--routes", "0", "2", "--threads", "1", "--repeats", "2",
-            "--qr-route", "--polar-route", "--no-progress", "--out", str(tmp_path)]
+            "--qr-route", "--cholesky-route", "--polar-route", "--no-progress", "--out", str(tmp_path)]
     assert main(base + ["--name", "a"]) == 0
     assert main(base + ["--name", "b", "--no-interleave"]) == 0
     tables = []

@@ -30,7 +30,7 @@ from ehope.model.ghn import GHNConfig
 
 DEFAULT_AGENTS = (32, 64, 128, 192, 256, 384, 1024, 4096, 16384)
 DEFAULT_RETRACTION = GHNConfig.retraction  # what the "ghn" rows use
-RETRACTION_NAMES = {"polar": "polar", "cholesky": "Cholesky-QR", "qr": "Householder QR"}
+RETRACTION_NAMES = {"auto": "automatic", "polar": "polar", "cholesky": "Cholesky-QR", "qr": "Householder QR"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -102,6 +102,7 @@ class Row:
     mean_hyperedge: float  # mean members per hyperedge over the rounds (GHN), 0 otherwise
     median_cpu_ms: float = float("nan")  # CPU time of this thread: what a shared machine's waits do not inflate
     held_mb: float = 0.0  # buffers the model keeps between forwards after one at this L (GHN Workspace)
+    retraction: str = ""  # what the GHN's rounds ran ("auto" resolved); "" for the Transformer
 
 
 def _rss_kb(field: str) -> int | None:
@@ -252,7 +253,7 @@ def run_sweep(args) -> list[Row]:
             else:  # one configuration at a time
                 measured = [_measure([fn], *timing, after=[read], peak=peak, releases=[release])[0]
                             for fn, read, release in zip(fns, reads, releases)]
-            for (name, model, route), (times, cpu, peak_mb, (flops_last, mean_edge, held)) in zip(configs, measured):
+            for (name, model, route), (times, cpu, peak_mb, (flops_last, mean_edge, held, ran)) in zip(configs, measured):
                 if name == "transformer":
                     depth, k = model.config.depths[route], 0
                     flops, mean_edge = model.flops(agents, route)["total"], 0.0
@@ -261,7 +262,7 @@ def run_sweep(args) -> list[Row]:
                     flops = flops_last
                 rows.append(Row(name, route, depth, k, agents, threads, 1e3 * statistics.median(times),
                                 1e3 * min(times), len(times), round(peak_mb, 1), int(flops), flops / (agents * depth),
-                                round(mean_edge, 3), 1e3 * statistics.median(cpu), round(held, 1)))
+                                round(mean_edge, 3), 1e3 * statistics.median(cpu), round(held, 1), ran))
                 bar.update(1)
     finally:
         bar.close()
@@ -275,16 +276,17 @@ def variant_routes(args) -> dict[str, list[int]]:
     return {name: list(routes) for name, routes in chosen.items() if routes and name != DEFAULT_RETRACTION}
 
 
-def _stats(model) -> tuple[int, float, float]:
-    """(counted FLOPs, mean members per hyperedge, MB of reused buffers held) of a GHN's last
-    forward; zeros otherwise."""
+def _stats(model) -> tuple[int, float, float, str]:
+    """(counted FLOPs, mean members per hyperedge, MB of reused buffers held, retraction run)
+    of a GHN's last forward; zeros and "" otherwise."""
     workspace = getattr(model, "workspace", None)
     held = workspace.nbytes() / 2 ** 20 if workspace is not None else 0.0
     stats = getattr(model, "last_stats", None)
     if stats is None or not stats.flops:
-        return 0, 0.0, held
+        return 0, 0.0, held, ""
     edges = sum(sum(h.values()) for h in stats.sizes)
-    return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0), held
+    return (stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0), held,
+            getattr(stats, "retraction", ""))
 
 
 def _measure(fns, repeats: int, warmup: int, max_seconds: float, after,
@@ -573,10 +575,11 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_json(paths["json"], summary, indent=2)
     plot(rows, paths["png"], f"agent interaction, C={args.dim}, n={args.ghn_n}, ρ={args.density}/m², {machine}")
     print(f"{'model':12} {'route':>5} {'ℓ':>2} {'k':>3} {'L':>6} {'thr':>3} {'median ms':>10} {'cpu ms':>10} "
-          f"{'peak MB':>8} {'held MB':>8} {'FLOPs/agent/round':>18}")
+          f"{'peak MB':>8} {'held MB':>8} {'FLOPs/agent/round':>18} ran")
     for r in rows:
         print(f"{r.model:12} {r.route:5d} {r.depth:2d} {r.k:3d} {r.agents:6d} {r.threads:3d} {r.median_ms:10.2f} "
-              f"{r.median_cpu_ms:10.2f} {r.peak_mem_mb:8.1f} {r.held_mb:8.1f} {r.flops_per_agent_round:18.0f}")
+              f"{r.median_cpu_ms:10.2f} {r.peak_mem_mb:8.1f} {r.held_mb:8.1f} {r.flops_per_agent_round:18.0f} "
+              f"{r.retraction}")
     for target in summary["targets"]:
         mark = "n/a " if target["pass"] is None else ("PASS" if target["pass"] else "FAIL")
         print(f"[{mark}] {target['check']} ({target['threads']} thr): {target['value']}")

@@ -12,11 +12,12 @@ is a learnable (A_t-warped) mean of the members' projectors, a point-free "hyper
 subspace". ψ is the Riemannian gradient on Gr(k, n) of ½·tr(UᵀM_eU): each round moves S_i
 toward the dominant subspace of its hyperedge, and ψ(M, UR) = ψ(M, U)R keeps the update
 basis-equivariant. ψ lies in the tangent space (UᵀΨ = 0), so ŪᵀŪ = I + E with E small and
-positive semi-definite: the default Cholesky-QR (the Q of the paper's QR with diag(R) > 0)
-is then exact and stable, and the polar retraction Ū(I + E)^{-1/2} (an option, as is
-Householder QR) a short series in E with a proven error bound. All three give the same span, and every
-consumer of the bases sees only the span, so they compute the same function (see
-layers/grassmann.py and docs/ghn.md).
+positive semi-definite: Cholesky-QR (the Q of the paper's QR with diag(R) > 0) is then
+exact and stable, and the polar retraction Ū(I + E)^{-1/2} a short series in E with a proven
+error bound. All of them (and Householder QR) give the same span, and every consumer of the
+bases sees only the span, so they compute the same function (see layers/grassmann.py and
+docs/ghn.md). The default, "auto", picks per forward whichever measured faster for its size
+(``resolve_retraction``).
 
 Factored messages: with W_j = A_t U_j and W_e = [W_j]_{j∈e} ∈ R^{n×|e|k}, M_e = W_eW_eᵀ/|e|.
 M_e·U_i for all members costs 4n(|e|k)² flops per hyperedge in factored form
@@ -64,7 +65,31 @@ from ehope.model.layers.hyperedges import (
 )
 
 
-RETRACTIONS = ("polar", "cholesky", "qr")
+RETRACTIONS = ("auto", "polar", "cholesky", "qr")
+# "auto" takes the polar retraction for a forward of at least this many agents, k ≥
+# AUTO_POLAR_MIN_K and ≥ 2 CPU threads, and Cholesky-QR otherwise. Why (docs/ghn.md, measured
+# on a Xeon with AVX-512 and on an AMD EPYC Zen 2, both 2 cores): the polar series is batched
+# GEMMs, which use a second core, while the batched LAPACK Cholesky and triangular solve run
+# one 32 × 32 matrix at a time (on the EPYC's MKL the solve gets slower with 2 threads).
+# Polar ÷ Cholesky-QR latency on the deep route with 2 threads: 0.88 / 0.97 / 0.94 (Xeon) and
+# 0.91 / 0.88 / 0.77 (EPYC) at L = 1024 / 4096 / 16384; on 1 thread 0.96–1.06, at L ≤ 384 and
+# on the k ≤ 16 routes up to 1.14 on the Xeon, where Cholesky-QR stays.
+AUTO_POLAR_MIN_AGENTS = 1024
+AUTO_POLAR_MIN_K = 32
+
+
+def resolve_retraction(name: str, agents: int, k: int, device: torch.device | str = "cpu",
+                       threads: int | None = None) -> str:
+    """The retraction a forward with ``agents`` real agents (all frames of the batch, the
+    isolated ones included, as ``flops`` counts them) on a route with ``k`` columns runs: ``name`` itself unless it is "auto" (see
+    AUTO_POLAR_MIN_AGENTS). ``threads`` defaults to torch's intra-op thread count. Off the
+    CPU "auto" is Cholesky-QR: untimed there (no GPU was lent to this project)."""
+    if name != "auto":
+        return name
+    threads = torch.get_num_threads() if threads is None else threads
+    if torch.device(device).type == "cpu" and threads >= 2 and k >= AUTO_POLAR_MIN_K and agents >= AUTO_POLAR_MIN_AGENTS:
+        return "polar"
+    return "cholesky"
 
 
 @dataclass
@@ -85,9 +110,10 @@ class GHNConfig:
     # fewest FLOPs; fastest at the detector's L ≈ 128 and on the shallow routes), "polar"
     # (Ū(ŪᵀŪ)^{-1/2} by a series with a proven error bound: the same span, so the same outputs
     # to 1e-6; batched GEMMs only, no LAPACK: faster on the deep route with 2 threads at
-    # L ≥ 4096, slower below; 2.2–2.6× the retraction FLOPs) or "qr" (Householder with the
-    # sign fix, as the paper). Measured in docs/ghn.md.
-    retraction: str = "cholesky"
+    # L ≥ 1024; 2.2–2.6× the retraction FLOPs), "qr" (Householder with the sign fix, as the
+    # paper) or "auto" (default: polar where it measured faster, Cholesky-QR elsewhere; see
+    # resolve_retraction). Measured in docs/ghn.md.
+    retraction: str = "auto"
     edges: str = "hyper"  # "hyper" (Eq. 2–3) or "pairwise" (radius graph, ablation d)
 
     def __post_init__(self) -> None:
@@ -124,6 +150,8 @@ class InteractionStats:
     # Polar retraction: {series degree: bases retracted with it} over all rounds (0 = the
     # Cholesky-QR fallback); empty for the other retractions.
     polar_degrees: dict[int, int] = field(default_factory=dict)
+    # The retraction the rounds ran ("auto" resolved; "" when no round ran).
+    retraction: str = ""
     # Agents alone in their grid cell on every grid the route uses: singletons in every round
     # by construction, so their output is their input and nothing is computed for them (they
     # are counted in ``sizes`` as hyperedges of one member).
@@ -438,6 +466,7 @@ class GrassmannHypergraphNet(nn.Module):
             self.last_stats = stats
             return features
         ut, r0 = self._initial_bases(agents.x, k, tally)
+        retraction = stats.retraction = resolve_retraction(c.retraction, agents.total, k, features.device)
         eta = self.log_eta[route].exp()
         # Eq. 3 with no hyperedge containing i leaves U_i as it is: agents without a
         # neighbour (singleton groups) skip the round, so the cost follows the interactions.
@@ -459,7 +488,7 @@ class GrassmannHypergraphNet(nn.Module):
                 if current.numel():
                     sizes[int(neighbors.shape[1]) + 1] = int(current.numel())  # computed slots incl. self
                 stats.sizes.append(sizes)
-                ut = self.rounds[t](ut, graph, eta[t], c.retraction, tally, degrees=stats.polar_degrees)
+                ut = self.rounds[t](ut, graph, eta[t], retraction, tally, degrees=stats.polar_degrees)
                 continue
             offset = 0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0
             with torch.no_grad():
@@ -474,7 +503,7 @@ class GrassmannHypergraphNet(nn.Module):
             stats.sizes.append(sizes)
             perm, buckets = edges.size_sorted()
             # Row i of ``ut`` stays agent i: the round updates the rows of its hyperedges.
-            ut = self.rounds[t](ut, buckets, eta[t], c.retraction, tally, perm=perm, ws=self.workspace.get,
+            ut = self.rounds[t](ut, buckets, eta[t], retraction, tally, perm=perm, ws=self.workspace.get,
                                 degrees=stats.polar_degrees)
         r_final = self._probe_energy(ut, tally)
         if neighbors is not None:
@@ -516,7 +545,7 @@ class GrassmannHypergraphNet(nn.Module):
         return ut, torch.cat(energies) if len(energies) > 1 else energies[0]
 
     def flops(self, num_agents: int, route: int, members: int | None = None,
-              polar_degree: int = POLAR_NOMINAL_DEGREE) -> dict[str, int]:
+              polar_degree: int = POLAR_NOMINAL_DEGREE, threads: int | None = None) -> dict[str, int]:
         """Analytic FLOPs of one forward on ``num_agents`` real agents.
 
         Assumes every hyperedge has ``members`` members (default ``h_max``, the worst case
@@ -528,6 +557,8 @@ class GrassmannHypergraphNet(nn.Module):
         series degree depends on the data (on ‖ŪᵀŪ − I‖_F); the count assumes
         ``polar_degree`` (default 6, enough for ‖ŪᵀŪ − I‖_F ≤ 0.17: the shipped detector's
         99th percentile is 0.15, its largest 0.19 needs 7); ``last_stats`` has the degrees run.
+        "auto" resolves as a CPU forward on ``num_agents`` agents with ``threads`` threads
+        would (default: torch's current count), so it can count a polar retraction.
         """
         c = self.config
         if not 0 <= route < len(c.routes):
@@ -550,7 +581,7 @@ class GrassmannHypergraphNet(nn.Module):
         # Singletons (members = 1) have no neighbour and skip the rounds (Ū = U).
         active = big_n - hist.get(1, 0) if c.edges == "hyper" else (big_n if c.h_max > 1 else 0)
         retraction = {"polar": polar_flops(n, k, polar_degree), "cholesky": cholesky_qr_flops(n, k),
-                      "qr": householder_qr_flops(n, k)}[c.retraction]
+                      "qr": householder_qr_flops(n, k)}[resolve_retraction(c.retraction, big_n, k, threads=threads)]
         for _ in range(rounds):
             if c.edges == "hyper":
                 _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))
