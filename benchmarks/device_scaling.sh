@@ -21,8 +21,8 @@ mkdir -p "$out"
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>/dev/null || echo "no nvidia-smi"; \
   "$py" -c 'import torch; print("torch", torch.__version__, "cuda", torch.version.cuda, torch.cuda.is_available())'; } \
   | tee "$out/machine.txt"
-# GHN routes 0-2 with the default (Cholesky-QR) and the polar retraction, Householder on the deep
-# route, the 6-block Transformer; interleaved, 5 repeats.
+# GHN routes 0-2 with the default ("auto", which is Cholesky-QR off the CPU) and the polar
+# retraction, Householder on the deep route, the 6-block Transformer; interleaved, 5 repeats.
 "$py" -m ehope bench scaling --device "$device" --threads 1 --agents $agents --repeats 5 --max-seconds 30 \
-  --polar-route 0 1 2 --qr-route 2 --out "$out" --name "scaling_$device" --no-progress --force 2>&1 \
+  --polar-route 0 1 2 --qr-route 2 --cholesky-route --out "$out" --name "scaling_$device" --no-progress --force 2>&1 \
   | tee "$out/scaling_$device.log"

@@ -25,7 +25,8 @@ BENCHMARKS: dict[str, tuple[list[str], list[str]]] = {
     "lid": (["--out", "{out}/lid.json"], ["--repeats", "5", "--skdim-repeats", "2"]),
     "memory": (["--out", "{out}/memory.json"], ["--frames", "20", "--stream", "500"]),
     "scaling": (["--out", "{out}", "--name", "scaling", "--no-progress"],
-                ["--agents", "192", "384", "1024", "--threads", "1", "--repeats", "3", "--qr-route", "--polar-route"]),
+                ["--agents", "192", "384", "1024", "--threads", "1", "--repeats", "3", "--qr-route", "--polar-route",
+                 "--cholesky-route"]),
     "routing": (["--out", "{out}/routing.json"], ["--frames", "10"]),
 }
 DEMO_DATA = Path("runs/demo/data")

@@ -21,7 +21,6 @@ import argparse
 import dataclasses
 import math
 import os
-import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ehope.bench.machine import cpu_description
 from ehope.checkpoint import CheckpointMeta, checkpoint_paths, load_weights, read_meta
 from ehope.errors import CheckpointError, ConfigError, DataError
 from ehope.io import atomic_write_json, check_writable
@@ -374,7 +374,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         "device": str(opts.device),
         "threads": 1 if opts.workers > 1 else torch.get_num_threads(),
         "workers": opts.workers,
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": cpu_description(),
         "torch": torch.__version__,
         "trained_step": meta.step if meta is not None else None,
         "detection": report.to_dict(),

@@ -155,3 +155,15 @@ def test_summary_checks_the_targets_for_the_default_and_each_retraction():
     polar = checks[("deep GHN, polar retraction, ≥ 5.0× faster than Transformer at L = 16384", 1)]
     assert polar["pass"] and polar["value"] == 5.25
     assert checks[("deep GHN, polar retraction, ≥ 1.0× faster than Transformer at L = 1024", 1)]["pass"]  # 1.25
+
+
+def test_cpu_description_names_model_and_vector_width(tmp_path):
+    from ehope.bench.machine import cpu_description
+
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nmodel name\t: AMD EPYC 7B12\nflags\t\t: fpu sse avx avx2 fma\n\n"
+                    "processor\t: 1\nmodel name\t: AMD EPYC 7B12\nflags\t\t: fpu sse avx avx2 fma\n")
+    assert cpu_description(info).startswith("AMD EPYC 7B12 (") and cpu_description(info).endswith(", AVX2)")
+    info.write_text("model name\t: Intel(R) Xeon(R)\nflags\t: avx2 avx512f\n")
+    assert "AVX-512" in cpu_description(info)
+    assert cpu_description(tmp_path / "missing")  # no /proc: the architecture, never an error

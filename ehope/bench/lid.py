@@ -26,7 +26,6 @@ import io
 import json
 import math
 import os
-import platform
 import statistics
 import time
 import warnings
@@ -35,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ehope.bench.machine import cpu_description
 from ehope.io import atomic_write_text, check_writable
 from ehope.lid import LIDConfig, LIDMonitor, TwoNN
 from ehope.lid import features as F
@@ -201,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
               f"the monitor is {100 * mon_ms / frame_ms:.1f} % of it")
 
     meta = {"points": int(len(pts)), "threads": args.threads, "device": args.device, "torch": torch.__version__,
-            "machine": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+            "machine": cpu_description(), "cpu_count": os.cpu_count(),
             "source": args.dataroot or "synthetic_scan", "detector_frame_ms": frame_ms,
             "load_average_1min": round(os.getloadavg()[0], 2),
             "note": "measured on a shared CPU; medians are noisy (CPU-time medians less so)"}

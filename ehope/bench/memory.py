@@ -18,13 +18,13 @@ import csv
 import io
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from ehope.bench.machine import cpu_description
 from ehope.io import atomic_write_text, check_writable
 from ehope.model.memory import EpisodicMemory, MemoryConfig
 from ehope.structures import CLASS_INDEX, Boxes
@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
         rows.append({"agents": n, "memory_ms": round(mem_ms, 3), "tracker_ms": round(trk_ms, 3),
                      "total_ms": round(mem_ms + trk_ms, 3)})
         print(f"L={n:4d}  memory {mem_ms:7.2f} ms  tracker {trk_ms:7.2f} ms  total {mem_ms + trk_ms:7.2f} ms (median/frame)")
-    result = {"device": str(device), "threads": args.threads, "cpu": platform.processor() or platform.machine(),
+    result = {"device": str(device), "threads": args.threads, "cpu": cpu_description(),
               "config": {"dim": config.dim, "horizon": config.horizon, "tokens_per_frame": config.tokens_per_frame},
               "timing": rows}
     if args.stream:

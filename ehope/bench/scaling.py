@@ -17,7 +17,6 @@ import io
 import json
 import math
 import os
-import platform
 import statistics
 import time
 from dataclasses import asdict, dataclass
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from ehope.bench.machine import cpu_description
 from ehope.io import atomic_write_bytes, atomic_write_json, atomic_write_text, check_writable
 from ehope.model.ghn import GHNConfig
 
@@ -561,7 +561,7 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(paths["csv"], buf.getvalue())
     device = torch.device(args.device)
     machine = (f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}, CUDA {torch.version.cuda}"
-               if device.type == "cuda" else f"{platform.processor() or platform.machine()}, torch {torch.__version__}, CPU")
+               if device.type == "cuda" else f"{cpu_description()}, torch {torch.__version__}, CPU")
     summary = {"machine": machine, "cpus": os.cpu_count(), "load_average_before_after": [load_before, _load()],
                "device": str(device), "dim": args.dim, "ghn_n": args.ghn_n, "density": args.density,
                "repeats": args.repeats,
