@@ -26,10 +26,12 @@ import torch
 
 from ehope.bench.machine import cpu_description
 from ehope.io import atomic_write_bytes, atomic_write_json, atomic_write_text, check_writable
-from ehope.model.ghn import GHNConfig
+from ehope.model.ghn import AUTO_POLAR_MIN_AGENTS, AUTO_POLAR_MIN_K, GHNConfig
 
 DEFAULT_AGENTS = (32, 64, 128, 192, 256, 384, 1024, 4096, 16384)
 DEFAULT_RETRACTION = GHNConfig.retraction  # what the "ghn" rows use
+_DEFAULT_HELP = (f"{DEFAULT_RETRACTION}: polar for >= {AUTO_POLAR_MIN_AGENTS} agents on a k >= {AUTO_POLAR_MIN_K} route "
+                 "with >= 2 threads, Cholesky-QR otherwise" if DEFAULT_RETRACTION == "auto" else DEFAULT_RETRACTION)
 RETRACTION_NAMES = {"auto": "automatic", "polar": "polar", "cholesky": "Cholesky-QR", "qr": "Householder QR"}
 
 
@@ -42,13 +44,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Transformer depths to measure, by route (default: 2, i.e. 6 blocks = the deep GHN)")
     parser.add_argument("--qr-route", type=int, nargs="*", default=[2],
                         help="routes also timed with the Householder-QR retraction (the paper's) instead of the "
-                             f"default ({DEFAULT_RETRACTION}); the same function (same span); empty: none")
+                             f"default ({_DEFAULT_HELP}); the same function (same span); empty: none")
     parser.add_argument("--cholesky-route", type=int, nargs="*", default=[2],
                         help="routes also timed with the Cholesky-QR retraction if it is not the default "
-                             f"({DEFAULT_RETRACTION}; the default's own rows are the 'ghn' rows); empty: none")
+                             f"({_DEFAULT_HELP}; the default's own rows are the 'ghn' rows); empty: none")
     parser.add_argument("--polar-route", type=int, nargs="*", default=[2],
                         help="routes also timed with the polar retraction instead of the default "
-                             f"({DEFAULT_RETRACTION}): the same function (same span), batched GEMMs only; empty: none")
+                             f"({_DEFAULT_HELP}): the same function (same span), batched GEMMs only; empty: none")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                         help="torch intra-op thread counts (on a GPU they only affect the host side)")
     parser.add_argument("--device", default="cpu",
@@ -397,7 +399,7 @@ def compare_versions(ref: str, agents_list, dim: int, density: float, seed: int,
     """This commit's GHN vs commit ``ref``'s, same weights and inputs, 1 thread, timed
     alternately (so both see the same machine load); medians and the largest output
     difference."""
-    from ehope.model.ghn import GHNConfig
+    from ehope.model.ghn import AUTO_POLAR_MIN_AGENTS, AUTO_POLAR_MIN_K, GHNConfig
     from ehope.model.interaction import make_interaction
 
     old_module = load_reference_ghn(ref)
