@@ -677,3 +677,31 @@ def test_agents_alone_in_their_cell_are_left_out_exactly(retraction):
         out = net(extra_f, far, torch.ones(1, 3, dtype=torch.bool), 2)
     assert torch.equal(out, extra_f) and net.last_stats.flops["total"] == 0
     assert net.last_stats.sizes == [{1: 3}] * SMALL_ROUTES[2][0]
+
+
+def test_one_mkl_thread_is_scoped_and_changes_no_number(monkeypatch):
+    """The LAPACK calls run on one MKL thread when torch has several (layers/mkl.py): torch's
+    own setting is untouched, the thread-local MKL setting is restored, the numbers are equal."""
+    import ehope.model.layers.grassmann as grassmann
+    from ehope.model.layers import mkl
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        x = torch.randn(300, 8, 32, generator=torch.Generator().manual_seed(0))
+        results = {}
+        for flag in (False, True):
+            monkeypatch.setattr(grassmann, "LAPACK_ONE_THREAD", flag)
+            results[flag] = (cholesky_qr(x.transpose(1, 2)), qr_retraction(x.transpose(1, 2)))
+        assert all(torch.equal(a, b) for a, b in zip(results[False], results[True]))
+        with mkl.one_mkl_thread():
+            assert torch.get_num_threads() == 2
+        if mkl.available():
+            set_local = mkl._set_local_threads()
+            with mkl.one_mkl_thread():
+                assert set_local(1) == 1  # inside: this thread's MKL calls use one thread
+            # On exit: back to what torch.set_num_threads(2) set for this thread (torch itself
+            # uses MKL's thread-local setting); setting 2 again leaves it as it was.
+            assert set_local(2) == 2
+    finally:
+        torch.set_num_threads(threads)

@@ -36,10 +36,16 @@ from fractions import Fraction
 
 import torch
 
+from ehope.model.layers.mkl import one_mkl_thread
+
+# Run the batched LAPACK calls below on one MKL thread when torch uses several (layers/mkl.py).
+LAPACK_ONE_THREAD = True
+
 
 def qr_retraction(x: torch.Tensor) -> torch.Tensor:
     """Householder QR with the sign fix: the unique Q with diag(R) > 0 (for full-rank x)."""
-    q, r = torch.linalg.qr(x, mode="reduced")
+    with one_mkl_thread(LAPACK_ONE_THREAD):
+        q, r = torch.linalg.qr(x, mode="reduced")
     # sign(0) would zero a column; treat it as +1 so Q stays orthonormal.
     sign = torch.where(torch.diagonal(r, dim1=-2, dim2=-1) < 0, -1.0, 1.0).to(x.dtype)
     return q * sign.unsqueeze(-2)
@@ -71,17 +77,20 @@ def cholesky_qr_rows(xt: torch.Tensor, out: torch.Tensor | None = None, gram_out
 
 def _cholesky_qr_from_gram(xt: torch.Tensor, gram: torch.Tensor, out: torch.Tensor | None) -> torch.Tensor:
     """The rest of ``cholesky_qr_rows`` once the Gram matrices xᵀx are known."""
-    lower, info = torch.linalg.cholesky_ex(gram)
+    with one_mkl_thread(LAPACK_ONE_THREAD):
+        lower, info = torch.linalg.cholesky_ex(gram)
     if bool((info != 0).any()):
         q = qr_rows(xt)
         return q if out is None else out.copy_(q)
     # Solved as Q = x R⁻¹ on the column view of the same memory: LAPACK wants column-major
     # operands, so this form needs no transposing copies and returns row-contiguous Qᵀ.
-    if out is not None:
-        torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False,
-                                      out=out.transpose(-2, -1))
-        return out
-    return torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False).transpose(-2, -1)
+    with one_mkl_thread(LAPACK_ONE_THREAD):
+        if out is not None:
+            torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False,
+                                          out=out.transpose(-2, -1))
+            return out
+        return torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True,
+                                             left=False).transpose(-2, -1)
 
 
 def cholesky_qr2_rows(xt: torch.Tensor) -> torch.Tensor:
