@@ -53,7 +53,7 @@ DEMO_SCENARIOS = (
 GIF_FAMILY = "occlusion"
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_WEIGHTS = REPO / "weights" / "ehope_tiny.safetensors"
-SCALING_FIGURE = REPO / "benchmarks" / "results" / "scaling_v6.png"  # the latest full sweep (README)
+SCALING_FIGURE = REPO / "benchmarks" / "results" / "scaling_v6.png"  # the README's headline full sweep
 TRACKERS = ("hope", "greedy", "kalman")  # the HOPE tracker and the Occ-Track baselines
 
 
