@@ -287,8 +287,7 @@ def _stats(model) -> tuple[int, float, float, str]:
     if stats is None or not stats.flops:
         return 0, 0.0, held, ""
     edges = sum(sum(h.values()) for h in stats.sizes)
-    return (stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0), held,
-            getattr(stats, "retraction", ""))
+    return stats.flops["total"], (stats.agents * len(stats.sizes) / edges if edges else 0.0), held, stats.retraction
 
 
 def _measure(fns, repeats: int, warmup: int, max_seconds: float, after,
@@ -399,7 +398,7 @@ def compare_versions(ref: str, agents_list, dim: int, density: float, seed: int,
     """This commit's GHN vs commit ``ref``'s, same weights and inputs, 1 thread, timed
     alternately (so both see the same machine load); medians and the largest output
     difference."""
-    from ehope.model.ghn import AUTO_POLAR_MIN_AGENTS, AUTO_POLAR_MIN_K, GHNConfig
+    from ehope.model.ghn import GHNConfig
     from ehope.model.interaction import make_interaction
 
     old_module = load_reference_ghn(ref)

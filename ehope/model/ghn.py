@@ -81,9 +81,10 @@ AUTO_POLAR_MIN_K = 32
 def resolve_retraction(name: str, agents: int, k: int, device: torch.device | str = "cpu",
                        threads: int | None = None) -> str:
     """The retraction a forward with ``agents`` real agents (all frames of the batch, the
-    isolated ones included, as ``flops`` counts them) on a route with ``k`` columns runs: ``name`` itself unless it is "auto" (see
-    AUTO_POLAR_MIN_AGENTS). ``threads`` defaults to torch's intra-op thread count. Off the
-    CPU "auto" is Cholesky-QR: untimed there (no GPU was lent to this project)."""
+    isolated ones included, as ``flops`` counts them) on a route with ``k`` columns runs:
+    ``name`` itself unless it is "auto" (see AUTO_POLAR_MIN_AGENTS). ``threads`` defaults to
+    torch's intra-op thread count. Off the CPU "auto" is Cholesky-QR: untimed there (no GPU
+    was lent to this project)."""
     if name != "auto":
         return name
     threads = torch.get_num_threads() if threads is None else threads

@@ -79,12 +79,11 @@ def _cholesky_qr_from_gram(xt: torch.Tensor, gram: torch.Tensor, out: torch.Tens
     """The rest of ``cholesky_qr_rows`` once the Gram matrices xᵀx are known."""
     with one_mkl_thread(LAPACK_ONE_THREAD):
         lower, info = torch.linalg.cholesky_ex(gram)
-    if bool((info != 0).any()):
-        q = qr_rows(xt)
-        return q if out is None else out.copy_(q)
-    # Solved as Q = x R⁻¹ on the column view of the same memory: LAPACK wants column-major
-    # operands, so this form needs no transposing copies and returns row-contiguous Qᵀ.
-    with one_mkl_thread(LAPACK_ONE_THREAD):
+        if bool((info != 0).any()):
+            q = qr_rows(xt)
+            return q if out is None else out.copy_(q)
+        # Solved as Q = x R⁻¹ on the column view of the same memory: LAPACK wants column-major
+        # operands, so this form needs no transposing copies and returns row-contiguous Qᵀ.
         if out is not None:
             torch.linalg.solve_triangular(lower.transpose(-2, -1), xt.transpose(-2, -1), upper=True, left=False,
                                           out=out.transpose(-2, -1))
