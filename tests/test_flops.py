@@ -125,3 +125,19 @@ def test_flops_command_prints_every_route(capsys):
     assert "shallow" in out and "medium" in out and "deep" in out and "total GFLOPs" in out
     assert "L = 64 agents" in out
     assert main(["flops", "--config", "configs/ehope_tiny.yaml", "--agents", "0"]) == 2
+
+
+def test_flops_command_counts_the_retraction_of_its_thread_count(capsys):
+    """The GHN's "auto" retraction depends on the thread count; ``--threads`` fixes it (default
+    1, so the table is the same on every machine) and the command says what it counted."""
+    args = ["flops", "--config", "configs/ehope_tiny.yaml", "--agents", "2048"]
+    totals = {}
+    for threads in (1, 2):
+        assert main(args + ["--threads", str(threads)]) == 0
+        out = capsys.readouterr().out
+        expected = "deep cholesky" if threads == 1 else "deep polar"
+        assert f"GHN retraction counted ({threads} thread" in out and expected in out
+        totals[threads] = next(line for line in out.splitlines() if line.startswith("total GFLOPs"))
+    assert totals[1] != totals[2]
+    assert main(args) == 0 and capsys.readouterr().out.splitlines()[-3] == totals[1]
+    assert main(args + ["--threads", "0"]) == 2

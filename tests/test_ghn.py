@@ -353,10 +353,8 @@ def test_hyperedges_partition_bounded_and_local(count, density, h_max, offset, s
         assert torch.all(edges.edge_of[members] == e)
         assert torch.unique(frame[members]).numel() == 1  # never across frames
         assert torch.cdist(pos[members], pos[members]).max() <= eps + 1e-4  # spatial radius
-        # Grassmann criterion: all members are within δ = √(1 − 0.3) of a common anchor, so
-        # (projection distance is a metric) within 2δ of each other.
-        u = bases[members].transpose(1, 2)
-        assert projection_distance(u[:, None], u[None]).max() <= 2 * math.sqrt(0.7) + 1e-5
+    # The Grassmann criterion is pinned down in tests/test_interaction_edge_cases.py (a bound
+    # 2·√(1 − 0.3) > 1 would be vacuous here: projection distances are at most 1).
 
 
 def test_hyperedge_count_linear_at_constant_density():
@@ -633,7 +631,8 @@ def test_workspace_reuse_does_not_leak_between_forwards():
         again = net(f1, p1, m1, 2)
     assert torch.equal(first, kept)  # the second forward did not overwrite the first output
     assert torch.equal(again, kept)  # and a repeat gives the same numbers
-    assert not torch.equal(second[:, :50], first[:, :50])
+    with torch.no_grad():  # the smaller forward on buffers left by a larger one = on fresh ones
+        assert torch.equal(second, small_ghn()(f2, p2, m2, 2))
 
 
 def test_shares_a_cell_on_either_grid():

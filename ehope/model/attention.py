@@ -82,7 +82,13 @@ class AgentSelfAttention(nn.Module):
         # baseline should not pay for what it does not need.
         keys = mask | ~mask.any(dim=1, keepdim=True)
         key_mask = None if bool(keys.all()) else keys[:, None, None, :]
-        x = features + self.pos_embed(positions.to(features.dtype) / c.pos_scale)
+        inputs, where = features, positions.to(features.dtype)
+        if key_mask is not None:
+            # A masked key gets weight 0, but 0 · NaN is NaN: padding must not carry
+            # non-finite values into A·V. Finite padding gives the same output either way.
+            inputs = torch.where(mask.unsqueeze(-1), features, 0.0)
+            where = torch.where(mask.unsqueeze(-1), where, 0.0)
+        x = inputs + self.pos_embed(where / c.pos_scale)
         for block in self.blocks[: c.depths[route]]:
             x = block(x, key_mask)
         return torch.where(mask.unsqueeze(-1), x, features)

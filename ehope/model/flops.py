@@ -23,6 +23,7 @@ Python/data movement.
 from __future__ import annotations
 
 import argparse
+import inspect
 from dataclasses import dataclass, field
 
 from ehope.model.config import NUM_ROUTES, EHopeConfig, load_config
@@ -147,18 +148,20 @@ def decode_flops(config: EHopeConfig, num_agents: int) -> StageFlops:
     return StageFlops(other=num_agents * k * (SIGMOID + 1) + 4 * num_agents * num_agents)
 
 
-def interaction_flops(module, num_agents: int, route: int) -> StageFlops:
-    """The interaction module's own analytic count (its ``flops`` method)."""
+def interaction_flops(module, num_agents: int, route: int, threads: int | None = None) -> StageFlops:
+    """The interaction module's own analytic count (its ``flops`` method). ``threads`` is
+    passed to a GHN, whose "auto" retraction (and so its count) depends on it."""
     if module is None or not hasattr(module, "flops"):
         return StageFlops()
-    counts = dict(module.flops(num_agents, route))
+    extra = {"threads": threads} if "threads" in inspect.signature(module.flops).parameters else {}
+    counts = dict(module.flops(num_agents, route, **extra))
     total = int(counts.get("total", sum(int(v) for v in counts.values())))
     # The module's count covers work FlopCounterMode partly misses (QR, fused attention), so all of it is "other".
     return StageFlops(dense=0, other=total)
 
 
 def count_flops(config: EHopeConfig, route: int, num_points: int, num_pillars: int, num_agents: int | None = None,
-                interaction=None) -> FlopReport:
+                interaction=None, threads: int | None = None) -> FlopReport:
     """Per-frame FLOPs of ``route`` for a frame with ``num_points`` points in ``num_pillars`` pillars."""
     if not 0 <= route < NUM_ROUTES:
         raise ValueError(f"route must be 0, 1 or 2, got {route}")
@@ -170,7 +173,7 @@ def count_flops(config: EHopeConfig, route: int, num_points: int, num_pillars: i
     report.stages.update(backbone_flops(config, route))
     report.stages["head"] = head_flops(config)
     report.stages["agents"] = agent_flops(config, num_agents)
-    report.stages["interaction"] = interaction_flops(interaction, num_agents, route)
+    report.stages["interaction"] = interaction_flops(interaction, num_agents, route, threads)
     report.stages["box_head"] = box_head_flops(config, num_agents)
     report.stages["decode"] = decode_flops(config, num_agents)
     return report
@@ -213,6 +216,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="non-empty pillars per frame (default: points / 3, capped at the grid size)")
     parser.add_argument("--interaction", default=None,
                         help="override the config's interaction kind (ghn, transformer, euclidean, pairwise, none)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="CPU threads the count assumes (default 1): the GHN's default retraction "
+                             "'auto' takes the polar one, which counts more FLOPs, for >= 1024 agents on "
+                             "a k >= 32 route with >= 2 threads; the table says which one was counted")
 
 
 def run(args) -> int:
@@ -225,11 +232,28 @@ def run(args) -> int:
         config.validate(args.config)
     if args.points < 0 or (args.agents is not None and args.agents < 1) or (args.pillars is not None and args.pillars < 0):
         raise ConfigError("--points and --pillars must be >= 0 and --agents >= 1")
+    if args.threads < 1:
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
     nx, ny = config.pillars.grid_size
     pillars = min(args.points // 3, nx * ny) if args.pillars is None else min(args.pillars, nx * ny)
     interaction = build_interaction(config)
-    reports = [count_flops(config, r, args.points, pillars, args.agents, interaction) for r in range(NUM_ROUTES)]
+    reports = [count_flops(config, r, args.points, pillars, args.agents, interaction, args.threads)
+               for r in range(NUM_ROUTES)]
     print(f"{config.name}: {nx}x{ny} pillars, {args.points} points in {pillars} pillars, "
           f"L = {reports[0].num_agents} agents, interaction {config.interaction.kind}")
     print(format_table(reports))
+    retraction = _retractions(interaction, reports[0].num_agents, args.threads)
+    if retraction:
+        print(f"GHN retraction counted ({args.threads} thread{'s' if args.threads > 1 else ''}): {retraction}")
     return 0
+
+
+def _retractions(interaction, num_agents: int, threads: int) -> str:
+    """Which retraction a GHN's count assumed per route ("" for other interactions)."""
+    from ehope.model.ghn import GrassmannHypergraphNet, resolve_retraction
+
+    if not isinstance(interaction, GrassmannHypergraphNet):
+        return ""
+    c = interaction.config
+    return ", ".join(f"{ROUTE_NAMES[r]} {resolve_retraction(c.retraction, num_agents, k, threads=threads)}"
+                     for r, (_, k) in enumerate(c.routes))

@@ -59,6 +59,7 @@ from ehope.model.layers.grassmann import (
 from ehope.model.layers.hyperedges import (
     Hyperedges,
     build_hyperedges,
+    feature_key,
     radius_neighbors,
     shares_a_cell,
     spatial_order,
@@ -194,7 +195,10 @@ class Workspace:
             return None
         numel = math.prod(shape)
         buf = self._buffers.get(name)
-        if buf is None or buf.numel() < numel or buf.dtype != like.dtype or buf.device != like.device:
+        # A buffer made under torch.inference_mode is an inference tensor, which no later
+        # forward outside that mode may write to (and vice versa it is fine): re-make it then.
+        stale = buf is not None and buf.is_inference() and not torch.is_inference_mode_enabled()
+        if buf is None or stale or buf.numel() < numel or buf.dtype != like.dtype or buf.device != like.device:
             grown = numel if buf is None or buf.dtype != like.dtype else max(numel, buf.numel() * 5 // 4)
             buf = torch.empty(grown, dtype=like.dtype, device=like.device)
             self._buffers[name] = buf
@@ -258,7 +262,10 @@ class GrassmannRound(nn.Module):
         table = torch.cat([torch.arange(n_agents, device=ut.device).unsqueeze(1), neighbors], dim=1)
         valid = table >= 0
         width = table.shape[1]
-        w_nb = wt.reshape(n_agents, k * n).index_select(0, table.clamp_min(0).reshape(-1)).reshape(n_agents, width * k, n)
+        # Padded slots gather an all-zero row (index n_agents), not agent 0 weighted by 0:
+        # 0 · NaN is NaN, so a non-finite agent would otherwise reach every padded agent.
+        rows = torch.cat([wt.reshape(n_agents, k * n), wt.new_zeros(1, k * n)])
+        w_nb = rows.index_select(0, torch.where(valid, table, n_agents).reshape(-1)).reshape(n_agents, width * k, n)
         weight = (valid.to(ut.dtype) / valid.sum(dim=1, keepdim=True).to(ut.dtype)).repeat_interleave(k, dim=1)
         gram = (w_nb @ ut.transpose(1, 2)) * weight.unsqueeze(-1)  # padded slots weigh 0
         _add(tally, "message", 4 * n * width * k * k * n_agents)
@@ -376,8 +383,8 @@ class _AgentEmbedding(nn.Module):
 
 class _Flattened:
     """The real (unmasked) agents of a (B, L) batch as one list with frame ids; ``order``
-    (positions, frames → permutation) lists them in another order, gathering the features
-    once (the residual still lands on each agent's own slot)."""
+    (positions, frames, feature keys → permutation) lists them in another order, gathering
+    the features once (the residual still lands on each agent's own slot)."""
 
     def __init__(self, features, positions, mask, order=None, keep=None):
         b, l, c = features.shape
@@ -388,7 +395,8 @@ class _Flattened:
         if not bool(torch.isfinite(self.pos).all()):
             raise ValueError("positions of real (mask=True) agents must be finite metres")
         if order is not None:
-            perm = order(self.pos, self.frame)
+            tie = feature_key(features.reshape(b * l, c).index_select(0, self.index))
+            perm = order(self.pos, self.frame, tie)
             self.index, self.pos, self.frame = (t.index_select(0, perm) for t in (self.index, self.pos, self.frame))
         self.total = int(self.index.numel())  # real agents, kept or not
         if keep is not None:
@@ -448,22 +456,28 @@ class GrassmannHypergraphNet(nn.Module):
             raise ValueError(f"features have width {features.shape[-1]}, the GHN was built for dim={c.dim}")
         rounds, k = c.routes[route]
         side = c.eps_s / math.sqrt(2.0)
-        order = keep = None
+        # Canonical hyperedge-grid order (``spatial_order``): the output does not depend on
+        # the order of the agents, ties included, and a hyperedge's members, and neighbouring
+        # cells, are in nearby rows.
+        order = lambda pos, frame, tie: spatial_order(pos, frame, c.eps_s, tie)  # noqa: E731
+        keep = None
         if c.edges == "hyper":
-            # Hyperedge-grid order: a hyperedge's members, and neighbouring cells, in nearby rows.
-            order = lambda pos, frame: spatial_order(pos, frame, c.eps_s)  # noqa: E731
             # Agents alone in their cell on every grid of this route are singletons in every
             # round (Eq. 3 with an empty sum): U stays U⁰, the read-out difference is 0 and the
-            # output is the input. They are left out before the embedding.
+            # output is the input. They are left out before the embedding. With h_max = 1 every
+            # hyperedge is a singleton, so nobody is kept.
             offsets = {0.5 * side if (c.shift_grid and t % 2 == 1) else 0.0 for t in range(rounds)}
-            keep = lambda pos, frame: shares_a_cell(pos, frame, c.eps_s, offsets)  # noqa: E731
+            if c.h_max == 1:
+                keep = lambda pos, frame: torch.zeros(pos.shape[0], dtype=torch.bool, device=pos.device)  # noqa: E731
+            else:
+                keep = lambda pos, frame: shares_a_cell(pos, frame, c.eps_s, offsets)  # noqa: E731
         agents = _Flattened(features, positions, mask, order=order, keep=keep)
         n_agents = agents.x.shape[0]
         tally: dict[str, int] = {}
         stats = InteractionStats(route=route, agents=agents.total, isolated=agents.total - n_agents)
         if n_agents == 0:
             stats.sizes = [{1: agents.total} for _ in range(rounds)] if agents.total and c.edges == "hyper" else []
-            stats.flops = _finish(tally) if agents.total else {}
+            stats.flops = _finish(tally)
             self.last_stats = stats
             return features
         ut, r0 = self._initial_bases(agents.x, k, tally)
@@ -546,12 +560,18 @@ class GrassmannHypergraphNet(nn.Module):
         return ut, torch.cat(energies) if len(energies) > 1 else energies[0]
 
     def flops(self, num_agents: int, route: int, members: int | None = None,
-              polar_degree: int = POLAR_NOMINAL_DEGREE, threads: int | None = None) -> dict[str, int]:
+              polar_degree: int = POLAR_NOMINAL_DEGREE, threads: int | None = None,
+              cells: int | None = None) -> dict[str, int]:
         """Analytic FLOPs of one forward on ``num_agents`` real agents.
 
         Assumes every hyperedge has ``members`` members (default ``h_max``, the worst case
-        under bounded density; one last hyperedge takes the remainder) and every non-anchor
-        passes the Grassmann test at the first anchor. For the pairwise variant, every agent
+        for the messages under bounded density; one last hyperedge takes the remainder),
+        that the agents occupy ``cells`` grid cells on every round's grid (default: one cell
+        per hyperedge) and that every non-anchor passes the Grassmann test at its cell's
+        first anchor, so each round tests L − cells agents (a cell of more than h_max agents
+        holds several hyperedges but one anchor; agents failing the test would be tested
+        again, up to ``grassmann_passes`` times). With h_max = 1 nothing can interact and the
+        count is 0, as the forward skips every agent. For the pairwise variant, every agent
         has h_max − 1 neighbours. Matmuls count 2 FLOPs per multiply-add; QR, Cholesky and
         the triangular solve use the textbook counts in layers/grassmann.py; elementwise ops
         1 per element; index/gather/sort ops move data and count 0. The polar retraction's
@@ -562,15 +582,15 @@ class GrassmannHypergraphNet(nn.Module):
         would (default: torch's current count), so it can count a polar retraction.
         """
         c = self.config
-        if not 0 <= route < len(c.routes):
-            raise ConfigError(f"route must be in [0, {len(c.routes)}), got {route!r}")
+        if isinstance(route, bool) or not isinstance(route, int) or not 0 <= route < len(c.routes):
+            raise ConfigError(f"route must be an int in [0, {len(c.routes)}), got {route!r}")
         rounds, k = c.routes[route]
         n, big_n = c.n, int(num_agents)
         m = c.h_max if members is None else int(members)
         if m < 1:
             raise ConfigError(f"members must be ≥ 1, got {m}")
         tally: dict[str, int] = {}
-        if big_n == 0:
+        if big_n == 0 or (c.edges == "hyper" and c.h_max == 1):
             return _finish(tally)
         _add(tally, "embed", (2 * c.dim * n * k + n * k) * big_n)
         _add(tally, "qr_init", init_flops(n, k, c.retraction) * big_n)
@@ -579,13 +599,16 @@ class GrassmannHypergraphNet(nn.Module):
         if rest:
             hist[rest] = hist.get(rest, 0) + 1
         edges = sum(hist.values())
+        if cells is not None and not 1 <= int(cells) <= big_n:
+            raise ConfigError(f"cells must be in [1, num_agents={big_n}], got {cells!r}")
+        anchors = edges if cells is None else int(cells)
         # Singletons (members = 1) have no neighbour and skip the rounds (Ū = U).
         active = big_n - hist.get(1, 0) if c.edges == "hyper" else (big_n if c.h_max > 1 else 0)
         retraction = {"polar": polar_flops(n, k, polar_degree), "cholesky": cholesky_qr_flops(n, k),
                       "qr": householder_qr_flops(n, k)}[resolve_retraction(c.retraction, big_n, k, threads=threads)]
         for _ in range(rounds):
             if c.edges == "hyper":
-                _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - edges))
+                _add(tally, "group", (2 * n * k * k + 2 * k * k) * (big_n - anchors))
                 for size, count in hist.items():
                     if size > 1:
                         _add(tally, "message", message_flops(n, k, size, count)[0])
@@ -637,7 +660,10 @@ class EuclideanHypergraphNet(nn.Module):
         if features.shape[-1] != c.dim:
             raise ValueError(f"features have width {features.shape[-1]}, the network was built for dim={c.dim}")
         rounds, k = c.routes[route]
-        agents = _Flattened(features, positions, mask)
+        # The canonical order of the GHN: ties in the grid are broken the same way whatever
+        # the order of the agents, so the output is permutation-equivariant.
+        agents = _Flattened(features, positions, mask,
+                            order=lambda pos, frame, tie: spatial_order(pos, frame, c.eps_s, tie))
         n_agents, n = agents.x.shape[0], c.n
         tally: dict[str, int] = {}
         stats = InteractionStats(route=route, agents=n_agents)

@@ -127,8 +127,14 @@ def _grid_cells(positions: torch.Tensor, batch: torch.Tensor, side: float, offse
     shifted by ``offset``: one integer per (frame, cell), ordered frame, column, row."""
     shifted = positions + offset
     cell_xy = torch.floor(shifted / side)
-    # Order inside a cell: distance to the cell's corner (a function of position only, so
-    # the grouping does not depend on the order agents are listed in).
+    # Checked on the float cell indices: past 2⁶¹ cells the conversion to int64 below would
+    # overflow (silently, to INT64_MIN) and put agents light-years apart in one cell.
+    if cell_xy.numel() and not bool(cell_xy.abs().max() < 2.0**61):
+        raise ValueError(f"agent positions reach {float(positions.abs().max()):.3g} m, beyond the grid of "
+                         f"{side:.2f} m cells; positions must be finite metres in the ego frame")
+    # Order inside a cell: distance to the cell's corner (a function of position only). Ties
+    # (equidistant or identical positions) keep the order the agents arrive in, which
+    # ``spatial_order`` makes canonical.
     key = (shifted - cell_xy * side).norm(dim=1)
     cx = cell_xy[:, 0].long()
     cy = cell_xy[:, 1].long()
@@ -157,15 +163,39 @@ def shares_a_cell(positions: torch.Tensor, batch: torch.Tensor, eps: float, offs
     return out
 
 
-def spatial_order(positions: torch.Tensor, batch: torch.Tensor, eps: float) -> torch.Tensor:
-    """A permutation listing the agents cell by cell of the unshifted hyperedge grid (frame,
-    column, row, then corner distance). Nothing depends on the order agents are listed in;
-    in this order a hyperedge's members, and the cells next to it, are neighbours in memory,
-    so the per-round gathers of their bases read nearby rows instead of random ones."""
-    if positions.shape[0] == 0:
+def feature_key(features: torch.Tensor) -> torch.Tensor:
+    """(N,) one number per feature row, a fixed projection on weights frac(j·φ) − ½: distinct
+    rows give distinct keys except on a set of measure zero. It breaks ties between agents at
+    the same position (``spatial_order``)."""
+    dim = features.shape[-1]
+    weights = torch.frac(torch.arange(1, dim + 1, dtype=torch.float64) * 0.6180339887498949) - 0.5
+    return features.detach() @ weights.to(features.device, features.dtype)
+
+
+def spatial_order(positions: torch.Tensor, batch: torch.Tensor, eps: float,
+                  tiebreak: torch.Tensor | None = None) -> torch.Tensor:
+    """A canonical permutation listing the agents cell by cell of the unshifted hyperedge grid:
+    by frame, column, row, corner distance, then x, y and ``tiebreak`` (e.g. ``feature_key``)
+    for agents the grid cannot tell apart. In this order a hyperedge's members, and the cells
+    next to it, are neighbours in memory, so the per-round gathers of their bases read nearby
+    rows instead of random ones. Why canonical: every later sort (anchors, chunks of at most
+    h_max, sizes) is stable, so ties keep this order; listing the agents in it first makes
+    the hyperedges, and the GHN's output, independent of the order the agents came in, also
+    for equidistant or duplicate positions (agents equal in position and ``tiebreak`` are
+    interchangeable)."""
+    n_agents = positions.shape[0]
+    if n_agents == 0:
         return torch.zeros(0, dtype=torch.long, device=positions.device)
     cell_key, key = _grid_cells(positions, batch, eps / math.sqrt(2.0), 0.0)
-    return _sort_by(cell_key, key)
+    perm = _sort_by(cell_key, key)
+    sk, sd = cell_key[perm], key[perm]
+    if not bool(((sk[1:] == sk[:-1]) & (sd[1:] == sd[:-1])).any()):
+        return perm  # no ties: the grid order is already total
+    # Least significant key first; each stable sort keeps the order of the ones before.
+    perm = torch.arange(n_agents, device=positions.device)
+    for minor in ([] if tiebreak is None else [tiebreak]) + [positions[:, 1], positions[:, 0]]:
+        perm = perm[torch.argsort(minor[perm], stable=True)]
+    return perm[_sort_by(cell_key[perm], key[perm])]
 
 
 def build_hyperedges(
