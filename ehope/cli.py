@@ -71,6 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     except (EhopeError, OutputExistsError, FileNotFoundError) as err:
         print(f"ehope {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # a path the system refused (permissions, a file where a folder was needed, disk full)
+        where = f": {err.filename}" if err.filename else ""
+        print(f"ehope {args.command}: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"ehope {args.command}: interrupted", file=sys.stderr)
         return 130

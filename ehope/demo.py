@@ -39,6 +39,7 @@ import numpy as np
 from ehope.errors import ConfigError
 from ehope.io import OutputExistsError, atomic_write_json, atomic_write_text
 from ehope.structures import Boxes, Frame
+from ehope import argtypes
 
 # One scripted long-tail scenario per scene family; the occlusion case is a parked car
 # hidden by a passing truck for more than 5 s (an Occ-Track event).
@@ -51,8 +52,7 @@ DEMO_SCENARIOS = (
     "occlusion_parked_car_truck",
 )
 GIF_FAMILY = "occlusion"
-REPO = Path(__file__).resolve().parent.parent
-DEFAULT_WEIGHTS = REPO / "weights" / "ehope_tiny.safetensors"
+from ehope.paths import REPO, SHIPPED_WEIGHTS as DEFAULT_WEIGHTS  # noqa: E402
 SCALING_FIGURE = REPO / "benchmarks" / "results" / "scaling_v6.png"  # the README's headline full sweep
 TRACKERS = ("hope", "greedy", "kalman")  # the HOPE tracker and the Occ-Track baselines
 
@@ -370,9 +370,19 @@ MODEL_STEPS = {"weights", "evaluate", "detection_pictures", "lid_figure", "scali
 def run_demo(config: DemoConfig) -> DemoContext:
     """Run every step in order; writes ``manifest.json`` into ``config.out`` at the end."""
     manifest = config.out / "manifest.json"
+    if config.out.exists() and not config.out.is_dir():
+        raise OutputExistsError(f"--out {config.out} is a file; the demo writes a folder")
     if manifest.exists() and not config.force:
         raise OutputExistsError(f"{config.out} already holds a demo run ({manifest.name}); pass --force to redo "
                                 "the summary, metrics and pictures (the data set is reused)")
+    # A folder with other contents is someone's own work: the demo writes summary.md, metrics
+    # and pictures/ there, so it is refused without --force. A demo interrupted after its data
+    # set (data/.ehope_sim/manifest.json, the first step) is the demo's own and is resumed.
+    own_partial = (config.out / "data" / ".ehope_sim" / "manifest.json").is_file()
+    if (config.out.is_dir() and any(config.out.iterdir()) and not manifest.exists() and not own_partial
+            and not config.force):
+        raise OutputExistsError(f"{config.out} is not empty and holds no demo run; choose another --out "
+                                "or pass --force to write the demo's files into it")
     ctx = DemoContext(config)
     start = time.perf_counter()
     for name, step in STEPS:
@@ -398,14 +408,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frames per scene of the generated data set (default: %(default)s)")
     parser.add_argument("--beams", type=int, default=DemoConfig.beams,
                         help="LiDAR beams of the generated data set (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=DemoConfig.seed, help="simulator seed (default: %(default)s)")
+    parser.add_argument("--seed", type=argtypes.seed, default=DemoConfig.seed, help="simulator seed (default: %(default)s)")
     parser.add_argument("--force", action="store_true",
                         help="redo the summary, metrics and pictures in an --out that already has them (the data set is reused)")
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
                         help="model checkpoint NAME.safetensors, config in NAME.json (default: the shipped ehope_tiny)")
-    parser.add_argument("--threads", type=int, default=None,
+    parser.add_argument("--threads", type=argtypes.positive_int, default=None,
                         help="torch CPU threads for the model (default: torch's choice; stated in the table)")
-    parser.add_argument("--workers", type=int, default=DemoConfig.workers,
+    parser.add_argument("--workers", type=argtypes.positive_int, default=DemoConfig.workers,
                         help="processes sharing the scenes, 1 thread each, as in ehope eval (default: %(default)s)")
     parser.add_argument("--no-model", action="store_true",
                         help="only the data set, summary and data pictures (no model, metrics or model pictures)")

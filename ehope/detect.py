@@ -26,6 +26,8 @@ import numpy as np
 from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_json, check_writable
 from ehope.structures import DETECTION_CLASSES, Frame
+from ehope import argtypes
+from ehope.paths import SHIPPED_WEIGHTS
 
 ROUTE_NAMES = ("shallow", "medium", "deep")
 FRAME_SUFFIXES = (".pcd.bin", ".npy")
@@ -43,6 +45,9 @@ def read_frame_file(path: Path) -> np.ndarray:
         arr = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as err:
         raise DataError(f"cannot read {path} as a numpy array: {err}") from None
+    if not isinstance(arr, np.ndarray):  # an .npz archive under a .npy name
+        arr.close()
+        raise DataError(f"{path} is an .npz archive of several arrays, not one (N, 3|4|5) .npy array")
     if arr.ndim != 2 or arr.shape[1] not in (3, 4, 5) or not np.issubdtype(arr.dtype, np.number):
         raise DataError(f"{path}: expected a numeric (N, 3|4|5) array of x, y, z[, intensity[, time lag]], "
                         f"got {arr.dtype} {arr.shape}")
@@ -125,17 +130,18 @@ def _rules(tracked) -> list:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="nuScenes-schema dataroot, or a folder of .pcd.bin / .npy frames")
-    p.add_argument("--checkpoint", default="weights/ehope_tiny.safetensors", help="model weights (default: %(default)s)")
+    p.add_argument("--checkpoint", default=str(SHIPPED_WEIGHTS),
+                   help="model weights (default: the shipped weights/ehope_tiny.safetensors of this checkout)")
     p.add_argument("--config", default=None, help="model config YAML (default: stored with the checkpoint)")
     p.add_argument("--out", required=True, help="output folder for detections.json")
     p.add_argument("--version", default="v1.0-ehope", help="dataset version folder of a dataroot (default: %(default)s)")
     p.add_argument("--split", default=None, help="split of a dataroot (default: every scene)")
-    p.add_argument("--hz", type=float, default=10.0, help="frame rate of a folder input, for tracking (default: %(default)s)")
+    p.add_argument("--hz", type=argtypes.positive_float, default=10.0, help="frame rate of a folder input, for tracking (default: %(default)s)")
     p.add_argument("--tracker", choices=("hope", "greedy", "kalman", "none"), default="hope", help="tracker for track ids (default: %(default)s)")
     p.add_argument("--route", type=int, choices=(0, 1, 2), default=None, help="force one route (default: LID routing)")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--threads", type=argtypes.positive_int, default=None, help="torch CPU threads")
+    p.add_argument("--max-frames", type=argtypes.positive_int, default=None, help="only the first N frames")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
 
@@ -145,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ehope.evaluate import data_sweeps, load_model, make_trackers, run_inference
 
-    out = check_writable(args.out, args.force)
+    out = check_writable(args.out, args.force, kind="dir")
     if args.threads:
         torch.set_num_threads(args.threads)
     source = Path(args.input)

@@ -33,6 +33,7 @@ from ehope.checkpoint import CheckpointMeta, checkpoint_paths, load_weights, rea
 from ehope.errors import CheckpointError, ConfigError, DataError
 from ehope.io import atomic_write_json, check_writable
 from ehope.structures import Boxes
+from ehope import argtypes
 
 ROUTE_NAMES = ("shallow", "medium", "deep")
 TRACKERS = ("hope", "greedy", "kalman")
@@ -40,6 +41,22 @@ TRACKERS = ("hope", "greedy", "kalman")
 
 # ---------------------------------------------------------------------------------------
 # Loading a model
+
+
+def check_device(device: str) -> torch.device:
+    """``device`` as a torch.device, or a ConfigError naming it (unknown name, or a GPU that
+    this torch build or machine does not have)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda, cuda:0): {err}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: this torch has no usable CUDA GPU (torch.cuda.is_available() is False)")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device {device}: only cpu and cuda are supported")
+    return dev
 
 
 def load_model(checkpoint: str | Path, config: str | Path | None = None, device: str = "cpu", routing: str | None = None):
@@ -52,6 +69,7 @@ def load_model(checkpoint: str | Path, config: str | Path | None = None, device:
     from ehope.model import EnhancedHOPE, load_config
     from ehope.model.config import config_from_dict
 
+    device = check_device(device)
     weights, json_path, _ = checkpoint_paths(checkpoint)
     if not weights.is_file():
         raise CheckpointError(f"checkpoint weights not found: {weights}")
@@ -73,7 +91,7 @@ def load_model(checkpoint: str | Path, config: str | Path | None = None, device:
         attach_memory(model, memory_config)
     # Weights trained with LID routing hold the router's centres; a static/random model has none.
     load_weights(weights, model, ignore_prefixes=("router.",) if model.router is None else ())
-    model.to(torch.device(device)).eval()
+    model.to(device).eval()
     return model, model_config, meta
 
 
@@ -239,13 +257,14 @@ def family_summary(records: list[FrameRecord], family_of: dict[str, str]) -> dic
 
 
 def sample_families(dataroot) -> dict[str, str]:
-    """sample token → scene family from the simulator's side table ({} when there is none)."""
-    from ehope.data.side_table import load_side_table
+    """sample token → scene family from the simulator's side table ({} when there is none:
+    real nuScenes or a user's data). A side table that is there but broken is an error naming
+    it, not a silent "no families" (which would drop the family and occlusion metrics)."""
+    from ehope.data.side_table import FILENAME, load_side_table
 
-    try:
-        table = load_side_table(dataroot)
-    except DataError:  # real nuScenes or a user's data: no families to report
+    if not (Path(dataroot) / FILENAME).is_file():
         return {}
+    table = load_side_table(dataroot)
     return {tok: scene.family for scene in table.scenes for tok in scene.sample_tokens}
 
 
@@ -311,7 +330,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
     from ehope.data import NuScenesFrames
     from ehope.eval.detection import evaluate_detections
 
-    out = check_writable(opts.out, opts.force)
+    out = check_writable(opts.out, opts.force, kind="dir")
     if opts.threads:
         torch.set_num_threads(opts.threads)
     if model is None:
@@ -503,15 +522,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="longtail", help="split to evaluate (default: %(default)s)")
     p.add_argument("--out", required=True, help="output folder (metrics.json, detection/)")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads, stated with the latency (default: torch's choice)")
+    p.add_argument("--threads", type=argtypes.positive_int, default=None, help="torch CPU threads, stated with the latency (default: torch's choice)")
     p.add_argument("--route", type=int, choices=(0, 1, 2), default=None, help="force one route for every frame (0 shallow, 1 medium, 2 deep)")
     p.add_argument("--routing", choices=("lid", "static_deep", "random"), default=None, help="override the config's routing mode")
     p.add_argument("--trackers", default=",".join(TRACKERS), help="comma-separated trackers for Occ-Track (default: %(default)s)")
-    p.add_argument("--warmup", type=int, default=3, help="frames excluded from latency medians (default: %(default)s)")
-    p.add_argument("--max-frames", type=int, default=None, help="run only the first N frames (others count as empty predictions)")
-    p.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps per frame (default: as trained)")
+    p.add_argument("--warmup", type=argtypes.nonnegative_int, default=3, help="frames excluded from latency medians (default: %(default)s)")
+    p.add_argument("--max-frames", type=argtypes.positive_int, default=None, help="run only the first N frames (others count as empty predictions)")
+    p.add_argument("--sweeps", type=argtypes.positive_int, default=None, help="LiDAR sweeps per frame (default: as trained)")
     p.add_argument("--scenes", default=None, help="comma-separated scene names: run and score only these scenes of the split (the devkit's metrics on just their samples)")
-    p.add_argument("--workers", type=int, default=1, help="CPU processes sharing the scenes, 1 thread each (latency medians then share the CPU; default: %(default)s)")
+    p.add_argument("--workers", type=argtypes.positive_int, default=1, help="CPU processes sharing the scenes, 1 thread each (latency medians then share the CPU; default: %(default)s)")
     p.add_argument("--no-amota", action="store_true",
                    help="skip AMOTA/AMOTP (the devkit's tracking evaluation, on by default where motmetrics is installed; "
                         "about a minute per tracker)")

@@ -45,6 +45,8 @@ import torch
 
 from ehope.errors import ConfigError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
+from ehope import argtypes
+from ehope.paths import TINY_CONFIG
 
 
 @dataclass(frozen=True)
@@ -359,14 +361,15 @@ def _claims(results: dict[str, dict]) -> list[str]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     names = ", ".join(r.name for r in ROWS)
     p.add_argument("--rows", default="all", help=f"comma-separated rows or 'all' ({names})")
-    p.add_argument("--config", default="configs/ehope_tiny.yaml", help="base model config (default: %(default)s)")
+    p.add_argument("--config", default=str(TINY_CONFIG),
+                   help="base model config (default: configs/ehope_tiny.yaml of this checkout)")
     p.add_argument("--train-root", default="data/train", help="training-suite dataroot; generated if absent (default: %(default)s)")
     p.add_argument("--longtail-root", default="data/longtail", help="long-tail-suite dataroot; generated if absent (default: %(default)s)")
     p.add_argument("--out", default="runs/reproduce", help="folder for per-row checkpoints and metrics (default: %(default)s)")
     p.add_argument("--results", default=None, help="folder for the markdown tables (default: results/, or OUT/results with --quick)")
     p.add_argument("--steps", type=int, default=None, help=f"training steps per row (default: {Schedule().steps})")
     p.add_argument("--batch-size", type=int, default=None, help=f"frames per step (default: {Schedule().batch_size})")
-    p.add_argument("--threads", type=int, default=None, help=f"torch CPU threads (default: {Schedule().threads})")
+    p.add_argument("--threads", type=argtypes.positive_int, default=None, help=f"torch CPU threads (default: {Schedule().threads})")
     p.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {Schedule().lr})")
     p.add_argument("--clip-length", type=int, default=None, help=f"frames per training clip, the memory's training signal (default: {Schedule().clip_length})")
     p.add_argument("--router-warmup", type=float, default=None, help=f"share of steps with soft routing (default: {Schedule().router_warmup})")
@@ -378,9 +381,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None, help="evaluation processes, 1 thread each (default: 1)")
     p.add_argument("--reuse", action="store_true", help="rows whose OUT/ROW/row.json exists are read, not re-run "
                    "(run rows in separate processes, then build the tables once)")
-    p.add_argument("--val-max-frames", type=int, default=None, help="evaluate only the first N synth_val frames")
-    p.add_argument("--longtail-max-frames", type=int, default=None, help="evaluate only the first N long-tail frames")
-    p.add_argument("--seed", type=int, default=0, help="seed for data generation and training (default: %(default)s)")
+    p.add_argument("--val-max-frames", type=argtypes.positive_int, default=None, help="evaluate only the first N synth_val frames")
+    p.add_argument("--longtail-max-frames", type=argtypes.positive_int, default=None, help="evaluate only the first N long-tail frames")
+    p.add_argument("--seed", type=argtypes.seed, default=0, help="seed for data generation and training (default: %(default)s)")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
     p.add_argument("--quick", action="store_true", help="smoke run: tiny world, tiny model, 4 steps per row")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -416,7 +419,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     results_dir = Path(args.results) if args.results else (out / "results" if args.quick else Path("results"))
     for name in ("table1.md", "table2.md", "table3.md", "claims.md"):
-        check_writable(results_dir / name, args.force)
+        check_writable(results_dir / name, args.force, kind="file")
     train_root = ensure_world(Path(args.train_root), "train", sched, args.seed)
     longtail_root = ensure_world(Path(args.longtail_root), "longtail", sched, args.seed)
 

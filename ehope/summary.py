@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ehope.data.loader import LIDAR_CHANNEL, open_nuscenes, split_scene_names
-from ehope.data.points import RECORD_BYTES
+from ehope.data.points import load_pcd_bin
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
 from ehope.structures import DETECTION_CLASSES
 
@@ -126,6 +126,7 @@ def summarize_dataset(dataroot: str | os.PathLike, version: str = "v1.0-ehope", 
 
     # Per scene: point counts per frame, boxes and instances per class.
     per_scene = {}
+    dropped = 0
     for name in scenes:
         scene = nusc.get("scene", nusc.field2token("scene", "name", name)[0])
         points, objects, instances = [], dict.fromkeys(DETECTION_CLASSES, 0), {c: set() for c in DETECTION_CLASSES}
@@ -134,7 +135,14 @@ def summarize_dataset(dataroot: str | os.PathLike, version: str = "v1.0-ehope", 
             sample = nusc.get("sample", token)
             sd = nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
             path = root / sd["filename"]
-            points.append(path.stat().st_size // RECORD_BYTES if path.is_file() else 0)
+            if path.is_file():
+                # Read, not sized: a truncated file is an error naming it, and records with
+                # NaN/inf (which the loader drops) are not counted as points.
+                pf = load_pcd_bin(path)
+                points.append(len(pf.points))
+                dropped += pf.num_dropped
+            else:
+                points.append(0)
             for ann_token in sample["anns"]:
                 ann = nusc.get("sample_annotation", ann_token)
                 cls = category_to_detection_name(ann["category_name"])
@@ -146,6 +154,8 @@ def summarize_dataset(dataroot: str | os.PathLike, version: str = "v1.0-ehope", 
     missing = sum(1 for p, _, _ in per_scene.values() for n in p if n == 0)
     if missing:
         notes.append(f"{missing} frame(s) have an empty or missing LiDAR file")
+    if dropped:
+        notes.append(f"{dropped} LiDAR record(s) hold NaN/inf and are not counted (the loader drops them)")
 
     order = list(dict.fromkeys(family_of[name] for name in scenes))
     groups = [_group(fam, [n for n in scenes if family_of[n] == fam], per_scene, side) for fam in order if fam != ALL]
@@ -173,7 +183,7 @@ def write_summary(summary: DatasetSummary, out_dir: str | os.PathLike, force: bo
     out_dir = Path(out_dir)
     md, js = out_dir / "summary.md", out_dir / "summary.json"
     for p in (md, js):
-        check_writable(p, force)
+        check_writable(p, force, kind="file")
     atomic_write_text(md, summary.to_markdown())
     atomic_write_json(js, summary.to_dict(), indent=2)
     return md, js

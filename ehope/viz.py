@@ -22,6 +22,7 @@ from ehope.errors import ConfigError, DataError
 from ehope.geometry import box_corners_bev
 from ehope.io import atomic_write_bytes, check_writable
 from ehope.structures import DETECTION_CLASSES, Boxes, Frame
+from ehope import argtypes
 
 GREEN, PURPLE, ORANGE, GREY, BLUE = "#1a9e3a", "#8e3fbf", "#f07f12", "#7f7f7f", "#1f5fd6"
 CLASS_COLORS = {
@@ -198,10 +199,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="frame index within the scene (with --scene; first GIF frame with --gif)")
     parser.add_argument("--out", required=True, help="output file: a .png, or a .gif with --gif")
     parser.add_argument("--gif", action="store_true", help="write an animated GIF of the scene instead of one PNG")
-    parser.add_argument("--frames", type=int, default=40, help="number of frames in the GIF (default: %(default)s)")
-    parser.add_argument("--fps", type=float, default=5.0, help="GIF frames per second (default: %(default)s)")
-    parser.add_argument("--sweeps", type=int, default=1, help="LiDAR sweeps to stack per frame (default: %(default)s)")
-    parser.add_argument("--extent", type=float, default=50.0,
+    parser.add_argument("--frames", type=argtypes.positive_int, default=40, help="number of frames in the GIF (default: %(default)s)")
+    parser.add_argument("--fps", type=argtypes.positive_float, default=5.0, help="GIF frames per second (default: %(default)s)")
+    parser.add_argument("--sweeps", type=argtypes.positive_int, default=1, help="LiDAR sweeps to stack per frame (default: %(default)s)")
+    parser.add_argument("--extent", type=argtypes.positive_float, default=50.0,
                         help="half-width of the square view around the ego vehicle, metres (default: %(default)s)")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 

@@ -99,3 +99,19 @@ def test_demo_command_errors_are_one_line(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "d"), "--weights", str(tmp_path / "x.safetensors")]) == 2
     err = capsys.readouterr().err.strip()
     assert "weights not found" in err and len(err.splitlines()) == 1
+
+
+def test_demo_refuses_a_folder_of_someone_elses_files(tmp_path):
+    """A non-empty --out that holds no demo run keeps its files unless --force is given; a
+    file given as --out is refused (checked before any data is generated)."""
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "summary.md").write_text("my notes")
+    with pytest.raises(OutputExistsError, match="not empty and holds no demo run"):
+        run_demo(DemoConfig(out=out, **{**SMALL, "model": False}))
+    assert (out / "summary.md").read_text() == "my notes" and not (out / "data").exists()
+    afile = tmp_path / "afile.txt"
+    afile.write_text("x")
+    with pytest.raises(OutputExistsError, match="is a file"):
+        run_demo(DemoConfig(out=afile, force=True, **{**SMALL, "model": False}))
+    assert afile.read_text() == "x"

@@ -12,7 +12,7 @@ from ehope.eval.detection import (
     VALID_ATTRIBUTES, default_attribute, evaluate_detections, format_report, write_nuscenes_results,
 )
 from ehope.io import OutputExistsError
-from ehope.structures import CLASS_INDEX, DETECTION_CLASSES, LONG_TAIL_CLASSES
+from ehope.structures import CLASS_INDEX, DETECTION_CLASSES, LONG_TAIL_CLASSES, Boxes
 
 INSTANCES = (("vehicle.car", "vehicle.moving"), ("vehicle.bus.rigid", "vehicle.moving"),
              ("vehicle.bicycle", "cycle.with_rider"), ("human.pedestrian.adult", "pedestrian.moving"))
@@ -168,3 +168,20 @@ def test_custom_split_needs_splits_json_where_the_devkit_reads_it(tmp_path):
     frames = NuScenesFrames(root, "v1.0-mini")
     with pytest.raises(DataError, match="DetectionEval reads .*v1.0-mini/splits.json"):
         evaluate_detections(root, "v1.0-mini", "mine", {}, tmp_path / "ev", nusc=frames.nusc)
+
+
+def test_no_predictions_at_all_score_zero_instead_of_crashing_the_devkit(mini, tmp_path):
+    """A model that detects nothing: the devkit's box filter cannot read the box type of an
+    empty result and raises; we let the empty set through and the devkit scores it."""
+    root, frames = mini
+    empty = {f.sample_token: Boxes.empty() for f in frames}
+    report = evaluate_detections(root, "v1.0-mini", "mini_val", empty, tmp_path / "ev", nusc=frames.nusc)
+    assert report.num_pred_boxes == 0 and report.num_gt_boxes == 16
+    assert report.map == 0.0 and report.nds == pytest.approx(0.0)
+    assert all(report.per_class_ap[c] == 0.0 for c in report.present_classes)
+    assert all(report.per_class_tp[c]["trans_err"] == 1.0 for c in report.present_classes)
+    assert any("no predicted boxes" in n for n in report.notes)
+    # and a later, non-empty evaluation still goes through the devkit's own filter
+    dets, attrs = gt_detections(frames)
+    again = evaluate_detections(root, "v1.0-mini", "mini_val", dets, tmp_path / "ev2", nusc=frames.nusc, attributes=attrs)
+    assert again.map == pytest.approx(4 / 10)

@@ -83,6 +83,9 @@ def test_viz_argument_errors_exit_2(mini_root, tmp_path, capsys):
             main(["viz", str(mini_root), "--version", "v1.0-mini", *extra])
         assert exc.value.code == 2
         assert "error:" in capsys.readouterr().err
-    assert main(["viz", str(mini_root), "--version", "v1.0-mini", "--scene", "scene-0103", "--gif",
-                 "--frames", "0", "--out", str(tmp_path / "x.gif")]) == 2
-    assert "--frames must be at least 1" in capsys.readouterr().err
+    for option, value in (("--frames", "0"), ("--fps", "nan"), ("--extent", "inf")):
+        with pytest.raises(SystemExit) as exc:
+            main(["viz", str(mini_root), "--version", "v1.0-mini", "--scene", "scene-0103", "--gif",
+                  option, value, "--out", str(tmp_path / "x.gif")])
+        assert exc.value.code == 2
+        assert f"argument {option}:" in capsys.readouterr().err

@@ -34,7 +34,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ehope.bench import options
 from ehope.bench.machine import cpu_description
+from ehope.errors import DataError
 from ehope.io import atomic_write_text, check_writable
 from ehope.lid import LIDConfig, LIDMonitor, TwoNN
 from ehope.lid import features as F
@@ -72,6 +74,8 @@ def frame_from_dataroot(dataroot: str, version: str) -> np.ndarray:
     from ehope.data import NuScenesFrames
 
     frames = NuScenesFrames(dataroot, version, with_annotations=False)
+    if len(frames) == 0:
+        raise DataError(f"--dataroot {dataroot}: version {version} has no frames")
     best, best_n = None, -1
     for i in range(min(len(frames), 50)):
         pts = frames[i].points
@@ -134,7 +138,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite existing results")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    options.at_least("--threads", args.threads, 1)
+    options.at_least("--repeats", args.repeats, 1, "timed runs per case")
+    options.at_least("--skdim-repeats", args.skdim_repeats, 1, "timed runs of scikit-dimension")
+    options.device(args.device)
+
+
 def run(args: argparse.Namespace) -> int:
+    check_args(args)
     out = check_writable(args.out, args.force)
     out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
     torch.set_num_threads(args.threads)

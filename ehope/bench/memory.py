@@ -24,7 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ehope.bench import options
 from ehope.bench.machine import cpu_description
+from ehope.errors import ConfigError
 from ehope.io import atomic_write_text, check_writable
 from ehope.model.memory import EpisodicMemory, MemoryConfig
 from ehope.structures import CLASS_INDEX, Boxes
@@ -154,12 +156,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite existing results")
 
 
+def check_args(args: argparse.Namespace) -> tuple[torch.device, MemoryConfig]:
+    """The device and memory config of a run, after refusing counts it cannot use."""
+    options.at_least("--agents", args.agents, 1, "agent counts L")
+    options.at_least("--frames", args.frames, 1, "timed frames per L; a median of none is undefined")
+    options.at_least("--stream", args.stream, 0, "frames of the RSS stream; 0 skips it")
+    options.at_least("--stream-agents", args.stream_agents, 1)
+    options.at_least("--dim", args.dim, 1)
+    options.at_least("--threads", args.threads, 1)
+    device = options.device(args.device)
+    try:
+        config = MemoryConfig(dim=args.dim)
+    except ConfigError as err:
+        raise ConfigError(f"--dim {args.dim}: {err}") from None
+    return device, config
+
+
 def run(args: argparse.Namespace) -> int:
+    device, config = check_args(args)
     out = check_writable(args.out, args.force)
     out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
     torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
-    config = MemoryConfig(dim=args.dim)
     rows = []
     for n in args.agents:
         mem_ms, trk_ms = time_memory(n, config, args.frames, device)

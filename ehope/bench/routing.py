@@ -19,13 +19,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ehope.errors import ConfigError
+from ehope.bench import options
+from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
+from ehope.paths import SHIPPED_WEIGHTS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", default="weights/ehope_tiny.safetensors",
-                        help="weights trained with LID routing (default: %(default)s)")
+    parser.add_argument("--checkpoint", default=str(SHIPPED_WEIGHTS),
+                        help="weights trained with LID routing (default: the shipped weights/ehope_tiny.safetensors)")
     parser.add_argument("--dataroot", default="runs/demo/data",
                         help="a long-tail dataroot with a side table (default: the demo's, made by `ehope demo`)")
     parser.add_argument("--split", default="longtail", help="split (default: %(default)s)")
@@ -40,8 +42,25 @@ def run(args: argparse.Namespace) -> int:
     from ehope.data import NuScenesFrames
     from ehope.evaluate import frame_gflops, load_model, reset_model_episode, sample_families
 
+    options.at_least("--frames", args.frames, 1, "frames timed per scene")
+    options.at_least("--warmup", args.warmup, 0, "untimed frames at each scene start")
+    options.at_least("--threads", args.threads, 1)
     out = check_writable(args.out, args.force)
     out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
+    # The data set first (cheap): a split whose scenes are all used up by the warm-up would
+    # time nothing and write an empty table.
+    frames = NuScenesFrames(args.dataroot, split=args.split, with_annotations=False)
+    scenes = frames.scene_names()
+    if not scenes:
+        raise DataError(f"--split {args.split}: no scenes in {args.dataroot}")
+    lengths = {scene: len(frames.frames_of_scene(scene)) for scene in scenes}
+    timed = [scene for scene in scenes if lengths[scene] > args.warmup]
+    if not timed:
+        raise ConfigError(f"--warmup {args.warmup}: every scene of split {args.split!r} has at most "
+                          f"{max(lengths.values())} frames, so none would be timed; use a smaller --warmup")
+    if len(timed) < len(scenes):
+        print(f"note: {len(scenes) - len(timed)} of {len(scenes)} scenes have no more than --warmup {args.warmup} "
+              "frames and are not timed")
     torch.set_num_threads(args.threads)
     adaptive, config, _ = load_model(args.checkpoint)
     if config.routing.mode != "lid":
@@ -49,10 +68,9 @@ def run(args: argparse.Namespace) -> int:
     deep, _, _ = load_model(args.checkpoint)
     adaptive.eval()
     deep.eval()
-    frames = NuScenesFrames(args.dataroot, split=args.split, with_annotations=False)
     family_of = sample_families(args.dataroot)
     rows = []
-    for scene in frames.scene_names():
+    for scene in timed:
         reset_model_episode(adaptive)
         reset_model_episode(deep)
         for k, i in enumerate(frames.frames_of_scene(scene)[: args.warmup + args.frames]):

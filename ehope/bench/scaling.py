@@ -527,27 +527,33 @@ def plot(rows: list[Row], path: Path, title: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from ehope.errors import ConfigError
 
-    if min(args.agents) < 1 or args.repeats < 1 or args.density <= 0 or min(args.threads) < 1:
-        raise ConfigError("--agents, --repeats, --threads must be ≥ 1 and --density > 0")
+    from ehope.bench import options
+    from ehope.model.attention import AttentionConfig
+
+    options.at_least("--agents", args.agents, 1)
+    options.at_least("--repeats", args.repeats, 1, "timed forwards per configuration")
+    options.at_least("--threads", args.threads, 1)
+    options.at_least("--warmup", args.warmup, 0)
+    options.finite("--density", args.density, 0.0, strict=True, what="agents per square metre")
+    options.finite("--max-seconds", args.max_seconds, 0.0, strict=False)
+    heads = AttentionConfig().heads
+    if args.dim < 1 or args.dim % heads:
+        raise ConfigError(f"--dim must be a positive multiple of {heads} (the Transformer's heads), got {args.dim}")
+    if args.transformer_max_agents is not None:
+        options.at_least("--transformer-max-agents", args.transformer_max_agents, 0)
+    if args.compare_ref:
+        options.at_least("--compare-agents", args.compare_agents, 1)
     if args.ghn_n < GHNConfig().max_k:
         raise ConfigError(f"--ghn-n must be ≥ {GHNConfig().max_k}, the deep route's subspace dimension k; got {args.ghn_n}")
-    try:
-        device = torch.device(args.device)
-    except RuntimeError as err:
-        raise ConfigError(f"--device {args.device!r}: {err}") from None
-    if device.type not in ("cpu", "cuda"):
-        raise ConfigError(f"--device must be cpu or cuda[:N], got {args.device!r}")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {args.device}: no CUDA device is available here (torch.cuda.is_available() is False)")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise ConfigError(f"--device {args.device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-    if device.type == "cpu" and device.index not in (None, 0):
-        raise ConfigError(f"--device {args.device}: a CPU device has no index; use --device cpu")
+    device = options.device(args.device)
     if args.compare_ref and device.type != "cpu":
         raise ConfigError("--compare-ref times CPU code only; drop it or use --device cpu")
-    if any(r not in (0, 1, 2) for r in args.routes + args.transformer_routes + list(args.qr_route)
-           + list(args.cholesky_route) + list(args.polar_route)):
-        raise ConfigError("routes must be 0, 1 or 2")
+    for option, routes in (("--routes", args.routes), ("--transformer-routes", args.transformer_routes),
+                           ("--qr-route", args.qr_route), ("--cholesky-route", args.cholesky_route),
+                           ("--polar-route", args.polar_route)):
+        bad = [r for r in routes if r not in (0, 1, 2)]
+        if bad:
+            raise ConfigError(f"{option}: routes must be 0, 1 or 2, got {bad[0]}")
     out = Path(args.out)
     paths = {ext: out / f"{args.name}.{ext}" for ext in ("csv", "json", "png")}
     for path in paths.values():

@@ -8,6 +8,10 @@ projected time of the full 5,000-frame long-tail suite. By default it renders th
 frames) and reports its measured time instead of a projection. A second pass times the
 ray casting alone (no scene building, no writing) to show where the time goes.
 Results go to ``benchmarks/results/sim.json`` and ``sim.csv``.
+
+With ``--workdir W`` the data set is written to ``W/dataroot`` and kept. The benchmark times
+generation from scratch, so an existing non-empty ``W/dataroot`` (a previous run's or anything
+else) is refused unless ``--force``, which replaces the simulator's files there.
 """
 from __future__ import annotations
 
@@ -24,7 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ehope.io import atomic_write_text, check_writable
+from ehope.bench import options
+from ehope.errors import ConfigError
+from ehope.io import OutputExistsError, atomic_write_text, check_writable
 from ehope.sim.dataset import render_scene
 from ehope.sim.lidar import LidarConfig, RayCaster
 from ehope.sim.scenarios import FAMILIES, LONGTAIL_SCENARIOS, build_scene
@@ -37,18 +43,58 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beams", type=int, default=LidarConfig.beams, help="LiDAR beams (default 32)")
     parser.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,
                         help="LiDAR azimuth steps (default 1000)")
-    parser.add_argument("--workdir", default=None, help="where to write the data (default: a temporary folder, removed after)")
+    parser.add_argument("--workdir", default=None,
+                        help="keep the data in WORKDIR/dataroot, which must not hold data yet unless --force "
+                             "(default: a temporary folder, removed after)")
     parser.add_argument("--out", default="benchmarks/results/sim.json", help="result JSON (a CSV is written beside it)")
-    parser.add_argument("--force", action="store_true", help="overwrite existing results")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite existing results and replace a data set already in WORKDIR/dataroot")
 
 
 def _size_bytes(root: Path) -> int:
-    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file() and ".ehope_sim" not in p.parts)
+    """Bytes of the data set the simulator wrote (its own entries only, not its work folder)."""
+    from ehope.sim.dataset import OWNED
+
+    tops = [root / name for name in OWNED if name != ".ehope_sim"]
+    return sum(p.stat().st_size for top in tops if top.exists()
+               for p in ([top] if top.is_file() else top.rglob("*")) if p.is_file())
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse counts the run cannot use and a ``--workdir`` whose data set it would replace."""
+    options.at_least("--per-family", args.per_family, 1, "long-tail scenarios per family")
+    options.at_least("--frames", args.frames, 2, "frames per scene")
+    options.at_least("--beams", args.beams, 1)
+    options.at_least("--azimuth-steps", args.azimuth_steps, 8)
+    if args.workdir is None:
+        return
+    workdir = Path(args.workdir)
+    root = workdir / "dataroot"
+    for path in (workdir, root):
+        if path.exists() and not path.is_dir():
+            raise ConfigError(f"--workdir {args.workdir}: {path} is a file, not a folder")
+    if root.is_dir() and any(root.iterdir()) and not args.force:
+        raise OutputExistsError(
+            f"--workdir {args.workdir}: {root} already holds data; bench sim generates its data set from scratch "
+            "and would replace it: pass --force to let it, or give another --workdir")
+
+
+def _clear(root: Path) -> None:
+    """Remove what an earlier simulator run left in ``root`` (its own entries only), before timing."""
+    from ehope.sim.dataset import OWNED
+
+    for name in OWNED:
+        p = root / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
 
 
 def run(args: argparse.Namespace) -> int:
     from ehope.sim import generate_dataset
 
+    check_args(args)
     out = check_writable(args.out, args.force)
     out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
     lidar = LidarConfig(beams=args.beams, azimuth_steps=args.azimuth_steps)
@@ -58,9 +104,13 @@ def run(args: argparse.Namespace) -> int:
         names = [s.name for fam in FAMILIES for s in [x for x in LONGTAIL_SCENARIOS if x.family == fam][: args.per_family]]
     tmp = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="ehope-bench-sim-"))
     root = tmp / "dataroot"
+    if args.workdir and args.force and root.is_dir():
+        _clear(root)  # --force: replace the old data set, outside the timed part
     try:
         t0 = time.perf_counter()
-        generate_dataset(root, "longtail", frames=args.frames, seed=0, force=True, lidar=lidar, scenarios=names)
+        # Without --force, check_args has made sure the root is new or empty; with it, what
+        # _clear left (files that are not the simulator's) stays, as generate_dataset keeps it too.
+        generate_dataset(root, "longtail", frames=args.frames, seed=0, force=args.force, lidar=lidar, scenarios=names)
         wall = time.perf_counter() - t0
         size = _size_bytes(root)
     finally:

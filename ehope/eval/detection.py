@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import os
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -71,6 +72,29 @@ def _restrict(evaluator, sample_tokens: list[str]) -> None:
             part.add_boxes(t, full[t])
         setattr(evaluator, name, part)
     evaluator.sample_tokens = keep
+
+
+@contextmanager
+def _empty_sets_filter_to_themselves():
+    """Let DetectionEval load a result file without a single box (a model that detected
+    nothing, or a run over frames with no points): the devkit's ``filter_eval_boxes`` reads
+    the box type off the first box and raises on an empty set. Filtering an empty set gives
+    the empty set, which is what this returns; the devkit then scores every class with its own
+    no-prediction values (AP 0, TP errors 1). Non-empty sets go to the devkit unchanged."""
+    import nuscenes.eval.detection.evaluate as devkit_evaluate
+
+    original = devkit_evaluate.filter_eval_boxes
+
+    def filter_eval_boxes(nusc, eval_boxes, max_dist, verbose=False):
+        if not any(len(boxes) for boxes in eval_boxes.boxes.values()):
+            return eval_boxes
+        return original(nusc, eval_boxes, max_dist, verbose=verbose)
+
+    devkit_evaluate.filter_eval_boxes = filter_eval_boxes
+    try:
+        yield
+    finally:
+        devkit_evaluate.filter_eval_boxes = original
 
 
 def split_sample_tokens(nusc, split: str) -> list[str]:
@@ -163,7 +187,7 @@ def write_nuscenes_results(nusc, split: str, detections: dict[str, Boxes], path:
                  "use_external": False, **(meta or {})},
         "results": results,
     }
-    atomic_write_json(check_writable(path, force), payload)
+    atomic_write_json(check_writable(path, force, kind="file"), payload)
     return payload
 
 
@@ -231,16 +255,21 @@ def evaluate_detections(dataroot: str | os.PathLike, version: str, split: str, d
     if not is_predefined_split(split) and not (Path(nusc.dataroot) / nusc.version / "splits.json").is_file():
         raise DataError(f"custom split {split!r}: DetectionEval reads {Path(nusc.dataroot) / nusc.version / 'splits.json'}, "
                         "which does not exist")
-    out_dir = check_writable(out_dir, force)
+    out_dir = check_writable(out_dir, force, kind="dir")
     out_dir.mkdir(parents=True, exist_ok=True)
     result_path = out_dir / "results_nusc.json"
     write_nuscenes_results(nusc, split, detections, result_path, attributes=attributes, force=True)
 
     cfg = config_factory("detection_cvpr_2019")
-    evaluator = DetectionEval(nusc, cfg, str(result_path), eval_set=split, output_dir=str(out_dir), verbose=verbose)
+    with _empty_sets_filter_to_themselves():
+        evaluator = DetectionEval(nusc, cfg, str(result_path), eval_set=split, output_dir=str(out_dir), verbose=verbose)
     if sample_tokens is not None:
         _restrict(evaluator, sample_tokens)
     metrics, _ = evaluator.evaluate()
+    if not evaluator.pred_boxes.all:
+        notes_empty = ["no predicted boxes: every class scores AP 0 and TP errors 1 (the devkit's no-prediction values)"]
+    else:
+        notes_empty = []
     summary = metrics.serialize()
     atomic_write_json(out_dir / "metrics_summary.json", _json_safe(summary), indent=2)
 
@@ -248,7 +277,7 @@ def evaluate_detections(dataroot: str | os.PathLike, version: str, split: str, d
     per_class_tp = {c: {k: float(v) for k, v in summary["label_tp_errors"][c].items()} for c in cfg.class_names}
     present = [c for c in DETECTION_CLASSES if any(b.detection_name == c for b in evaluator.gt_boxes.all)]
     lt = [c for c in LONG_TAIL_CLASSES if c in present]
-    notes = []
+    notes = notes_empty
     absent_lt = [c for c in LONG_TAIL_CLASSES if c not in present]
     if absent_lt:
         notes.append(f"long-tail classes without evaluable ground truth (left out of LT-mAP): {', '.join(absent_lt)}")

@@ -33,6 +33,7 @@ from ehope.io import atomic_write_bytes, atomic_write_text, check_writable
 from ehope.lid.calibrate import add_lid_options, key_sweep, load_calibration, open_frames, thresholds_from_shares, parse_shares
 from ehope.lid.features import occupied_pillars
 from ehope.lid.monitor import LIDConfig, LIDMonitor
+from ehope import argtypes
 
 SPACES = ("xyz", "xyzt", "pillar_rp")
 NORMS = ("none", "range_strata")
@@ -256,7 +257,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "other spaces get thresholds at --target-shares on this split")
     parser.add_argument("--target-shares", default="0.4,0.35,0.25",
                         help="shallow,medium,deep shares that place the drawn thresholds (default: 0.4,0.35,0.25)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random baseline (default: 0)")
+    parser.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the random baseline (default: 0)")
     parser.add_argument("--spaces", default=",".join(SPACES),
                         help=f"feature spaces to measure, comma-separated (default: {','.join(SPACES)})")
     parser.add_argument("--stem-config", default=None,
@@ -269,7 +270,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ehope.data.side_table import load_side_table
 
-    out = check_writable(args.out, args.force)
+    out = check_writable(args.out, args.force, kind="dir")
     shares = parse_shares(args.target_shares)
     if args.sweeps is None:
         args.sweeps = 3

@@ -23,6 +23,7 @@ import numpy as np
 
 from ehope.errors import DataError
 from ehope.structures import CLASS_INDEX, DETECTION_CLASSES, Boxes
+from ehope import argtypes
 
 TRACKING_CLASSES = ("bicycle", "bus", "car", "motorcycle", "pedestrian", "trailer", "truck")
 
@@ -226,7 +227,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--amota", action="store_true", help="also compute AMOTA/AMOTP with the devkit (needs motmetrics)")
     parser.add_argument("--out", default="runs/track", help="output folder for track JSON and metrics (default runs/track)")
     parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the noisy-gt detections")
+    parser.add_argument("--seed", type=argtypes.seed, default=0, help="seed of the noisy-gt detections")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -237,7 +238,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     kinds = ["hope", "greedy", "kalman"] if args.tracker == "all" else [args.tracker]
     for name in [f"tracks_{k}.json" for k in kinds] + ["track_metrics.json"]:
-        check_writable(out / name, args.force)
+        check_writable(out / name, args.force, kind="file")
     frames = NuScenesFrames(args.dataroot, version=args.version, split=args.split, with_annotations=True)
     scenes = args.scenes
     if scenes:

@@ -22,6 +22,7 @@ from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_text, check_writable
 from ehope.lid.monitor import DENSITY_NORMS, FEATURE_SPACES, LIDConfig, LIDMonitor
 from ehope.lid.router import LIDRouter, RouterConfig
+from ehope import argtypes
 
 
 @dataclass
@@ -136,7 +137,7 @@ def calibrate(frames, config: LIDConfig, shares=(0.4, 0.35, 0.25), progress: boo
 
 
 def save_calibration(cal: LIDCalibration, path: str | Path, force: bool = False) -> Path:
-    path = check_writable(path, force)
+    path = check_writable(path, force, kind="file")
     d = cal.to_dict()
     text = json.dumps(d, indent=2) + "\n" if path.suffix == ".json" else yaml.safe_dump(d, sort_keys=False)
     return atomic_write_text(path, text)
@@ -176,9 +177,9 @@ def add_lid_options(parser: argparse.ArgumentParser, sweeps_help: str = "") -> N
     parser.add_argument("dataroot", help="nuScenes-schema dataroot (real nuScenes or `ehope simulate` output)")
     parser.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default: v1.0-ehope)")
     parser.add_argument("--split", default=None, help="split name (splits.json or a devkit split); default: all scenes")
-    parser.add_argument("--sweeps", type=int, default=None, help="LiDAR sweeps stacked per frame; xyzt uses them all, "
+    parser.add_argument("--sweeps", type=argtypes.positive_int, default=None, help="LiDAR sweeps stacked per frame; xyzt uses them all, "
                         "the other spaces only the newest " + (sweeps_help or "(default: 3)"))
-    parser.add_argument("--max-frames", type=int, default=None, help="use only the first N frames (quick runs)")
+    parser.add_argument("--max-frames", type=argtypes.positive_int, default=None, help="use only the first N frames (quick runs)")
     parser.add_argument("--stride", type=int, default=1, help="use every K-th frame (quick runs over all scenes)")
     parser.add_argument("--density-norm", choices=DENSITY_NORMS, default=None,
                         help="density normalisation (default: the LIDConfig default)")
@@ -236,7 +237,7 @@ def lid_config_from_args(args: argparse.Namespace, feature_space: str | None = N
 
 def run(args: argparse.Namespace) -> int:
     shares = parse_shares(args.target_shares)
-    check_writable(args.out, args.force)  # fail before the long part, not after
+    check_writable(args.out, args.force, kind="file")  # fail before the long part, not after
     config = lid_config_from_args(args)
     if args.sweeps is None:
         args.sweeps = 3 if config.feature_space == "xyzt" else 1

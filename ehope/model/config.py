@@ -323,4 +323,6 @@ def load_config(path) -> EHopeConfig:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
     except yaml.YAMLError as err:
         raise ConfigError(f"{path} is not valid YAML: {err}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path} is not a text (UTF-8) YAML file; is it a checkpoint or other binary?") from None
     return config_from_dict(data or {}, str(path))

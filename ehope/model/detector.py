@@ -348,9 +348,13 @@ class EnhancedHOPE(nn.Module):
         t = time.perf_counter()
         probs = torch.sigmoid(fwd.out.logits)
         score, label = probs.max(dim=-1)
+        # A frame without a single point in range (empty, all-NaN or all-outside clouds) is a
+        # blank BEV map: whatever the head says there is the network's bias, not an object.
+        occupied = torch.bincount(fwd.pillars.batch, minlength=len(frames)) > 0
         results = []
         for i in range(len(frames)):
-            boxes, idx = boxes_from_tensors(fwd.out.boxes[i], score[i], label[i], self.config, fwd.agents.mask[i])
+            mask = fwd.agents.mask[i] if bool(occupied[i]) else torch.zeros_like(fwd.agents.mask[i])
+            boxes, idx = boxes_from_tensors(fwd.out.boxes[i], score[i], label[i], self.config, mask)
             results.append((boxes, fwd.refined[i, idx].detach().cpu()))
         t_decode = (time.perf_counter() - t) / len(frames)
         b = len(frames)

@@ -6,6 +6,7 @@ import time
 
 from ehope.sim.dataset import SUITES, generate_dataset
 from ehope.sim.lidar import LidarConfig
+from ehope import argtypes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -18,7 +19,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="long-tail scenario to render by name (repeatable; e.g. occlusion_car_behind_bus); "
                              "instead of --scenes")
     parser.add_argument("--frames", type=int, default=100, help="frames per scene at 10 Hz (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same bytes")
+    parser.add_argument("--seed", type=argtypes.seed, default=0, help="random seed; the same seed gives the same bytes")
     parser.add_argument("--out", required=True, help="dataroot folder to write (nuScenes layout, version v1.0-ehope)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing dataset at --out")
     parser.add_argument("--beams", type=int, default=LidarConfig.beams, help="LiDAR beams (default 32)")

@@ -413,6 +413,7 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     manifest = _manifest(suite, [p.name for p in plans], frames, seed, lidar)
     work = out / ".ehope_sim"
     mpath = work / "manifest.json"
+    check_writable(out, force=True, kind="dir")  # a file there is refused even with force
     if force and out.exists():
         for name in OWNED:
             p = out / name
@@ -429,7 +430,7 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
             raise OutputExistsError(
                 f"{out} holds an unfinished dataset made with other settings; pass --force to overwrite it")
     else:
-        check_writable(out, force=False)
+        check_writable(out, force=False, kind="dir")
     (work / "scenes").mkdir(parents=True, exist_ok=True)
     atomic_write_json(mpath, manifest, indent=1)
 

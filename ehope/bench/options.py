@@ -1,0 +1,49 @@
+"""Checks of the ``ehope bench`` options that argparse's ``type=int`` / ``type=float`` let through.
+
+A zero, negative or non-finite count would otherwise surface as a traceback from deep inside
+(``statistics.median`` of no timings, ``torch.set_num_threads(0)``, a division by zero) or,
+worse, as a results file of NaNs or empty tables. Each check raises ``ConfigError`` naming the
+option, which ``ehope`` prints as one line with exit status 2, before anything is written.
+"""
+from __future__ import annotations
+
+import math
+
+from ehope.errors import ConfigError
+
+
+def at_least(option: str, value, minimum: int = 1, what: str = "") -> None:
+    """``value`` (an int, or a list of ints from ``nargs``) must be ≥ ``minimum``."""
+    values = list(value) if isinstance(value, (list, tuple)) else [value]
+    bad = next((v for v in values if v < minimum), None)
+    if bad is not None:
+        hint = f" ({what})" if what else ""
+        raise ConfigError(f"{option} must be ≥ {minimum}{hint}, got {bad}")
+
+
+def finite(option: str, value: float, minimum: float = 0.0, strict: bool = True, what: str = "") -> None:
+    """``value`` must be a finite number above (``strict``) or at least ``minimum``; NaN and ±inf are refused."""
+    ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    if not ok:
+        hint = f" ({what})" if what else ""
+        relation = ">" if strict else "≥"
+        raise ConfigError(f"{option} must be a finite number {relation} {minimum:g}{hint}, got {value}")
+
+
+def device(spec: str, option: str = "--device"):
+    """``spec`` as a ``torch.device`` this machine has: cpu, or cuda[:N] with CUDA available."""
+    import torch
+
+    try:
+        dev = torch.device(spec)
+    except RuntimeError as err:
+        raise ConfigError(f"{option} {spec!r}: {err}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"{option} must be cpu or cuda[:N], got {spec!r}")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"{option} {spec}: no CUDA device is available here (torch.cuda.is_available() is False)")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ConfigError(f"{option} {spec}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "cpu" and dev.index not in (None, 0):
+        raise ConfigError(f"{option} {spec}: a CPU device has no index; use {option} cpu")
+    return dev
