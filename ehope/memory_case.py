@@ -49,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("memory-case: give either DATAROOT or --cache (the generated Figure-6 data), not both")
     scene_arg = args.scene or (FIGURE6_SCENE if generated else "occlusion_sign_truck_slow")
     times = args.times or ([0.0, 5.0, 10.0] if generated else [0.0, 5.0, 8.5])
+    if Path(args.out).suffix.lower() != ".png":
+        raise ConfigError(f"--out {args.out} must end in .png (the figure is a PNG)")
     out = check_writable(args.out, args.force, kind="file")
     out_json = check_writable(Path(out).with_suffix(".json"), args.force)
     dataroot = args.dataroot

@@ -22,7 +22,10 @@ What the loop owns (the losses themselves are the model's, ``EnhancedHOPE.traini
 
 Outputs in ``out/``: ``last.safetensors|.json|.state.pt`` (resumable, every
 ``checkpoint_every`` steps and on interruption), ``final.safetensors|.json`` at the end,
-``log.jsonl``, ``train_config.json``.
+``log.jsonl``, ``train_config.json``. Nothing is written until the options, data, checkpoint
+and old log have been checked, so a run that fails before it starts leaves nothing behind;
+``ehope train`` resumes into a non-empty ``out/`` only when its ``train_config.json`` is that
+run's (or with ``--force``), and a resume after a crash drops a torn last line of the log.
 """
 from __future__ import annotations
 
@@ -48,12 +51,15 @@ from ehope.checkpoint import (
     checkpoint_paths,
     load_training_state,
     load_weights,
+    read_meta,
     restore_rng,
     save_training_state,
     save_weights,
 )
-from ehope.errors import CheckpointError, ConfigError, EhopeError
-from ehope.io import atomic_write_json, check_writable
+from ehope.errors import CheckpointError, ConfigError, DataError, EhopeError
+from ehope.io import OutputExistsError, atomic_write_json, atomic_write_text, check_writable
+
+from ehope.paths import TINY_CONFIG as DEFAULT_CONFIG  # found from the package, not the current folder
 
 
 class TrainingError(EhopeError, RuntimeError):
@@ -92,23 +98,79 @@ class TrainConfig:
                    "shuffle", "router_warmup", "clip_length", "clip_stride")
 
     def __post_init__(self) -> None:
-        if self.steps < 1:
-            raise ConfigError(f"steps must be >= 1, got {self.steps}")
-        if self.batch_size < 1:
-            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
+        # Every option is checked here, before a run builds or writes anything.
+        for name in ("steps", "batch_size", "clip_length", "clip_stride", "log_every", "checkpoint_every"):
+            _require_int(name, getattr(self, name), 1)
+        _require_int("num_workers", self.num_workers, 0)
+        _require_int("seed", self.seed, None)
+        if self.threads is not None:
+            _require_int("threads", self.threads, 1)
+        if self.stop_after is not None:
+            _require_int("stop_after", self.stop_after, 1)
         if self.schedule not in ("onecycle", "cosine"):
-            raise ConfigError(f"schedule must be 'onecycle' or 'cosine', got {self.schedule!r}")
-        if not 0.0 <= self.warmup_frac < 1.0:
-            raise ConfigError(f"warmup_frac must be in [0, 1), got {self.warmup_frac}")
-        if self.lr <= 0:
-            raise ConfigError(f"lr must be > 0, got {self.lr}")
-        if self.clip_length < 1 or self.clip_stride < 1:
-            raise ConfigError(f"clip_length and clip_stride must be >= 1, got {self.clip_length}, {self.clip_stride}")
+            raise ConfigError(f"{_opt('schedule')} must be 'onecycle' or 'cosine', got {self.schedule!r}")
+        if not _real(self.lr) or not (math.isfinite(self.lr) and self.lr > 0):
+            raise ConfigError(f"{_opt('lr')} must be a finite number > 0, got {self.lr!r}")
+        for name in ("weight_decay", "grad_clip"):
+            value = getattr(self, name)
+            if not _real(value) or not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f"{_opt(name)} must be a finite number >= 0, got {value!r}")
+        if not _real(self.warmup_frac) or not 0.0 <= self.warmup_frac < 1.0:
+            raise ConfigError(f"{_opt('warmup_frac')} must be in [0, 1), got {self.warmup_frac!r}")
+        if not _real(self.router_warmup) or not 0.0 <= self.router_warmup <= 1.0:
+            raise ConfigError(f"{_opt('router_warmup')} must be in [0, 1], got {self.router_warmup!r}")
         if self.batch_size % self.clip_length:
-            raise ConfigError(f"batch_size {self.batch_size} is not a multiple of clip_length {self.clip_length}")
+            raise ConfigError(f"{_opt('batch_size')} {self.batch_size} is not a multiple of "
+                              f"{_opt('clip_length')} {self.clip_length}")
+        parse_device(self.device)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _opt(name: str) -> str:
+    """A TrainConfig field with its command-line option, for error messages."""
+    return f"{name} (--{name.replace('_', '-')})"
+
+
+def _real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _require_int(name: str, value, low: int | None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or (low is not None and value < low):
+        bound = "an integer" if low is None else f"an integer >= {low}"
+        raise ConfigError(f"{_opt(name)} must be {bound}, got {value!r}")
+
+
+_DEVICE_TYPES = ("cpu", "cuda", "mps")
+
+
+def parse_device(device) -> torch.device:
+    """``device`` as a ``torch.device`` of a type training supports (syntax only), else ConfigError."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"device (--device) {device!r} is not a torch device, e.g. cpu, cuda or cuda:1") from None
+    if dev.type not in _DEVICE_TYPES:
+        raise ConfigError(f"device (--device) {device!r}: training runs on {', '.join(_DEVICE_TYPES)}, not {dev.type}")
+    return dev
+
+
+def check_device(device) -> torch.device:
+    """``parse_device`` plus: the device is present in this process (CUDA built and visible, index in range)."""
+    dev = parse_device(device)
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device (--device) {device!r} requested but CUDA is not available "
+                              f"(torch {torch.__version__}{'' if torch.version.cuda else ', built without CUDA'})")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"device (--device) {device!r}: only {torch.cuda.device_count()} CUDA device(s) are visible")
+    elif dev.type == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if mps is None or not mps.is_available():
+            raise ConfigError(f"device (--device) {device!r} requested but MPS is not available")
+    return dev
 
 
 @dataclass
@@ -145,11 +207,11 @@ def setup_distributed(device: str) -> tuple[DistInfo, torch.device]:
     """Join the process group when launched by torchrun (WORLD_SIZE > 1); pick the device."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     info = DistInfo(int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0")))
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r} requested but CUDA is not available")
+    dev = check_device(device)
     if info.enabled:
         if dev.type == "cuda":
+            if info.local_rank >= torch.cuda.device_count():
+                raise ConfigError(f"LOCAL_RANK {info.local_rank}: only {torch.cuda.device_count()} CUDA device(s) are visible")
             dev = torch.device("cuda", info.local_rank)
             torch.cuda.set_device(dev)
         if not dist.is_initialized():
@@ -294,19 +356,53 @@ def _default_collate():
 # Logging
 
 
+def read_log(path: Path, resume_step: int) -> list[str]:
+    """The lines of an earlier run's ``log.jsonl`` up to its checkpoint at ``resume_step``.
+
+    A resumed run drops the entries written after its checkpoint (they will be redone). A
+    torn last line (a write cut short by a crash or a kill) is dropped with a warning; a
+    line that is not a JSON object with an integer ``step`` anywhere else is a DataError,
+    raised before anything is written.
+    """
+    if not path.exists():
+        return []
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise DataError(f"training log {path} cannot be read: {err}") from None
+    lines = [(n, ln) for n, ln in enumerate(raw.split(b"\n"), 1) if ln.strip()]
+    keep = []
+    for k, (n, ln) in enumerate(lines):
+        try:
+            text = ln.decode("utf-8")
+            entry = json.loads(text)
+            step = entry.get("step", 0) if isinstance(entry, dict) else None
+            if isinstance(step, bool) or not isinstance(step, int):
+                raise ValueError("not a JSON object with an integer 'step'")
+        except ValueError as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            if k == len(lines) - 1:
+                torn = ln[:40].decode("utf-8", "replace")
+                print(f"warning: {path}: dropped its torn last line {n} ({torn!r}), a write cut short by a crash; "
+                      "the steps after the checkpoint are redone", file=sys.stderr)
+                break
+            raise DataError(f"training log {path} is corrupt at line {n} of {len(lines)} ({err}); move it away "
+                            "(the resumed run then starts a fresh log) or repair the line") from None
+        if step <= resume_step:
+            keep.append(text)
+    return keep
+
+
 class _Log:
-    def __init__(self, out: Path, enabled: bool, tensorboard: bool, resume_step: int | None):
+    def __init__(self, out: Path, enabled: bool, tensorboard: bool, keep: list[str] | None):
+        """``keep``: the lines of an earlier log a resumed run keeps (``read_log``); None starts a fresh log."""
         self.path = out / "log.jsonl"
         self.enabled = enabled
         self.writer = None
         if not enabled:
             return
-        if self.path.exists():
-            # A fresh run starts a fresh log; a resumed one drops the entries written after
-            # its checkpoint (they will be redone).
-            keep = [] if resume_step is None else [
-                ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= resume_step]
-            self.path.write_text("".join(k + "\n" for k in keep))
+        if self.path.exists() or keep:
+            # Atomic: a crash here leaves the old log or the new one, never half of it.
+            atomic_write_text(self.path, "".join(k + "\n" for k in keep or ()))
         if tensorboard:
             try:
                 from torch.utils.tensorboard import SummaryWriter
@@ -356,7 +452,7 @@ def train(
     """
     collate_fn = collate_fn or _default_collate()
     info, device = setup_distributed(cfg.device)
-    if cfg.threads:
+    if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)
     if cfg.batch_size % info.world_size:
         raise ConfigError(f"batch_size {cfg.batch_size} is not divisible by the {info.world_size} ranks")
@@ -366,9 +462,8 @@ def train(
     if cfg.clip_length > 1:
         dataset, collate_fn = _clips(dataset, cfg)
     out = Path(cfg.out)
-    if info.is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / "train_config.json", cfg.to_dict(), indent=2)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out (--out) {out} is a file, not a folder")
 
     model.to(device)
     model.train()
@@ -391,7 +486,13 @@ def train(
         )
 
     batches = _EpochBatches(dataset, per_rank // cfg.clip_length, info, cfg)
-    log = _Log(out, info.is_main, cfg.tensorboard, step if resume is not None else None)
+    # Everything is checked (options, data, checkpoint, the old log): only now is anything written,
+    # so a run that fails before it starts leaves nothing behind that would block a rerun.
+    keep = read_log(out / "log.jsonl", step) if info.is_main and resume is not None else None
+    if info.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "train_config.json", cfg.to_dict(), indent=2)
+    log = _Log(out, info.is_main, cfg.tensorboard, keep)
     stop_at = cfg.steps if cfg.stop_after is None else min(cfg.steps, cfg.stop_after)
 
     # SIGTERM (torchrun, a scheduler, `kill`) ends the run at a step boundary with a
@@ -542,7 +643,9 @@ def _resume(path, model, optimizer, scheduler, scaler, cfg: TrainConfig, info: D
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     d = TrainConfig()
-    p.add_argument("--config", default="configs/ehope_tiny.yaml", help="model config YAML (default: %(default)s)")
+    p.add_argument("--config", default=None,
+                   help="model config YAML; a path is taken relative to the current folder "
+                        "(default: configs/ehope_tiny.yaml of the ehope checkout, wherever ehope is run from)")
     p.add_argument("--dataroot", required=True, help="nuScenes-schema dataroot, e.g. from 'ehope simulate'")
     p.add_argument("--version", default="v1.0-ehope", help="dataset version folder (default: %(default)s)")
     p.add_argument("--split", default="synth_train", help="split to train on (default: %(default)s)")
@@ -568,12 +671,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every, help="steps between resumable checkpoints (default: %(default)s)")
     p.add_argument("--stop-after", type=int, default=None, help="stop resumably after this many steps (the schedule still spans --steps)")
     p.add_argument("--resume", default=None, help="resume from a checkpoint (out/last.safetensors); 'auto' = OUT/last if present")
-    p.add_argument("--max-frames", type=int, default=None, help="use only the first N frames of the split (smoke runs)")
+    p.add_argument("--max-frames", type=int, default=None, help="use only the first N >= 1 frames of the split (smoke runs)")
     p.add_argument("--sweeps", type=int, default=1, help="LiDAR sweeps stacked per frame (time-lag column; default: %(default)s)")
     p.add_argument("--augment", action="store_true", help="global augmentation: random left/right flip and yaw rotation within ±22.5°")
     p.add_argument("--no-memory", action="store_true", help="build the model without the Titans episodic memory (ablation e)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--force", action="store_true", help="train into a non-empty --out folder (overwrites its checkpoints)")
+    p.add_argument("--force", action="store_true",
+                   help="train into a non-empty --out folder, or resume into one that is not the checkpoint's own run "
+                        "(overwrites its checkpoints, log and train_config.json)")
 
 
 def build_model(config_path: str | Path, memory: bool = True):
@@ -634,6 +739,8 @@ def build_dataset(dataroot, version: str, split: str, sweeps: int = 1, max_frame
     if len(frames) == 0:
         raise ConfigError(f"split {split!r} of {dataroot} has no frames")
     if max_frames is not None:
+        if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+            raise ConfigError(f"max_frames (--max-frames) must be an integer >= 1, got {max_frames!r}")
         frames = _Prefix(frames, max_frames)
     aug = AugmentConfig(flip_y=True, rotation=math.pi / 8) if augment else None
     return FrameDataset(frames, augment=aug, seed=seed)
@@ -659,13 +766,71 @@ class _Prefix:
         return self.seq.ref(i)
 
 
+_LEFTOVERS = ("train_config.json", "log.jsonl", "tensorboard")
+
+
+def _ehope_train_config(path: Path) -> dict | None:
+    """``train_config.json`` as written by ``train`` (a dict with TrainConfig's fields), else None."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or not {"out", "steps", "batch_size", "lr", "seed"} <= set(data):
+        return None
+    return data
+
+
+def _leftovers_only(out: Path) -> bool:
+    """``out`` holds only what a run writes before its first checkpoint (it failed or was killed early)."""
+    if _ehope_train_config(out / "train_config.json") is None:
+        return False
+    return all(p.name in _LEFTOVERS or (p.name.startswith(".") and p.name.endswith(".tmp")) for p in out.iterdir())
+
+
+def _check_resume_out(out: Path, resume: Path) -> None:
+    """Resuming into a non-empty ``out`` (without --force): it must be this run's own folder.
+
+    That is: its ``train_config.json`` was written by ``ehope train`` for a run with the
+    checkpoint's options, or the folder holds nothing but the checkpoint itself. Nothing
+    is written before this passes.
+    """
+    if not out.exists() or not any(out.iterdir()):
+        return
+    own = {p.resolve() for p in checkpoint_paths(resume)}
+    tc = out / "train_config.json"
+    if not tc.exists():
+        if all(p.resolve() in own for p in out.iterdir()):
+            return
+        raise OutputExistsError(
+            f"--out {out} is not empty and has no train_config.json of the run of --resume {resume}; refusing to "
+            "resume into it (its files would be overwritten): pass an empty --out, or --force")
+    saved = _ehope_train_config(tc)
+    if saved is None:
+        raise OutputExistsError(
+            f"{tc} was not written by 'ehope train'; refusing to resume into --out {out} (it would be overwritten): "
+            "pass an empty --out, or --force")
+    try:
+        ckpt = read_meta(resume).extra.get("train_config")
+    except CheckpointError:
+        ckpt = None
+    if not isinstance(ckpt, dict):
+        ckpt = load_training_state(resume).train_config or {}
+    diff = [f"{k}: {tc.name} has {saved[k]!r}, the checkpoint {ckpt[k]!r}"
+            for k in TrainConfig.resume_keys if k in saved and k in ckpt and saved[k] != ckpt[k]]
+    if diff:
+        raise OutputExistsError(
+            f"--out {out} holds another training run than --resume {resume} ({'; '.join(diff)}); refusing to "
+            "overwrite it: pass an empty --out, or --force")
+
+
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    resume = args.resume
-    if resume == "auto":
-        resume = out / "last.safetensors" if checkpoint_paths(out / "last")[2].exists() else None
-    if resume is None and int(os.environ.get("RANK", "0")) == 0:
-        check_writable(out, force=args.force)
+    main = int(os.environ.get("RANK", "0")) == 0
+    # Every option is checked before anything is read or written.
+    for name in ("max_frames", "sweeps"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ConfigError(f"--{name.replace('_', '-')} must be an integer >= 1, got {value}")
     cfg = TrainConfig(
         out=str(out), steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         schedule=args.schedule, warmup_frac=args.warmup_frac, grad_clip=args.grad_clip, seed=args.seed,
@@ -674,8 +839,37 @@ def run(args: argparse.Namespace) -> int:
         log_every=args.log_every, checkpoint_every=args.checkpoint_every, stop_after=args.stop_after,
         progress=not args.no_progress,
     )
+    check_device(cfg.device)
+    config_path = Path(args.config) if args.config is not None else DEFAULT_CONFIG
+    if not config_path.is_file():
+        hint = "" if args.config is not None else " (the default, from the ehope checkout); pass --config PATH"
+        raise ConfigError(f"--config {config_path} not found{hint}")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file, not a folder")
+
+    auto = args.resume == "auto"
+    resume = args.resume
+    if auto:
+        resume = out / "last.safetensors" if checkpoint_paths(out / "last")[2].exists() else None
+    elif resume is not None:
+        resume = Path(resume)
+        if not checkpoint_paths(resume)[2].is_file():
+            raise CheckpointError(f"--resume {resume}: training state {checkpoint_paths(resume)[2]} not found "
+                                  "(a resumable checkpoint is OUT/last.safetensors)")
+    if main and not args.force:
+        if resume is not None:
+            _check_resume_out(out, resume)
+        elif out.is_dir() and any(out.iterdir()) and _leftovers_only(out):
+            if not auto:
+                raise OutputExistsError(
+                    f"{out} holds the train_config.json and log of a run that stopped before its first checkpoint; "
+                    "pass --resume auto to start it again, or --force")
+            print(f"{out}: no checkpoint yet (the earlier run stopped before its first one); starting it again",
+                  file=sys.stderr)
+        else:
+            check_writable(out)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
-    model, model_config, memory_config = build_model(args.config, memory=not args.no_memory)
+    model, model_config, memory_config = build_model(config_path, memory=not args.no_memory)
     init_info = None
     if args.init and resume is None:
         exclude = tuple(p.strip() for p in args.init_exclude.split(",") if p.strip())
@@ -685,7 +879,7 @@ def run(args: argparse.Namespace) -> int:
                   f"({', '.join(sorted({k.split('.')[0] for k in init_info['fresh']})) or 'none'})")
     dataset = build_dataset(args.dataroot, args.version, args.split, args.sweeps, args.max_frames, args.augment, args.seed)
     data_info = {"dataroot": str(args.dataroot), "version": args.version, "split": args.split, "sweeps": args.sweeps,
-                 "frames": len(dataset), "augment": bool(args.augment), "config_path": str(args.config),
+                 "frames": len(dataset), "augment": bool(args.augment), "config_path": str(config_path),
                  "init": init_info and {k: v for k, v in init_info.items() if k != "fresh"}}
     result = train(model, dataset, cfg, model_config=model_config, resume=resume, data_info=data_info,
                    extra={"memory": memory_config, "command": " ".join(sys.argv)})

@@ -282,6 +282,7 @@ def run(args: argparse.Namespace) -> int:
     spaces = tuple(s.strip() for s in args.spaces.split(",") if s.strip())
     if not spaces or not set(spaces) <= set(SPACES):
         raise ConfigError(f"--spaces: choose from {','.join(SPACES)}, got {args.spaces!r}")
+    cal = load_calibration(args.calibration) if args.calibration else None  # before the long part
     rows = measure_frames(frames, families, progress=not args.no_progress, seed=args.seed, spaces=spaces,
                           stem_fn=stem_embedder(args.stem_config, args.stem_checkpoint)
                           if (args.stem_config or args.stem_checkpoint) else None)
@@ -292,7 +293,6 @@ def run(args: argparse.Namespace) -> int:
     table = separation_table(rows)
     norm = args.density_norm or LIDConfig().density_norm
     thresholds = {}
-    cal = load_calibration(args.calibration) if args.calibration else None
     for space in spaces:
         if cal is not None and cal.lid.feature_space == space and cal.lid.density_norm == norm:
             thresholds[space] = (cal.tau1, cal.tau2)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ehope.errors import DataError
+from ehope.errors import ConfigError, DataError
 from ehope.structures import CLASS_INDEX, DETECTION_CLASSES, Boxes
 from ehope import argtypes
 
@@ -232,6 +232,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ehope.data import NuScenesFrames
+    from ehope.data.side_table import load_side_table
     from ehope.eval.occlusion import occlusion_metrics
     from ehope.io import atomic_write_json, check_writable
 
@@ -239,7 +240,12 @@ def run(args: argparse.Namespace) -> int:
     kinds = ["hope", "greedy", "kalman"] if args.tracker == "all" else [args.tracker]
     for name in [f"tracks_{k}.json" for k in kinds] + ["track_metrics.json"]:
         check_writable(out / name, args.force, kind="file")
+    if args.scenes is not None and not args.scenes:
+        raise ConfigError("--scenes needs at least one scene name (leave it out to track the whole split)")
     frames = NuScenesFrames(args.dataroot, version=args.version, split=args.split, with_annotations=True)
+    # Occ-Track needs the simulator's side table: read it now, so a broken one fails before
+    # any track file is written.
+    load_side_table(args.dataroot)
     scenes = args.scenes
     if scenes:
         unknown = sorted(set(scenes) - set(frames.scene_names()))

@@ -237,6 +237,8 @@ def lid_config_from_args(args: argparse.Namespace, feature_space: str | None = N
 
 def run(args: argparse.Namespace) -> int:
     shares = parse_shares(args.target_shares)
+    if Path(args.out).suffix.lower() not in (".yaml", ".yml", ".json"):
+        raise ConfigError(f"--out {args.out} must end in .yaml, .yml or .json (the calibration's format)")
     check_writable(args.out, args.force, kind="file")  # fail before the long part, not after
     config = lid_config_from_args(args)
     if args.sweeps is None:

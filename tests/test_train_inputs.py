@@ -1,0 +1,187 @@
+"""``ehope train`` input handling: bad options, resume into the right folder, torn logs, leftovers.
+
+Every case goes through ``ehope.cli.main`` (exit code 2 and one clear line, never a
+traceback) on a tiny long-tail dataroot (2 scenes x 6 frames, 8-beam LiDAR) generated once
+for the module; one short resumable run of the real model is shared by the resume tests,
+which work on copies of it.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from ehope.cli import main
+from ehope.sim import LidarConfig, generate_dataset
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = REPO / "configs" / "ehope_tiny.yaml"
+
+
+@pytest.fixture(autouse=True)
+def _keep_threads():
+    # --threads 1 below sets torch's process-wide thread count: give the next tests theirs back.
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def dataroot(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_inputs_data")
+    return generate_dataset(out, "longtail", scenes=2, frames=6, seed=0, force=True,
+                            lidar=LidarConfig(beams=8, azimuth_steps=200), progress=False)
+
+
+def _args(dataroot, out, *extra, config=True):
+    base = ["train", "--dataroot", str(dataroot), "--split", "longtail", "--max-frames", "4", "--batch-size", "2",
+            "--steps", "3", "--log-every", "1", "--checkpoint-every", "1", "--threads", "1", "--no-progress",
+            "--out", str(out)]
+    if config:
+        base += ["--config", str(CONFIG)]
+    return base + list(extra)
+
+
+@pytest.fixture(scope="module")
+def stopped_run(dataroot, tmp_path_factory):
+    """A run of 3 steps stopped resumably after 2 (last.* at step 2, log lines 1-2)."""
+    out = tmp_path_factory.mktemp("train_inputs_run") / "run"
+    assert main(_args(dataroot, out, "--stop-after", "2")) == 0
+    return out
+
+
+def _copy(run: Path, dst: Path) -> Path:
+    shutil.copytree(run, dst)
+    return dst
+
+
+def _log_steps(out: Path) -> list[int]:
+    return [json.loads(ln)["step"] for ln in (out / "log.jsonl").read_text().splitlines()]
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("option, value, names", [
+    ("--log-every", "0", "--log-every"),
+    ("--checkpoint-every", "0", "--checkpoint-every"),
+    ("--max-frames", "-1", "--max-frames"),
+    ("--max-frames", "0", "--max-frames"),
+    ("--lr", "nan", "--lr"),
+    ("--lr", "inf", "--lr"),
+    ("--lr", "-0.1", "--lr"),
+    ("--threads", "-1", "--threads"),
+    ("--threads", "0", "--threads"),
+    ("--device", "foo", "--device"),
+    ("--device", "meta", "--device"),
+    ("--device", "cuda:99", "--device"),
+    ("--weight-decay", "nan", "--weight-decay"),
+    ("--grad-clip", "-1", "--grad-clip"),
+    ("--router-warmup", "nan", "--router-warmup"),
+    ("--stop-after", "0", "--stop-after"),
+    ("--num-workers", "-1", "--num-workers"),
+])
+def test_bad_option_is_one_clear_error_and_writes_nothing(dataroot, tmp_path, capsys, option, value, names):
+    out = tmp_path / "out"
+    assert main(_args(dataroot, out, option, value)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ehope train: error:") and names in err and len(err.splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a CPU-only torch")
+def test_cuda_on_cpu_only_torch_is_a_clear_error(dataroot, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(_args(dataroot, out, "--device", "cuda")) == 2
+    assert "--device" in capsys.readouterr().err and not out.exists()
+
+
+def test_run_that_fails_before_starting_leaves_nothing(dataroot, tmp_path, capsys):
+    # Valid options, but 4 frames hold no global batch of 6: found only once data and model are built.
+    out = tmp_path / "out"
+    assert main(_args(dataroot, out, "--batch-size", "6")) == 2
+    assert "fewer than one global batch" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_resume_into_a_user_folder_is_refused_and_its_files_survive(stopped_run, tmp_path, dataroot, capsys):
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "train_config.json").write_text('{"my": "own notes"}\n')
+    (user / "log.jsonl").write_text("not a log\nat all\n")
+    before = _snapshot(user)
+    assert main(_args(dataroot, user, "--resume", str(stopped_run / "last.safetensors"))) == 2
+    err = capsys.readouterr().err
+    assert "train_config.json" in err and "--force" in err
+    assert _snapshot(user) == before
+
+
+def test_resume_into_another_runs_folder_is_refused(stopped_run, tmp_path, dataroot, capsys):
+    other = _copy(stopped_run, tmp_path / "other")
+    cfg = json.loads((other / "train_config.json").read_text())
+    (other / "train_config.json").write_text(json.dumps({**cfg, "steps": 99, "seed": 5}))
+    before = _snapshot(other)
+    assert main(_args(dataroot, other, "--resume", str(stopped_run / "last.safetensors"))) == 2
+    err = capsys.readouterr().err
+    assert "another training run" in err and "steps" in err
+    assert _snapshot(other) == before
+
+
+def test_resume_auto_after_a_crash_drops_the_torn_last_log_line(stopped_run, tmp_path, dataroot, capsys):
+    out = _copy(stopped_run, tmp_path / "run")
+    with open(out / "log.jsonl", "a") as fh:
+        fh.write('{"step": 3, "lo')  # the crash cut this write short
+    assert main(_args(dataroot, out, "--resume", "auto")) == 0
+    err = capsys.readouterr().err
+    assert "torn last line" in err
+    assert _log_steps(out) == [1, 2, 3]
+    assert (out / "final.safetensors").is_file()
+
+
+def test_resume_with_a_log_corrupted_before_its_end_is_a_clear_error(stopped_run, tmp_path, dataroot, capsys):
+    out = _copy(stopped_run, tmp_path / "run")
+    lines = (out / "log.jsonl").read_text().splitlines()
+    (out / "log.jsonl").write_text("{oops\n" + "\n".join(lines[1:]) + "\n")
+    before = _snapshot(out)
+    assert main(_args(dataroot, out, "--resume", str(out / "last.safetensors"))) == 2
+    err = capsys.readouterr().err
+    assert "log.jsonl is corrupt at line 1" in err and len(err.strip().splitlines()) == 1
+    assert _snapshot(out) == before  # train_config.json and the log untouched
+
+
+def test_resume_auto_restarts_a_run_that_died_before_its_first_checkpoint(stopped_run, tmp_path, dataroot, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    shutil.copy(stopped_run / "train_config.json", out)
+    (out / "log.jsonl").write_text("")
+    # A plain rerun says what to do; --resume auto starts it again.
+    assert main(_args(dataroot, out, "--steps", "1")) == 2
+    assert "--resume auto" in capsys.readouterr().err
+    assert main(_args(dataroot, out, "--steps", "1", "--resume", "auto")) == 0
+    assert (out / "final.safetensors").is_file() and _log_steps(out) == [1]
+
+
+def test_out_that_is_a_file_is_refused_even_with_force(dataroot, tmp_path, capsys):
+    out = tmp_path / "a_file"
+    out.write_text("keep me")
+    assert main(_args(dataroot, out, "--force")) == 2
+    assert "--out" in capsys.readouterr().err and out.read_text() == "keep me"
+
+
+def test_default_config_does_not_depend_on_the_current_folder(dataroot, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    # No --config: the checkout's configs/ehope_tiny.yaml is found from anywhere (the run then
+    # stops at the deliberate data error, after the model was built from the config).
+    assert main(_args(dataroot, tmp_path / "out", "--batch-size", "6", config=False)) == 2
+    err = capsys.readouterr().err
+    assert "fewer than one global batch" in err, err
+    # An explicit relative --config is relative to the current folder.
+    shutil.copy(CONFIG, tmp_path / "mine.yaml")
+    assert main(_args(dataroot, tmp_path / "out", "--batch-size", "6", "--config", "mine.yaml", config=False)) == 2
+    assert "fewer than one global batch" in capsys.readouterr().err
+    assert main(_args(dataroot, tmp_path / "out", "--config", "missing.yaml", config=False)) == 2
+    assert "--config missing.yaml not found" in capsys.readouterr().err
