@@ -158,3 +158,18 @@ def test_eval_refuses_a_broken_side_table(tiny_longtail, tmp_path, capsys):
     assert main(["eval", "--checkpoint", str(SHIPPED_WEIGHTS), "--dataroot", str(root), "--out",
                  str(tmp_path / "ev"), "--max-frames", "1", "--no-amota", "--no-progress"]) == 2
     one_line_error(capsys, "side table")
+
+
+def test_cheap_checks_come_before_the_long_part(tiny_longtail, tmp_path, capsys):
+    assert main(["track", str(tiny_longtail), "--scenes", "--out", str(tmp_path / "t")]) == 2
+    one_line_error(capsys, "--scenes needs at least one scene")
+    assert main(["calibrate", str(tiny_longtail), "--out", str(tmp_path / "cal.txt")]) == 2
+    one_line_error(capsys, "must end in .yaml")
+    assert main(["memory-case", "--out", str(tmp_path / "case.txt")]) == 2
+    one_line_error(capsys, "must end in .png")
+    root = tmp_path / "root"
+    shutil.copytree(tiny_longtail, root)
+    (root / "side_table.json").write_text('{"x":')
+    assert main(["track", str(root), "--out", str(tmp_path / "t2")]) == 2
+    one_line_error(capsys, "side table")
+    assert not (tmp_path / "t2").exists()  # no track file left behind
