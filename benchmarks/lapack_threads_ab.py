@@ -6,13 +6,13 @@ ratio and the largest output difference.
 """
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
 import torch
 
 import ehope.model.layers.grassmann as grassmann
+from benchmarks.ab_options import parse_ab_args
 from ehope.bench.machine import cpu_description
 from ehope.bench.scaling import _inputs
 from ehope.model.ghn import GHNConfig, GrassmannHypergraphNet
@@ -21,12 +21,7 @@ CASES = ((128, "cholesky"), (384, "cholesky"), (1024, "cholesky"), (1024, "auto"
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default: %(default)s)")
-    p.add_argument("--repeats", type=int, default=9, help="timed pairs per case, 4 at L = 16384 (default: %(default)s)")
-    args = p.parse_args(argv)
-    if args.threads < 1 or args.repeats < 1:
-        p.error("--threads and --repeats must be >= 1")
+    args = parse_ab_args(__doc__, argv, largest_repeats=4)
     torch.set_num_threads(args.threads)
     print(f"{cpu_description()}, torch {torch.__version__}, {args.threads} thread(s)")
     for agents, retraction in CASES:

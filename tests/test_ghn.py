@@ -704,3 +704,49 @@ def test_one_mkl_thread_is_scoped_and_changes_no_number(monkeypatch):
             assert set_local(2) == 2
     finally:
         torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("mode", ["no_grad", "inference_mode"])
+def test_first_orthonormalisation_on_tile_threads_changes_no_number(monkeypatch, mode):
+    """A large no-grad CPU forward with ≥ 2 threads cuts the embedding, first
+    orthonormalisation and r(U⁰) into per-thread ranges of tiles: same outputs and FLOP tally
+    bit for bit, the thread count restored, and nothing of the sort with autograd on."""
+    import ehope.model.ghn as ghn_module
+
+    net = small_ghn()
+    g = torch.Generator().manual_seed(5)
+    features, positions = torch.randn(1, 700, DIM, generator=g), torch.rand(1, 700, 2, generator=g) * 60.0
+    mask = torch.ones(1, 700, dtype=torch.bool)
+    context = torch.no_grad if mode == "no_grad" else torch.inference_mode
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        monkeypatch.setattr(ghn_module, "TILE_THREADS_MIN_ROWS", 10**9)
+        with context():
+            ref = [net(features, positions, mask, r).clone() for r in range(3)]
+        ref_flops = net.last_stats.flops
+        calls = []
+        real_run = ghn_module.TileThreads.run
+        monkeypatch.setattr(ghn_module.TileThreads, "run", lambda self, fn, ranges: (calls.append(ranges), real_run(self, fn, ranges)))
+        monkeypatch.setattr(ghn_module, "TILE_THREADS_MIN_ROWS", 300)
+        with context():
+            out = [net(features, positions, mask, r) for r in range(3)]
+        assert all(torch.equal(a, b) for a, b in zip(ref, out))
+        assert net.last_stats.flops == ref_flops
+        assert calls and all(len(ranges) == 2 for ranges in calls)  # it did run on two threads
+        assert torch.get_num_threads() == 2
+        calls.clear()
+        net(features, positions, mask, 2)  # autograd on: one range, on this thread
+        assert all(len(ranges) == 1 for ranges in calls)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def test_tile_ranges_cover_the_rows_in_whole_tiles():
+    from ehope.model.ghn import TileThreads
+
+    for rows, parts in ((1000, 2), (256, 2), (1, 3), (4096, 3), (700, 4)):
+        ranges = TileThreads.ranges(rows, parts, 256)
+        assert ranges[0][0] == 0 and ranges[-1][1] == rows and len(ranges) <= parts
+        assert all(hi == lo2 for (_, hi), (lo2, _) in zip(ranges[:-1], ranges[1:]))
+        assert all(lo % 256 == 0 for lo, _ in ranges)

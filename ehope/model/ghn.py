@@ -216,6 +216,83 @@ def _none_ws(name, shape, like):
     return None
 
 
+# The first orthonormalisation runs its tiles on several Python threads (each torch op on one
+# intra-op thread) when a no-grad CPU forward has at least this many (non-isolated) agents and
+# torch has ≥ 2 threads. Why: its batched LAPACK Cholesky and triangular solve run one 32 × 32
+# matrix at a time on one thread, so with intra-op threading the second core idles through
+# them; splitting the tiles between the cores keeps both busy (the outputs are bit-identical:
+# every tile is computed by the same ops on the same rows). Measured on the AMD EPYC, deep
+# route, 2 threads, L = 16384: 500 → 368 ms for embedding + orthonormalisation + r(U⁽⁰⁾)
+# (1 thread: 717 ms); whole forward 0.95× at L = 16384, 0.98× at 4096, but 1.05× at 2048 and
+# no gain at 1024 (benchmarks/tile_threads_ab.py), hence the threshold. The rounds' tiles on
+# threads were tried too and not kept: 1.07× slower at 4096, no gain at 16384.
+TILE_THREADS_MIN_ROWS = 3072
+
+
+class TileThreads:
+    """Runs independent row ranges of a no-grad CPU computation on torch's thread count of
+    Python threads, each torch op single-threaded, and restores the thread count after.
+
+    ``workers(rows, device)`` says how many ranges to cut (1: run inline). ``run(fn, ranges)``
+    calls ``fn(lo, hi, worker)`` for each range, range 0 on the calling thread; ``worker``
+    picks per-thread scratch (``scratch``) and tallies. torch.set_num_threads is process-wide,
+    so torch work on other threads of the process runs single-threaded for that long.
+    Grad and inference mode are thread-local in torch and are carried into the workers."""
+
+    def __init__(self):
+        self._pool = None
+
+    @staticmethod
+    def workers(rows: int, device: torch.device, minimum: int | None = None) -> int:
+        minimum = TILE_THREADS_MIN_ROWS if minimum is None else minimum
+        if torch.is_grad_enabled() or device.type != "cpu" or rows < minimum:
+            return 1
+        return max(1, min(torch.get_num_threads(), rows // 256))
+
+    def run(self, fn, ranges: list[tuple[int, int]]) -> None:
+        if len(ranges) == 1:
+            fn(*ranges[0], 0)
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._pool is None or self._pool._max_workers < len(ranges) - 1:
+            if self._pool is not None:
+                self._pool.shutdown()
+            self._pool = ThreadPoolExecutor(len(ranges) - 1, thread_name_prefix="ehope-ghn-tiles")
+        inference = torch.is_inference_mode_enabled()
+
+        def call(lo, hi, worker):
+            with torch.inference_mode(inference), torch.no_grad():
+                fn(lo, hi, worker)
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            futures = [self._pool.submit(call, lo, hi, w) for w, (lo, hi) in enumerate(ranges[1:], 1)]
+            call(*ranges[0], 0)
+            for future in futures:
+                future.result()
+        finally:
+            torch.set_num_threads(threads)
+
+    @staticmethod
+    def ranges(rows: int, parts: int, tile: int) -> list[tuple[int, int]]:
+        """``parts`` contiguous ranges of whole tiles covering [0, rows)."""
+        tiles = -(-rows // tile)
+        cuts = [min(rows, (tiles * i // parts) * tile) for i in range(parts + 1)]
+        return [(lo, hi) for lo, hi in zip(cuts[:-1], cuts[1:]) if hi > lo]
+
+    @staticmethod
+    def scratch(ws, worker: int):
+        """``ws`` with names of its own for worker > 0 (workers must not share scratch)."""
+        if worker == 0:
+            return ws
+        return lambda name, shape, like: ws(f"{name}@{worker}", shape, like)
+
+    def __getstate__(self):  # a module holding one stays picklable / deep-copyable
+        return {"_pool": None}
+
+
 class GrassmannRound(nn.Module):
     """One round of Eq. 2–3 with its own A_t (shared by every route that runs round t).
 
@@ -432,18 +509,20 @@ class GrassmannHypergraphNet(nn.Module):
         self.readout = nn.ModuleList(nn.Linear(c.probes, c.dim, bias=False) for _ in c.routes)
         self.last_stats: InteractionStats | None = None
         self.workspace = Workspace()  # inference scratch (not state: never saved or moved)
+        self.tile_threads = TileThreads()  # large no-grad CPU forwards: tiles on several threads
 
-    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int], tile: int = 512) -> torch.Tensor:
+    def _probe_energy(self, ut: torch.Tensor, tally: dict[str, int], tile: int = 512, ws=None) -> torch.Tensor:
         """r_p = ‖U_iᵀq_p‖²: how much of probe p lies in the agent's subspace. One GEMM per
         tile on the 2-D (tile·k, n) view; the (tile, k, P) projections stay in cache instead
         of an (N, k, P) tensor."""
+        ws = self.workspace.get if ws is None else ws
         p, n = self.probes.shape
         rows, k = ut.shape[0], ut.shape[1]
         _add(tally, "readout", (2 * p * n * k + 2 * p * k) * rows)
         probes_t = self.probes.t()
         out = []
         for chunk in ut.split(tile):
-            proj = torch.mm(chunk.reshape(-1, n), probes_t, out=self.workspace.get("probe", (chunk.shape[0] * k, p), ut))
+            proj = torch.mm(chunk.reshape(-1, n), probes_t, out=ws("probe", (chunk.shape[0] * k, p), ut))
             # square().sum(1), not vector_norm(dim=1): the latter's strided reduction is ~10× slower.
             proj = proj.square() if torch.is_grad_enabled() else proj.square_()
             out.append(proj.reshape(-1, k, p).sum(dim=1))
@@ -544,18 +623,30 @@ class GrassmannHypergraphNet(nn.Module):
             _add(tally, "qr_init", init_flops(c.n, k, c.retraction) * rows)
             return ut, self._probe_energy(ut, tally)
         out = ws("bases", (rows, k, c.n), x)
-        bases, energies = [], []
-        for start in range(0, rows, tile):
-            stop = min(start + tile, rows)
-            z = self.embed(x[start:stop], k, tally, ws)
-            # One Cholesky-QR pass and a Newton–Schulz step; CholeskyQR2 for a tile too far
-            # from orthonormal after the first pass.
-            q, polished = cholesky_qr_polished_rows(z, ws=ws, out=None if out is None else out[start:stop],
-                                                    overwrite_input=out is not None)
-            second = polish_flops(c.n, k) if polished else cholesky_qr_flops(c.n, k)
-            _add(tally, "qr_init", (cholesky_qr_flops(c.n, k) + second) * (stop - start))
-            energies.append(self._probe_energy(q, tally))
-            bases.append(q)
+        workers = 1 if out is None else self.tile_threads.workers(rows, x.device)
+        ranges = self.tile_threads.ranges(rows, workers, tile)
+        tallies = [{} for _ in ranges]
+        bases, energies = [[] for _ in ranges], [[] for _ in ranges]
+
+        def tiles(lo: int, hi: int, worker: int) -> None:
+            wws, wtally = TileThreads.scratch(ws, worker), tallies[worker]
+            for start in range(lo, hi, tile):
+                stop = min(start + tile, hi)
+                z = self.embed(x[start:stop], k, wtally, wws)
+                # One Cholesky-QR pass and a Newton–Schulz step; CholeskyQR2 for a tile too far
+                # from orthonormal after the first pass.
+                q, polished = cholesky_qr_polished_rows(z, ws=wws, out=None if out is None else out[start:stop],
+                                                        overwrite_input=out is not None)
+                second = polish_flops(c.n, k) if polished else cholesky_qr_flops(c.n, k)
+                _add(wtally, "qr_init", (cholesky_qr_flops(c.n, k) + second) * (stop - start))
+                energies[worker].append(self._probe_energy(q, wtally, ws=wws))
+                bases[worker].append(q)
+
+        self.tile_threads.run(tiles, ranges)
+        for part in tallies:
+            for key, value in part.items():
+                _add(tally, key, value)
+        bases, energies = [b for part in bases for b in part], [e for part in energies for e in part]
         ut = out if out is not None else torch.cat(bases)
         return ut, torch.cat(energies) if len(energies) > 1 else energies[0]
 
