@@ -68,6 +68,10 @@ class FolderFrames:
             raise ConfigError(f"--hz must be > 0, got {hz}")
         self.files = sorted(p for p in self.folder.iterdir() if p.is_file() and p.name.endswith(FRAME_SUFFIXES))
         if not self.files:
+            versions = sorted(d.name for d in self.folder.glob("v1.0-*") if d.is_dir())
+            if versions:  # a dataroot, asked for a version it does not have
+                raise DataError(f"{self.folder} is a nuScenes dataroot without the requested --version folder; "
+                                f"versions there: {', '.join(versions)}")
             raise DataError(f"{self.folder} holds no .pcd.bin or .npy frames (and is not a nuScenes dataroot)")
         self.hz = hz
         self.scene = self.folder.name or "frames"

@@ -173,3 +173,8 @@ def test_cheap_checks_come_before_the_long_part(tiny_longtail, tmp_path, capsys)
     assert main(["track", str(root), "--out", str(tmp_path / "t2")]) == 2
     one_line_error(capsys, "side table")
     assert not (tmp_path / "t2").exists()  # no track file left behind
+
+
+def test_detect_on_a_dataroot_with_a_wrong_version_names_the_versions(tiny_dataroot, tmp_path, capsys):
+    assert main(["detect", str(tiny_dataroot), "--version", "v9", "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    one_line_error(capsys, "without the requested --version folder", "v1.0-ehope")
