@@ -53,7 +53,7 @@ DEMO_SCENARIOS = (
 )
 GIF_FAMILY = "occlusion"
 from ehope.paths import REPO, SHIPPED_WEIGHTS as DEFAULT_WEIGHTS  # noqa: E402
-SCALING_FIGURE = REPO / "benchmarks" / "results" / "scaling_v6.png"  # the README's headline full sweep
+SCALING_FIGURE = REPO / "benchmarks" / "results" / "scaling_v10.png"  # the README's headline full sweep
 TRACKERS = ("hope", "greedy", "kalman")  # the HOPE tracker and the Occ-Track baselines
 
 

@@ -515,7 +515,9 @@ def plot(rows: list[Row], path: Path, title: str) -> None:
         a.set_ylabel(ylabel)
         a.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
-    ax.set_title(title, fontsize=9)
+    # The run's description spans the figure; each panel keeps a short title of its own.
+    fig.suptitle(title, fontsize=9)
+    ax.set_title("every route vs the Transformer", fontsize=9)
     bx.set_title("compute per agent: GHN flat (O(L)), attention grows with L (O(L²))", fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
