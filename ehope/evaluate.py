@@ -30,6 +30,7 @@ import torch
 
 from ehope.bench.machine import cpu_description
 from ehope.checkpoint import CheckpointMeta, checkpoint_paths, load_weights, read_meta
+from ehope.devices import check_device
 from ehope.errors import CheckpointError, ConfigError, DataError
 from ehope.io import atomic_write_json, check_writable
 from ehope.structures import Boxes
@@ -41,22 +42,6 @@ TRACKERS = ("hope", "greedy", "kalman")
 
 # ---------------------------------------------------------------------------------------
 # Loading a model
-
-
-def check_device(device: str) -> torch.device:
-    """``device`` as a torch.device, or a ConfigError naming it (unknown name, or a GPU that
-    this torch build or machine does not have)."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as err:
-        raise ConfigError(f"--device {device!r} is not a torch device (e.g. cpu, cuda, cuda:0): {err}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"--device {device}: this torch has no usable CUDA GPU (torch.cuda.is_available() is False)")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ConfigError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) visible")
-    if dev.type not in ("cpu", "cuda"):
-        raise ConfigError(f"--device {device}: only cpu and cuda are supported")
-    return dev
 
 
 def load_model(checkpoint: str | Path, config: str | Path | None = None, device: str = "cpu", routing: str | None = None):

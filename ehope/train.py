@@ -56,6 +56,7 @@ from ehope.checkpoint import (
     save_training_state,
     save_weights,
 )
+from ehope import devices
 from ehope.errors import CheckpointError, ConfigError, DataError, EhopeError
 from ehope.io import OutputExistsError, atomic_write_json, atomic_write_text, check_writable
 
@@ -148,29 +149,12 @@ _DEVICE_TYPES = ("cpu", "cuda", "mps")
 
 def parse_device(device) -> torch.device:
     """``device`` as a ``torch.device`` of a type training supports (syntax only), else ConfigError."""
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError, ValueError):
-        raise ConfigError(f"device (--device) {device!r} is not a torch device, e.g. cpu, cuda or cuda:1") from None
-    if dev.type not in _DEVICE_TYPES:
-        raise ConfigError(f"device (--device) {device!r}: training runs on {', '.join(_DEVICE_TYPES)}, not {dev.type}")
-    return dev
+    return devices.parse_device(device, types=_DEVICE_TYPES)
 
 
 def check_device(device) -> torch.device:
     """``parse_device`` plus: the device is present in this process (CUDA built and visible, index in range)."""
-    dev = parse_device(device)
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError(f"device (--device) {device!r} requested but CUDA is not available "
-                              f"(torch {torch.__version__}{'' if torch.version.cuda else ', built without CUDA'})")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise ConfigError(f"device (--device) {device!r}: only {torch.cuda.device_count()} CUDA device(s) are visible")
-    elif dev.type == "mps":
-        mps = getattr(torch.backends, "mps", None)
-        if mps is None or not mps.is_available():
-            raise ConfigError(f"device (--device) {device!r} requested but MPS is not available")
-    return dev
+    return devices.check_device(device, types=_DEVICE_TYPES)
 
 
 @dataclass

@@ -32,18 +32,6 @@ def finite(option: str, value: float, minimum: float = 0.0, strict: bool = True,
 
 def device(spec: str, option: str = "--device"):
     """``spec`` as a ``torch.device`` this machine has: cpu, or cuda[:N] with CUDA available."""
-    import torch
+    from ehope.devices import check_device
 
-    try:
-        dev = torch.device(spec)
-    except RuntimeError as err:
-        raise ConfigError(f"{option} {spec!r}: {err}") from None
-    if dev.type not in ("cpu", "cuda"):
-        raise ConfigError(f"{option} must be cpu or cuda[:N], got {spec!r}")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(f"{option} {spec}: no CUDA device is available here (torch.cuda.is_available() is False)")
-    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
-        raise ConfigError(f"{option} {spec}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-    if dev.type == "cpu" and dev.index not in (None, 0):
-        raise ConfigError(f"{option} {spec}: a CPU device has no index; use {option} cpu")
-    return dev
+    return check_device(spec, option)
