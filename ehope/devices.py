@@ -25,7 +25,7 @@ def check_device(spec, option: str = "--device", types: tuple[str, ...] = ("cpu"
     dev = parse_device(spec, option, types)
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise ConfigError(f"{option} {spec}: no usable CUDA GPU here (torch {torch.__version__}"
+            raise ConfigError(f"{option} {spec}: no CUDA device is usable here (torch {torch.__version__}"
                               f"{'' if torch.version.cuda else ', built without CUDA'})")
         if dev.index is not None and dev.index >= torch.cuda.device_count():
             raise ConfigError(f"{option} {spec}: only {torch.cuda.device_count()} CUDA device(s) are visible")
