@@ -750,3 +750,29 @@ def test_tile_ranges_cover_the_rows_in_whole_tiles():
         assert ranges[0][0] == 0 and ranges[-1][1] == rows and len(ranges) <= parts
         assert all(hi == lo2 for (_, hi), (lo2, _) in zip(ranges[:-1], ranges[1:]))
         assert all(lo % 256 == 0 for lo, _ in ranges)
+
+
+def test_tile_threads_are_not_carried_by_a_copy(monkeypatch):
+    """A deep copy or pickle of the module does not carry the thread pool (it is remade on use,
+    as it is in a forked child, whose process id differs from the pool's)."""
+    import copy
+    import pickle
+
+    import ehope.model.ghn as ghn_module
+
+    net = small_ghn()
+    g = torch.Generator().manual_seed(5)
+    args = (torch.randn(1, 700, DIM, generator=g), torch.rand(1, 700, 2, generator=g) * 60.0,
+            torch.ones(1, 700, dtype=torch.bool), 2)
+    monkeypatch.setattr(ghn_module, "TILE_THREADS_MIN_ROWS", 300)
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            expected = net(*args)
+            assert net.tile_threads._pool is not None
+            for twin in (copy.deepcopy(net), pickle.loads(pickle.dumps(net))):
+                assert twin.tile_threads._pool is None
+                assert torch.equal(twin(*args), expected) and twin.tile_threads._pool is not None
+    finally:
+        torch.set_num_threads(old_threads)

@@ -241,6 +241,7 @@ class TileThreads:
 
     def __init__(self):
         self._pool = None
+        self._pid = None  # the process that made the pool: a forked child must make its own
 
     @staticmethod
     def workers(rows: int, device: torch.device, minimum: int | None = None) -> int:
@@ -255,10 +256,15 @@ class TileThreads:
             return
         from concurrent.futures import ThreadPoolExecutor
 
+        import os
+
+        if self._pid != os.getpid():  # after a fork the pool's threads do not exist here
+            self._pool = None
         if self._pool is None or self._pool._max_workers < len(ranges) - 1:
             if self._pool is not None:
                 self._pool.shutdown()
             self._pool = ThreadPoolExecutor(len(ranges) - 1, thread_name_prefix="ehope-ghn-tiles")
+            self._pid = os.getpid()
         inference = torch.is_inference_mode_enabled()
 
         def call(lo, hi, worker):
@@ -290,7 +296,7 @@ class TileThreads:
         return lambda name, shape, like: ws(f"{name}@{worker}", shape, like)
 
     def __getstate__(self):  # a module holding one stays picklable / deep-copyable
-        return {"_pool": None}
+        return {"_pool": None, "_pid": None}
 
 
 class GrassmannRound(nn.Module):
