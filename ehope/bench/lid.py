@@ -40,6 +40,7 @@ from ehope.errors import DataError
 from ehope.io import atomic_write_text, check_writable
 from ehope.lid import LIDConfig, LIDMonitor, TwoNN
 from ehope.lid import features as F
+from ehope.devices import check_device
 
 
 def synthetic_scan(seed: int = 0, beams: int = 32, azimuths: int = 1000) -> np.ndarray:
@@ -142,7 +143,7 @@ def check_args(args: argparse.Namespace) -> None:
     options.at_least("--threads", args.threads, 1)
     options.at_least("--repeats", args.repeats, 1, "timed runs per case")
     options.at_least("--skdim-repeats", args.skdim_repeats, 1, "timed runs of scikit-dimension")
-    options.device(args.device)
+    check_device(args.device)
 
 
 def run(args: argparse.Namespace) -> int:

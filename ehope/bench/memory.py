@@ -30,6 +30,7 @@ from ehope.errors import ConfigError
 from ehope.io import atomic_write_text, check_writable
 from ehope.model.memory import EpisodicMemory, MemoryConfig
 from ehope.structures import CLASS_INDEX, Boxes
+from ehope.devices import check_device
 
 
 def rss_mib() -> float:
@@ -164,7 +165,7 @@ def check_args(args: argparse.Namespace) -> tuple[torch.device, MemoryConfig]:
     options.at_least("--stream-agents", args.stream_agents, 1)
     options.at_least("--dim", args.dim, 1)
     options.at_least("--threads", args.threads, 1)
-    device = options.device(args.device)
+    device = check_device(args.device)
     try:
         config = MemoryConfig(dim=args.dim)
     except ConfigError as err:

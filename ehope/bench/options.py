@@ -28,10 +28,3 @@ def finite(option: str, value: float, minimum: float = 0.0, strict: bool = True,
         hint = f" ({what})" if what else ""
         relation = ">" if strict else "≥"
         raise ConfigError(f"{option} must be a finite number {relation} {minimum:g}{hint}, got {value}")
-
-
-def device(spec: str, option: str = "--device"):
-    """``spec`` as a ``torch.device`` this machine has: cpu, or cuda[:N] with CUDA available."""
-    from ehope.devices import check_device
-
-    return check_device(spec, option)

@@ -27,6 +27,7 @@ import torch
 from ehope.bench.machine import cpu_description
 from ehope.io import atomic_write_bytes, atomic_write_json, atomic_write_text, check_writable
 from ehope.model.ghn import AUTO_POLAR_MIN_AGENTS, AUTO_POLAR_MIN_K, GHNConfig
+from ehope.devices import check_device
 
 DEFAULT_AGENTS = (32, 64, 128, 192, 256, 384, 1024, 4096, 16384)
 DEFAULT_RETRACTION = GHNConfig.retraction  # what the "ghn" rows use
@@ -547,7 +548,7 @@ def run(args: argparse.Namespace) -> int:
         options.at_least("--compare-agents", args.compare_agents, 1)
     if args.ghn_n < GHNConfig().max_k:
         raise ConfigError(f"--ghn-n must be ≥ {GHNConfig().max_k}, the deep route's subspace dimension k; got {args.ghn_n}")
-    device = options.device(args.device)
+    device = check_device(args.device)
     if args.compare_ref and device.type != "cpu":
         raise ConfigError("--compare-ref times CPU code only; drop it or use --device cpu")
     for option, routes in (("--routes", args.routes), ("--transformer-routes", args.transformer_routes),

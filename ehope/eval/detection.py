@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ehope.errors import DataError
-from ehope.io import atomic_write_json, check_writable
+from ehope.io import atomic_write_json, check_writable, json_safe
 from ehope.structures import DETECTION_CLASSES, LONG_TAIL_CLASSES, Boxes
 
 TP_NAMES = {"trans_err": "mATE", "scale_err": "mASE", "orient_err": "mAOE", "vel_err": "mAVE", "attr_err": "mAAE"}
@@ -219,16 +219,7 @@ class DetectionReport:
 
     def to_dict(self) -> dict:
         """JSON-ready: NaN becomes None."""
-        def clean(v):
-            if isinstance(v, float):
-                return None if math.isnan(v) else v
-            if isinstance(v, dict):
-                return {k: clean(x) for k, x in v.items()}
-            if isinstance(v, list):
-                return [clean(x) for x in v]
-            return v
-
-        return clean(asdict(self))
+        return json_safe(asdict(self))
 
 
 def evaluate_detections(dataroot: str | os.PathLike, version: str, split: str, detections: dict[str, Boxes],
@@ -271,7 +262,7 @@ def evaluate_detections(dataroot: str | os.PathLike, version: str, split: str, d
     else:
         notes_empty = []
     summary = metrics.serialize()
-    atomic_write_json(out_dir / "metrics_summary.json", _json_safe(summary), indent=2)
+    atomic_write_json(out_dir / "metrics_summary.json", summary, indent=2)  # NaN → null there
 
     per_class_ap = {c: float(summary["mean_dist_aps"][c]) for c in cfg.class_names}
     per_class_tp = {c: {k: float(v) for k, v in summary["label_tp_errors"][c].items()} for c in cfg.class_names}
@@ -310,18 +301,6 @@ def _nds(map_value: float, per_class_tp: dict, classes: list[str], map_weight: i
         err = float(np.mean(values)) if values else 1.0
         scores.append(max(1.0 - err, 0.0))
     return float((map_weight * map_value + sum(scores)) / (map_weight + len(scores)))
-
-
-def _json_safe(obj):
-    if isinstance(obj, float) and math.isnan(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (np.floating, np.integer)):
-        return _json_safe(obj.item())
-    return obj
 
 
 def format_report(report: DetectionReport) -> str:

@@ -244,9 +244,9 @@ class TileThreads:
         self._pid = None  # the process that made the pool: a forked child must make its own
 
     @staticmethod
-    def workers(rows: int, device: torch.device, minimum: int | None = None) -> int:
-        minimum = TILE_THREADS_MIN_ROWS if minimum is None else minimum
-        if torch.is_grad_enabled() or device.type != "cpu" or rows < minimum:
+    def workers(rows: int, device: torch.device) -> int:
+        # TILE_THREADS_MIN_ROWS is read at call time (benchmarks and tests change it).
+        if torch.is_grad_enabled() or device.type != "cpu" or rows < TILE_THREADS_MIN_ROWS:
             return 1
         return max(1, min(torch.get_num_threads(), rows // 256))
 
