@@ -235,8 +235,12 @@ def test_frame_transforms_compose_like_devkit(mini_root, mini):
     pose = mini.get("ego_pose", sd["ego_pose_token"])
     assert np.allclose(frame.ego_to_global, transform_matrix(pose["translation"], Quaternion(pose["rotation"])))
     assert frame.timestamp == sd["timestamp"] and frame.scene_name == "scene-0103"
-    expected = reduce(np.dot, [frame.ego_to_global, frame.lidar_to_ego])
-    assert np.allclose(make_transform([0, 0, 0]) @ expected, frame.ego_to_global @ frame.lidar_to_ego)
+    cs = mini.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    assert np.allclose(frame.lidar_to_ego, transform_matrix(cs["translation"], Quaternion(cs["rotation"])))
+    # sensor → ego → global composes like the devkit's chain of the two records
+    expected = reduce(np.dot, [transform_matrix(pose["translation"], Quaternion(pose["rotation"])),
+                               transform_matrix(cs["translation"], Quaternion(cs["rotation"]))])
+    assert np.allclose(make_transform([0, 0, 0]) @ frame.ego_to_global @ frame.lidar_to_ego, expected)
 
 
 def test_without_annotations_and_lookups(mini_root, mini):

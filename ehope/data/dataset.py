@@ -55,9 +55,12 @@ def augment_frame(frame: Frame, config: AugmentConfig, rng: np.random.Generator)
     """The frame under a random global flip / rotation / scale about the ego origin.
 
     Boxes follow the points: centres and velocities are transformed, sizes scaled, yaws
-    reflected or rotated, so a point inside a box stays inside it. Poses are left as they
-    were (an augmented frame is a training sample, not a place in the world); the transform
-    used is recorded in ``meta['augment']`` as a 3x3 matrix on (x, y, z).
+    reflected or rotated, so a point inside a box stays inside it. The ego pose is
+    conjugated by the same map (``ego_to_global`` → M·ego_to_global·M⁻¹, still rigid), so
+    frames of one clip augmented with one draw live in one consistent, mirrored / rotated /
+    scaled world and ego-motion compensation across them (the episodic memory) still holds;
+    ``lidar_to_ego`` is left as it was. The transform used is recorded in
+    ``meta['augment']`` as a 3x3 matrix on (x, y, z).
     """
     m = np.eye(3)
     if config.flip_y and rng.random() < 0.5:
@@ -84,7 +87,10 @@ def augment_frame(frame: Frame, config: AugmentConfig, rng: np.random.Generator)
             boxes, center=boxes.center @ m.T, size=boxes.size * k,
             yaw=wrap_angle(np.arctan2(heading[:, 1], heading[:, 0])), velocity=vel[:, :2],
         )
-    return replace(frame, points=points, boxes=boxes, meta={**frame.meta, "augment": m})
+    m4, m4_inv = np.eye(4), np.eye(4)
+    m4[:3, :3], m4_inv[:3, :3] = m, np.linalg.inv(m)
+    ego_to_global = m4 @ np.asarray(frame.ego_to_global, np.float64) @ m4_inv
+    return replace(frame, points=points, boxes=boxes, ego_to_global=ego_to_global, meta={**frame.meta, "augment": m})
 
 
 class FrameDataset(torch.utils.data.Dataset):

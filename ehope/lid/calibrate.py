@@ -112,15 +112,15 @@ def key_sweep(points: np.ndarray) -> np.ndarray:
 def estimate_frames(frames, monitor: LIDMonitor, progress: bool = True, desc: str = "LID") -> tuple[np.ndarray, np.ndarray]:
     """(d̂, valid) for every frame of a ``NuScenesFrames``-like sequence.
 
-    ``xyzt`` sees every stacked sweep; the other spaces the newest sweep only, so their
-    d̂ does not depend on how many sweeps the loader stacked.
+    The monitor gets every stacked sweep, as the detector gives it at inference; its own
+    ``newest_sweep_only`` (default on) keeps the other spaces than ``xyzt`` to the newest
+    sweep, so their d̂ does not depend on how many sweeps the loader stacked.
     """
     from tqdm import tqdm
 
     d_hat, valid = np.full(len(frames), np.nan), np.zeros(len(frames), bool)
     for i in tqdm(range(len(frames)), desc=desc, disable=not progress, unit="frame"):
-        pts = frames[i].points
-        est = monitor.estimate(pts if monitor.config.feature_space == "xyzt" else key_sweep(pts))
+        est = monitor.estimate(frames[i].points)
         d_hat[i], valid[i] = est.d_hat, est.valid
     return d_hat, valid
 

@@ -13,7 +13,8 @@ with shape d, so log μ ~ Exponential(d). Two estimates come out of the same μ:
 
 Neighbours come from a KD-tree (scipy ``cKDTree``) in low dimension and from a blocked
 torch top-k over squared distances in high dimension (KD-trees degrade past ~10 dims). The
-top-k candidates are re-measured exactly in float64, so both paths give identical r1, r2.
+top-k candidates (ranked on centred rows) are re-measured exactly in float64, so both paths
+give identical r1, r2 unless neighbours sit closer than float32 resolves at the cloud's spread.
 
 Degenerate inputs never crash and never produce a silent garbage number: fewer than three
 distinct points, NaN/inf, all-equal points or an all-ties lattice (every μ = 1) give a
@@ -71,7 +72,9 @@ def _two_nn_torch(X: np.ndarray | torch.Tensor, block: int = 1024, candidates: i
                   device: str | torch.device | None = None) -> tuple[np.ndarray, np.ndarray]:
     """r1, r2 by blocked brute force: float32 top-k candidates, exact float64 re-measure."""
     x64 = torch.as_tensor(X, dtype=torch.float64, device=device)
-    x32 = x64.float()
+    # Rank on centred rows: the float32 error of |a|² + |b|² − 2 a·b grows with the norms,
+    # so an offset common to all rows (e.g. non-negative embeddings) would swamp r1, r2.
+    x32 = (x64 - x64.mean(dim=0)).float()
     n = x64.shape[0]
     k = min(candidates, n - 1)
     sq = (x32 * x32).sum(1)

@@ -143,11 +143,21 @@ class ShortTermMemory(nn.Module):
         self.register_buffer("buf_valid", torch.zeros(t, k, dtype=torch.bool), persistent=False)
         self.head = 0  # next slot to write
         self.frames_seen = 0
+        # Times are kept relative to the episode's first frame: epoch timestamps (~1.7e9 s) in
+        # the float32 buffer round to 128 s, which would zero every age the encoding sees.
+        self.t0: float | None = None
 
     def reset(self) -> None:
         self.buf_valid.zero_()
         self.head = 0
         self.frames_seen = 0
+        self.t0 = None
+
+    def _episode_time(self, timestamp: float) -> float:
+        """Seconds since the episode's first frame (float64 arithmetic, small result)."""
+        if self.t0 is None:
+            self.t0 = float(timestamp)
+        return float(timestamp) - self.t0
 
     def encode_pos(self, xy: Tensor) -> Tensor:
         return self.pos_embed(fourier_features(xy / self.config.pos_scale, self.pos_bands, 4.0))
@@ -178,7 +188,7 @@ class ShortTermMemory(nn.Module):
         """Attend to the buffer, with stored global positions re-expressed in this ego frame."""
         mem_tokens = self.buf_tokens.flatten(0, 1)
         mem_xy = to_ego_xy(self.buf_xy.flatten(0, 1), ego_to_global)
-        age = (timestamp - self.buf_time)[:, None].expand(-1, self.config.tokens_per_frame).reshape(-1)
+        age = (self._episode_time(timestamp) - self.buf_time)[:, None].expand(-1, self.config.tokens_per_frame).reshape(-1)
         return self.attend(tokens, positions, mem_tokens, mem_xy, age, self.buf_valid.flatten())
 
     @torch.no_grad()
@@ -190,7 +200,7 @@ class ShortTermMemory(nn.Module):
         self.buf_tokens[slot, :n] = tokens[:n].detach().to(self.buf_tokens.dtype)
         self.buf_xy[slot, :n] = to_global_xy(positions[:n].detach(), ego_to_global).to(self.buf_xy.dtype)
         self.buf_valid[slot, :n] = True
-        self.buf_time[slot] = float(timestamp)
+        self.buf_time[slot] = self._episode_time(timestamp)
         self.head = (slot + 1) % self.config.horizon
         self.frames_seen += 1
 
@@ -239,6 +249,14 @@ class NeuralMemory(nn.Module):
         """Start a new episode: weights back to the learned initial values, momentum zero."""
         self.state = {"w1": self.init_w1.clone(), "w2": self.init_w2.clone()}
         self.velocity = {k: torch.zeros_like(v) for k, v in self.state.items()}
+
+    def _apply(self, fn, recurse: bool = True):
+        # The episode state is plain tensors, not parameters or buffers: ``.to(device)``,
+        # ``.double()`` … must move / cast it too, or the next read mixes devices or dtypes.
+        super()._apply(fn, recurse)
+        self.state = {k: fn(v) for k, v in self.state.items()}
+        self.velocity = {k: fn(v) for k, v in self.velocity.items()}
+        return self
 
     def detach_(self) -> None:
         """Cut the inner-loop graph (truncated back-propagation between training chunks)."""
@@ -386,11 +404,12 @@ class NoiseConfig:
 
 
 def isolated_share(points: np.ndarray, config: NoiseConfig | None = None) -> float:
-    """Share of returns with no neighbour within a resolution-relative radius (0 for < 3 points)."""
+    """Share of finite returns with no neighbour within a resolution-relative radius (0 for < 3 points)."""
     from scipy.spatial import cKDTree
 
     config = config or NoiseConfig()
     xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]  # as the pillar encoder and the LID monitor do (cKDTree refuses NaN)
     if len(xyz) < 3:
         return 0.0
     tree = cKDTree(xyz)  # neighbours are searched in the full cloud ...

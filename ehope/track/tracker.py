@@ -291,7 +291,9 @@ class GreedyTracker(_Tracker):
         tracks = [t for t in self.tracks]
         used_t: set[int] = set()
         matched: list[Track] = []
-        order = np.argsort(-det.score) if len(det) else np.zeros(0, int)
+        # Scores >= 0 only (NaN never), as the Kalman and HOPE trackers take them.
+        valid = np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+        order = valid[np.argsort(-det.score[valid])]
         for j in order:
             back = det.center[j, :2] - det.velocity[j] * dt  # where this object was one frame ago
             best, best_d = None, _DIST[det.label[j]]
@@ -351,6 +353,7 @@ class HOPETracker(_Tracker):
         # Fixed random projection of (class, log size) into the memory's key space: the
         # "appearance" an object keeps while hidden.
         self._shape_proj = torch.randn(len(DETECTION_CLASSES) + 3, config.code_dim, generator=g)
+        self._seed = seed
         self._code_gen = torch.Generator().manual_seed(seed + 1)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -366,6 +369,8 @@ class HOPETracker(_Tracker):
         super().reset()
         self.memory.reset()
         self.codes = {}
+        # Reseeded per episode: a scene's codes (the LTM's values) must not depend on the scenes before it.
+        self._code_gen = torch.Generator().manual_seed(self._seed + 1)
 
     def _descriptor(self, det: Boxes, idx) -> torch.Tensor:
         idx = np.asarray(idx, int)
