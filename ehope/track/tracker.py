@@ -161,6 +161,11 @@ class Track:
     rest_xy: np.ndarray | None = None  # rest hypothesis while held: where it was seen best (HOPE)
 
 
+def _scored(det: Boxes) -> np.ndarray:
+    """Indices of the detections every tracker takes: score >= 0 (a NaN score never)."""
+    return np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+
+
 class _Tracker:
     """Shared state handling: frames, motion prediction, birth, output in the ego frame."""
 
@@ -292,7 +297,7 @@ class GreedyTracker(_Tracker):
         used_t: set[int] = set()
         matched: list[Track] = []
         # Scores >= 0 only (NaN never), as the Kalman and HOPE trackers take them.
-        valid = np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+        valid = _scored(det)
         order = valid[np.argsort(-det.score[valid])]
         for j in order:
             back = det.center[j, :2] - det.velocity[j] * dt  # where this object was one frame ago
@@ -327,7 +332,7 @@ class KalmanTracker(_Tracker):
 
     def _associate(self, det, now, dt, ego_to_global, points, noise):
         cfg = self.config
-        all_idx = np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+        all_idx = _scored(det)
         pairs = self._hungarian(self.tracks, det, all_idx, lambda tr, idx: self._distance_cost(tr, det, idx))
         taken = set()
         matched = []
@@ -353,15 +358,13 @@ class HOPETracker(_Tracker):
         # Fixed random projection of (class, log size) into the memory's key space: the
         # "appearance" an object keeps while hidden.
         self._shape_proj = torch.randn(len(DETECTION_CLASSES) + 3, config.code_dim, generator=g)
-        self._seed = seed
-        self._code_gen = torch.Generator().manual_seed(seed + 1)
+        self._seed = seed  # reset() (called by the base __init__) seeds the code generator from it
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.memory = NeuralMemory(config.code_dim, config.code_dim, 64, lr=1.0, momentum=0.5, decay=0.002,
                                        project=False)
         self.memory.requires_grad_(False)
         self.gate = ContextualGate().requires_grad_(False)
-        self.codes: dict[int, torch.Tensor] = {}
         super().__init__(config, device)
         self.memory.to(self.device)
 
@@ -504,7 +507,7 @@ class HOPETracker(_Tracker):
 
     def _associate(self, det, now, dt, ego_to_global, points, noise):
         cfg = self.config
-        all_idx = np.flatnonzero(det.score >= 0) if len(det) else np.zeros(0, int)
+        all_idx = _scored(det)
         active = [t for t in self.tracks if not t.held]
         held = [t for t in self.tracks if t.held]
         # Stage 1: tracks observed recently, standard gate.
