@@ -49,6 +49,7 @@ from ehope.checkpoint import (
     TrainingState,
     capture_rng,
     checkpoint_paths,
+    config_to_dict,
     load_training_state,
     load_weights,
     read_meta,
@@ -460,7 +461,8 @@ def train(
     step, epoch, skip = 0, 0, 0
     torch.manual_seed(cfg.seed + info.rank)  # per-rank randomness (dropout, augmentation)
     if resume is not None:
-        step, epoch, skip = _resume(resume, model, optimizer, scheduler, scaler, cfg, info)
+        step, epoch, skip = _resume(resume, model, optimizer, scheduler, scaler, cfg, info,
+                                    model_config=model_config, data_info=data_info, extra=extra)
 
     loss_module = _LossModule(model)
     if info.enabled:
@@ -481,11 +483,24 @@ def train(
 
     # SIGTERM (torchrun, a scheduler, `kill`) ends the run at a step boundary with a
     # resumable checkpoint instead of losing the work since the last one.
+    # Ctrl-C (SIGINT) does the same: a KeyboardInterrupt raised inside the optimizer step would
+    # save weights and moments already updated beside a step count that is not, and the resumed
+    # run would apply that batch twice. A second Ctrl-C aborts at once without saving.
     interrupted = {"flag": False}
+
+    def on_sigint(*_):
+        if interrupted["flag"]:
+            raise KeyboardInterrupt
+        interrupted["flag"] = True
+        if info.is_main:
+            print("\ninterrupt: finishing this step, then saving a resumable checkpoint "
+                  "(Ctrl-C again to abort without saving)", file=sys.stderr)
+
     try:
         old_handler = signal.signal(signal.SIGTERM, lambda *_: interrupted.__setitem__("flag", True))
+        old_int_handler = signal.signal(signal.SIGINT, on_sigint)
     except ValueError:  # not the main thread: no handler
-        old_handler = None
+        old_handler = old_int_handler = None
 
     def stop_requested() -> bool:
         if not info.enabled:
@@ -568,9 +583,11 @@ def train(
             if step % cfg.checkpoint_every == 0 and step < cfg.steps:
                 checkpoint = save_resumable()
     except KeyboardInterrupt:
-        checkpoint = save_resumable()
+        # Only where no handler could be installed, or on a second Ctrl-C: the step may be half
+        # done, so nothing is saved; the last periodic checkpoint (if any) stays the resume point.
         if info.is_main:
-            print(f"\ninterrupted at step {step}; resume with --resume {checkpoint}", file=sys.stderr)
+            last = f"; the last checkpoint is {checkpoint}" if checkpoint is not None else ""
+            print(f"\naborted during step {step} without saving{last}", file=sys.stderr)
         raise
     finally:
         if bar is not None:
@@ -578,6 +595,7 @@ def train(
         log.close()
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
+            signal.signal(signal.SIGINT, old_int_handler)
 
     finished = step >= cfg.steps
     if finished:
@@ -597,10 +615,39 @@ def train(
     return TrainResult(step, finished, checkpoint, wall, frames_seen / max(wall, 1e-9), last_loss, history)
 
 
-def _resume(path, model, optimizer, scheduler, scaler, cfg: TrainConfig, info: DistInfo) -> tuple[int, int, int]:
+def _plain(value):
+    """``value`` as the checkpoint's JSON stores it (dataclasses as dicts, tuples as lists)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = config_to_dict(value)
+    return json.loads(json.dumps(value, default=str))
+
+
+# What of the data record must match for a resume to continue the same run (not the dataroot's
+# path, which may move; not ``init``, which a resumed run does not re-apply).
+RESUME_DATA_KEYS = ("version", "split", "sweeps", "frames", "augment")
+
+
+def _resume(path, model, optimizer, scheduler, scaler, cfg: TrainConfig, info: DistInfo, *,
+            model_config=None, data_info: dict | None = None, extra: dict | None = None) -> tuple[int, int, int]:
     state = load_training_state(path)
+    meta = read_meta(path)
+    if meta.step != state.step:
+        # The three files are each written atomically, but not as one: a crash between them
+        # leaves weights of one step beside the optimizer and RNG state of another.
+        raise CheckpointError(f"checkpoint {path} is torn: its weights are from step {meta.step}, its training "
+                              f"state ({checkpoint_paths(path)[2].name}) from step {state.step}; resume from an "
+                              "earlier checkpoint")
     saved = state.train_config or {}
     diff = [f"{k}: saved {saved[k]!r}, now {getattr(cfg, k)!r}" for k in cfg.resume_keys if k in saved and saved[k] != getattr(cfg, k)]
+    saved_data = meta.extra.get("data") or {}
+    diff += [f"data {k}: saved {saved_data[k]!r}, now {data_info[k]!r}" for k in RESUME_DATA_KEYS
+             if data_info and k in saved_data and k in data_info and saved_data[k] != data_info[k]]
+    if model_config is not None and meta.config:
+        now = config_to_dict(model_config)
+        diff += [f"model config {k}: differs from the checkpoint's" for k in sorted(set(now) | set(meta.config))
+                 if k != "name" and now.get(k) != meta.config.get(k)]
+    if extra is not None and "memory" in meta.extra and _plain(extra.get("memory")) != _plain(meta.extra["memory"]):
+        diff.append("memory config: differs from the checkpoint's (--no-memory?)")
     if diff:
         raise ConfigError(f"cannot resume {path} exactly; options differ: " + "; ".join(diff))
     if state.world_size != info.world_size:
@@ -869,9 +916,10 @@ def run(args: argparse.Namespace) -> int:
                    extra={"memory": memory_config, "command": " ".join(sys.argv)})
     if int(os.environ.get("RANK", "0")) == 0:
         state = "finished" if result.finished else "stopped (resumable)"
+        how = "" if result.finished else f"; continue with --resume {result.checkpoint}"
         print(
             f"{state} at step {result.step}/{cfg.steps}: loss {result.last_loss:.4f}, "
-            f"{result.frames_per_s:.2f} frames/s, {result.wall_s:.0f} s; weights {result.checkpoint}"
+            f"{result.frames_per_s:.2f} frames/s, {result.wall_s:.0f} s; weights {result.checkpoint}{how}"
         )
     if dist.is_initialized():
         dist.destroy_process_group()

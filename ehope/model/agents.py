@@ -50,7 +50,9 @@ class AgentEncoder(nn.Module):
 
     def forward(self, bev: torch.Tensor, head: HeadOutput) -> Agents:
         # Which cells become agents is a discrete choice; the tokens themselves stay differentiable.
-        peaks = find_peaks(head.heatmap.detach(), self.config.agents.num_agents)
+        # float32: under bf16 autocast sigmoid rounds confident logits to 1.0, so neighbouring cells tie
+        # and become two agents where an fp32 forward (inference) finds one.
+        peaks = find_peaks(head.heatmap.detach().float(), self.config.agents.num_agents)
         feats = gather_cells(bev, peaks.cells)
         code = gather_cells(head.regression, peaks.cells)
         # float32: under CUDA autocast fp16 scores near 1 would round to 1 and their logit to inf.
@@ -85,7 +87,10 @@ class AgentBoxHead(nn.Module):
 
     def forward(self, refined: torch.Tensor, agents: Agents) -> AgentOutput:
         delta = self.delta(self.mlp(torch.cat([refined, agents.features.to(refined.dtype)], dim=-1))).float()
-        code = agents.code + delta[..., :CODE_SIZE]
+        correction = delta[..., :CODE_SIZE]
+        if not self.config.head.velocity:  # as the centre head: no velocity regressed, none corrected
+            correction = torch.cat([correction[..., :8], torch.zeros_like(correction[..., 8:])], dim=-1)
+        code = agents.code + correction
         logits = torch.logit(agents.scores.clamp(1e-4, 1 - 1e-4)) + delta[..., CODE_SIZE:]
         return AgentOutput(code, logits, decode_codes(code, agents.cells, self.config))
 

@@ -53,7 +53,7 @@ class PillarEncoder(nn.Module):
             if pts.ndim != 2 or pts.shape[1] < 4:
                 raise ValueError(f"PillarEncoder: frame {b} points must be (N, >=4), got {tuple(pts.shape)}")
             xyz = pts[:, :3]
-            keep = ((xyz >= self.range_min) & (xyz < self.range_max)).all(dim=1) & torch.isfinite(pts[:, :4]).all(dim=1)
+            keep = ((xyz >= self.range_min) & (xyz < self.range_max)).all(dim=1) & torch.isfinite(pts[:, :5]).all(dim=1)  # x, y, z, intensity and the time lag (if any) are all read
             pts = pts[keep]
             intensity = pts[:, 3:4] * self.config.intensity_scale
             lag = pts[:, 4:5] if pts.shape[1] > 4 else torch.zeros_like(intensity)
