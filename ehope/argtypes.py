@@ -54,3 +54,17 @@ def positive_float(text: str) -> float:
 def nonnegative_float(text: str) -> float:
     """A finite number ≥ 0."""
     return _at_least(_float(text), 0.0, False, text)
+
+
+def float_in(low: float, high: float):
+    """A finite number in (low, high]: for options whose far values break a library (a GIF's
+    frame delay is a 16-bit count of 1/100 s; matplotlib cannot raster a 1 µm view)."""
+
+    def parse(text: str) -> float:
+        value = _float(text)
+        if not low < value <= high:
+            raise argparse.ArgumentTypeError(f"must be more than {low:g} and at most {high:g}, got {text}")
+        return value
+
+    parse.__name__ = f"number in ({low:g}, {high:g}]"
+    return parse

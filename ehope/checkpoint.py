@@ -207,6 +207,18 @@ def save_weights(
     return weights_path
 
 
+def existing_weights(path: str | Path) -> Path:
+    """The weights file of the checkpoint ``path`` names; CheckpointError when there is none."""
+    weights_path = checkpoint_paths(path)[0]
+    if not weights_path.is_file():
+        given = Path(path)
+        if given.is_file() and given != weights_path:  # e.g. a torch .pt: say what is wrong with it
+            raise CheckpointError(f"{given} is not an ehope checkpoint: expected NAME{WEIGHTS_SUFFIX} with NAME.json "
+                                  "beside it (as written by 'ehope train')")
+        raise CheckpointError(f"checkpoint weights not found: {weights_path}")
+    return weights_path
+
+
 def read_meta(path: str | Path) -> CheckpointMeta:
     """The JSON of a checkpoint (given by any of its files)."""
     _, json_path, _ = checkpoint_paths(path)
@@ -229,8 +241,7 @@ def load_state_dict(path: str | Path, verify: bool = True) -> tuple[dict[str, to
     from safetensors.torch import load as st_load
 
     weights_path, json_path, _ = checkpoint_paths(path)
-    if not weights_path.is_file():
-        raise CheckpointError(f"checkpoint weights not found: {weights_path}")
+    existing_weights(path)
     data = weights_path.read_bytes()
     try:
         tensors = st_load(data)

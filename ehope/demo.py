@@ -110,9 +110,12 @@ def log(msg: str) -> None:
 
 
 def step_dataset(ctx: DemoContext) -> None:
-    from ehope.io import read_json
+    """Generate ``OUT/data``; a finished one with the demo's settings is reused, an unfinished
+    one resumed. A finished one made with other settings is refused (``--force`` redoes the
+    outputs, never a finished data set); an unfinished one of other settings is refused
+    unless ``--force``, which regenerates it (the simulator deletes only the files it wrote)."""
     from ehope.sim import generate_dataset
-    from ehope.sim.dataset import plan_suite
+    from ehope.sim.dataset import dataset_manifest, manifest_differences, read_manifest
     from ehope.sim.lidar import LidarConfig
 
     cfg = ctx.config
@@ -120,26 +123,30 @@ def step_dataset(ctx: DemoContext) -> None:
     lidar = LidarConfig(beams=cfg.beams, azimuth_steps=cfg.azimuth_steps)
     ctx.dataroot = root
     ctx.outputs["dataroot"] = str(root)
-    manifest = root / ".ehope_sim" / "manifest.json"
-    if manifest.is_file():
-        old = read_json(manifest, "simulator manifest")
-        wanted = {"suite": "longtail", "frames": cfg.frames, "seed": cfg.seed,
-                  "scenes": [p.name for p in plan_suite("longtail", None, cfg.seed, list(cfg.scenarios))],
-                  "beams": cfg.beams, "azimuth_steps": cfg.azimuth_steps}
-        found = {"suite": old.get("suite"), "frames": old.get("frames"), "seed": old.get("seed"),
-                 "scenes": old.get("scenes"), "beams": old.get("lidar", {}).get("beams"),
-                 "azimuth_steps": old.get("lidar", {}).get("azimuth_steps")}
-        if old.get("complete") and found == wanted:
+    wanted = dataset_manifest("longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, scenarios=list(cfg.scenarios))
+    old = read_manifest(root) if root.is_dir() else None
+    diffs = manifest_differences(old, wanted) if old is not None else []
+    if old is None:
+        pass
+    elif not diffs:
+        if old.get("complete"):
             log(f"reusing the data set in {root}")
             return
-        if old.get("complete"):
-            diff = ", ".join(f"{k} {found[k]} (wanted {wanted[k]})" for k in wanted if found[k] != wanted[k])
-            raise ConfigError(f"{root} holds a data set made with other settings: {diff}; "
-                              "remove it or choose another --out")
+        log(f"resuming the unfinished data set in {root}")
+    elif old.get("complete"):
+        raise ConfigError(f"{root} holds a data set made with other settings: {'; '.join(diffs)}; "
+                          "remove it or choose another --out")
+    elif not cfg.force:
+        raise ConfigError(f"{root} holds an unfinished data set made with other settings: {'; '.join(diffs)}; "
+                          "pass --force to regenerate it, or choose another --out")
+    else:
+        log(f"--force: regenerating {root} (an unfinished data set made with other settings: {'; '.join(diffs)})")
     log(f"data set: {len(cfg.scenarios)} long-tail scenarios (one per family) x {cfg.frames} frames, "
         f"{cfg.beams}-beam LiDAR -> {root}")
+    # force only replaces a data set of other settings (or a folder without one); a matching
+    # unfinished one is resumed, not thrown away.
     generate_dataset(root, "longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, progress=cfg.progress,
-                     scenarios=list(cfg.scenarios))
+                     scenarios=list(cfg.scenarios), force=cfg.force and (old is None or bool(diffs)))
 
 
 def step_load(ctx: DemoContext) -> None:
@@ -410,7 +417,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="LiDAR beams of the generated data set (default: %(default)s)")
     parser.add_argument("--seed", type=argtypes.seed, default=DemoConfig.seed, help="simulator seed (default: %(default)s)")
     parser.add_argument("--force", action="store_true",
-                        help="redo the summary, metrics and pictures in an --out that already has them (the data set is reused)")
+                        help="redo the summary, metrics and pictures in an --out that already has them (a data set "
+                             "with the demo's settings is reused; an unfinished one made with other settings is "
+                             "regenerated)")
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
                         help="model checkpoint NAME.safetensors, config in NAME.json (default: the shipped ehope_tiny)")
     parser.add_argument("--threads", type=argtypes.positive_int, default=None,

@@ -44,6 +44,13 @@ def read_frame_file(path: Path) -> np.ndarray:
     try:
         arr = np.load(path, allow_pickle=False)
     except (ValueError, OSError) as err:
+        # numpy's own words ("Cannot load file containing pickled data") say what it refused, not why:
+        # a file that is not in .npy format at all (text, another binary) ends up there too.
+        with open(path, "rb") as fh:
+            magic = fh.read(6)
+        if magic != b"\x93NUMPY" and not magic.startswith(b"PK"):
+            raise DataError(f"{path} is not a NumPy .npy file (no .npy header); expected an (N, 3|4|5) float "
+                            "array saved with numpy.save") from None
         raise DataError(f"cannot read {path} as a numpy array: {err}") from None
     if not isinstance(arr, np.ndarray):  # an .npz archive under a .npy name
         arr.close()
@@ -133,14 +140,19 @@ def _rules(tracked) -> list:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", help="nuScenes-schema dataroot, or a folder of .pcd.bin / .npy frames")
+    p.add_argument("input", help="nuScenes-schema dataroot, or a folder of .pcd.bin / .npy frames; a folder's "
+                                 "points are taken as ego-frame (x forward, y left, z up, metres): files in a "
+                                 "sensor frame, such as a dataroot's samples/LIDAR_TOP/*.pcd.bin, must be "
+                                 "transformed first or read through their dataroot")
     p.add_argument("--checkpoint", default=str(SHIPPED_WEIGHTS),
                    help="model weights (default: the shipped weights/ehope_tiny.safetensors of this checkout)")
     p.add_argument("--config", default=None, help="model config YAML (default: stored with the checkpoint)")
     p.add_argument("--out", required=True, help="output folder for detections.json")
     p.add_argument("--version", default="v1.0-ehope", help="dataset version folder of a dataroot (default: %(default)s)")
     p.add_argument("--split", default=None, help="split of a dataroot (default: every scene)")
-    p.add_argument("--hz", type=argtypes.positive_float, default=10.0, help="frame rate of a folder input, for tracking (default: %(default)s)")
+    p.add_argument("--hz", type=argtypes.float_in(0.01, 1000.0), default=None,
+                   help="frame rate of a folder input, for tracking, more than 0.01 and at most 1000 "
+                        "(default: 10; a dataroot's frames carry their own timestamps)")
     p.add_argument("--tracker", choices=("hope", "greedy", "kalman", "none"), default="hope", help="tracker for track ids (default: %(default)s)")
     p.add_argument("--route", type=int, choices=(0, 1, 2), default=None, help="force one route (default: LID routing)")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
@@ -165,11 +177,18 @@ def run(args: argparse.Namespace) -> int:
     if source.is_dir() and is_dataroot(source, args.version):
         from ehope.data import NuScenesFrames
 
+        if args.hz is not None:
+            raise ConfigError("--hz sets the frame spacing of a folder of frame files; a dataroot's frames carry "
+                              "their own timestamps")
+
         frames = NuScenesFrames(source, version=args.version, split=args.split, sweeps=data_sweeps(meta),
                                 with_annotations=False)
         kind = "dataroot"
     elif source.is_dir():
-        frames = FolderFrames(source, args.hz)
+        if args.split is not None:
+            raise ConfigError(f"--split {args.split} applies to a dataroot; {source} is a folder of frame files "
+                              f"(no {args.version}/ table folder in it)")
+        frames = FolderFrames(source, 10.0 if args.hz is None else args.hz)
         kind = "folder"
     else:
         raise DataError(f"{source} is a file; pass the folder that holds the frames or a dataroot")

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 
 from ehope.bench.machine import cpu_description
-from ehope.checkpoint import CheckpointMeta, checkpoint_paths, load_weights, read_meta
+from ehope.checkpoint import CheckpointMeta, checkpoint_paths, existing_weights, load_weights, read_meta
 from ehope.devices import check_device
-from ehope.errors import CheckpointError, ConfigError, DataError
+from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_json, check_writable
 from ehope.structures import Boxes
 from ehope import argtypes
@@ -56,8 +56,7 @@ def load_model(checkpoint: str | Path, config: str | Path | None = None, device:
 
     device = check_device(device)
     weights, json_path, _ = checkpoint_paths(checkpoint)
-    if not weights.is_file():
-        raise CheckpointError(f"checkpoint weights not found: {weights}")
+    existing_weights(checkpoint)
     meta = read_meta(weights) if json_path.is_file() else None
     if config is not None:
         model_config = load_config(config)

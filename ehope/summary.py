@@ -201,6 +201,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    if args.out:  # before the (possibly long) pass over the data, and before anything is printed
+        for p in (Path(args.out) / "summary.md", Path(args.out) / "summary.json"):
+            check_writable(p, args.force, kind="file")
     summary = summarize_dataset(args.dataroot, args.version, args.split)
     print(json.dumps(summary.to_dict(), indent=2) if args.json else summary.to_markdown(), end="")
     if args.out:

@@ -80,15 +80,13 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def _clear(root: Path) -> None:
-    """Remove what an earlier simulator run left in ``root`` (its own entries only), before timing."""
-    from ehope.sim.dataset import OWNED
+    """Remove what an earlier simulator run wrote in ``root`` (the files its manifest accounts
+    for, nothing else; a dataset without a simulator manifest is refused), before timing."""
+    from ehope.sim.dataset import remove_previous_run
 
-    for name in OWNED:
-        p = root / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
-            p.unlink()
+    # The manifest stays: generate_dataset(force=True) then finds an empty simulator data set,
+    # not a folder of unknown files it must refuse (a user's file kept in samples/, say).
+    remove_previous_run(root, keep_manifest=True)
 
 
 def run(args: argparse.Namespace) -> int:

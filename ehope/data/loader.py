@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ehope.data.points import load_pcd_bin
+from ehope.data.tables import check_tables
 from ehope.errors import DataError
 from ehope.geometry import invert_transform, make_transform, transform_points
 from ehope.structures import CLASS_INDEX, Boxes, Frame
@@ -43,7 +44,8 @@ def open_nuscenes(dataroot: str | os.PathLike, version: str = "v1.0-ehope", verb
     """The devkit's ``NuScenes`` for ``dataroot``/``version``, with errors that name the fault.
 
     Raises ``DataError`` for a missing dataroot, version folder or table, a table that is
-    not valid JSON, a missing map file, or tables whose tokens do not resolve.
+    not valid JSON, a missing map file, tables whose tokens do not resolve, or records that
+    lack what this package reads (``ehope.data.tables.check_tables``).
     """
     from nuscenes import NuScenes
 
@@ -62,7 +64,7 @@ def open_nuscenes(dataroot: str | os.PathLike, version: str = "v1.0-ehope", verb
     sink = io.StringIO()
     try:
         with contextlib.redirect_stdout(sink) if not verbose else contextlib.nullcontext():
-            return NuScenes(version=version, dataroot=str(root), verbose=verbose)
+            nusc = NuScenes(version=version, dataroot=str(root), verbose=verbose)
     except json.JSONDecodeError:
         raise DataError(_find_broken_table(table_root)) from None
     except AssertionError as err:  # the devkit asserts on e.g. a missing map mask file
@@ -73,6 +75,8 @@ def open_nuscenes(dataroot: str | os.PathLike, version: str = "v1.0-ehope", verb
         raise DataError(f"nuScenes tables in {table_root} have an unexpected layout: {type(err).__name__}: {err}") from None
     except Exception as err:  # the devkit raises bare Exception for e.g. a map table without log_tokens
         raise DataError(f"nuscenes-devkit could not open {table_root}: {err}") from None
+    check_tables(nusc, table_root)  # what the devkit lets through: non-list tables, missing fields, dangling tokens
+    return nusc
 
 
 def _find_broken_table(table_root: Path) -> str:

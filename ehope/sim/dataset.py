@@ -14,13 +14,13 @@ Every file is written atomically. A run writes each scene's point clouds, then t
 scene's table rows to ``.ehope_sim/scenes/<name>.json`` (its completion marker); the
 tables are assembled from those parts at the end. An interrupted run started again with
 the same arguments skips the finished scenes. Existing output is never replaced without
-``force``.
+``force``, and ``force`` deletes only the files an earlier simulator run wrote (known from
+its manifest), never a folder's other contents.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import zlib
 import struct
 from dataclasses import asdict, dataclass
@@ -30,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ehope.data.side_table import Rule, SceneSide, SideTable, occlusion_intervals, write_side_table
-from ehope.errors import ConfigError
+from ehope.errors import ConfigError, DataError
 from ehope.geometry import yaw_to_quaternion
 from ehope.io import OutputExistsError, atomic_write_bytes, atomic_write_json, check_writable, read_json
 from ehope.sim.lidar import BoxSet, LidarConfig, RayCaster, Weather
@@ -93,10 +93,22 @@ def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None) -> lis
     keep the scenario's index in the full suite, so a subset renders the same scenes. The
     names may include ``EXTRA_SCENARIOS`` (indices from 50 on), which only a pick renders.
     """
+    if scenarios is not None and suite != "longtail":
+        raise ConfigError("--scenario (scenarios=) picks long-tail scenarios; it needs --suite longtail")
+    if scenarios is not None and scenes is not None:
+        raise ConfigError(f"give --scenes (scenes=) or --scenario (scenarios=), not both: --scenes {scenes} "
+                          f"with {len(scenarios)} --scenario name(s)")
     if suite == "longtail":
         named = LONGTAIL_SCENARIOS + EXTRA_SCENARIOS
         index = {sc.name: i for i, sc in enumerate(named)}
         if scenarios is not None:
+            scenarios = list(scenarios)
+            if not scenarios:
+                raise ConfigError("--scenario (scenarios=): no scenario names given")
+            repeated = sorted({n for n in scenarios if scenarios.count(n) > 1})
+            if repeated:
+                raise ConfigError(f"--scenario given more than once for {', '.join(repeated)}; "
+                                  "name each scenario once (a scene is rendered once)")
             unknown = [n for n in scenarios if n not in index]
             if unknown:
                 raise ConfigError(f"unknown long-tail scenario(s) {', '.join(unknown)}; "
@@ -251,6 +263,21 @@ def _r(x, nd=4):
     return [round(float(v), nd) for v in x]
 
 
+def _logfile(suite: str, index: int) -> str:
+    return f"ehope-{suite}-{index:04d}"
+
+
+def _timestamps(suite: str, index: int, frames: int, frequency_hz: float) -> list[int]:
+    """Microsecond timestamps of a scene's frames (scenes one hour apart, the suites apart)."""
+    t0 = BASE_TIMESTAMP + index * 3_600_000_000 + (0 if suite == "longtail" else 500_000_000_000)
+    step = int(round(1e6 / frequency_hz))
+    return [t0 + f * step for f in range(frames)]
+
+
+def _pcd_filename(suite: str, index: int, ts: int) -> str:
+    return f"samples/{CHANNEL}/{_logfile(suite, index)}__{CHANNEL}__{ts}.pcd.bin"
+
+
 def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, lidar: LidarConfig,
                 caster: RayCaster, calib_token: str, pbar=None) -> dict:
     """Render one scene: write its point clouds and return its table rows and side-table part."""
@@ -260,9 +287,7 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
     theta, offset = _scene_transform(rng)
     scene_tok = token(suite, seed, plan.name, "scene")
     log_tok = token(suite, seed, plan.name, "log")
-    logfile = f"ehope-{suite}-{plan.index:04d}"
-    t0 = BASE_TIMESTAMP + plan.index * 3_600_000_000 + (0 if suite == "longtail" else 500_000_000_000)
-    step = int(round(1e6 / lidar.frequency_hz))
+    logfile = _logfile(suite, plan.index)
     ego_g, ego_gyaw = _to_global(theta, offset, spec.ego_xy, spec.ego_yaw)
     agent_g = [_to_global(theta, offset, a.xy, a.yaw) for a in spec.agents]
     attrs = [a.attributes(dt) for a in spec.agents]
@@ -275,7 +300,7 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
     noise, rules_per_frame, struct_points = [], [], {}
     sample_toks = [token(suite, seed, plan.name, "sample", f) for f in range(spec.frames)]
     sd_toks = [token(suite, seed, plan.name, "sample_data", f) for f in range(spec.frames)]
-    timestamps = [t0 + f * step for f in range(spec.frames)]
+    timestamps = _timestamps(suite, plan.index, spec.frames, lidar.frequency_hz)
     rules_g = []
     for rz in spec.rules:
         a, _ = _to_global(theta, offset, rz.start_xy, 0.0)
@@ -283,7 +308,7 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
         rules_g.append((rz, a, b))
     for f, (points, annotated, counts, vis, s_counts, nl) in enumerate(render_scene(spec, lidar, caster, rng)):
         ts = timestamps[f]
-        fname = f"samples/{CHANNEL}/{logfile}__{CHANNEL}__{ts}.pcd.bin"
+        fname = _pcd_filename(suite, plan.index, ts)
         atomic_write_bytes(out / fname, np.ascontiguousarray(points, np.float32).tobytes())
         samples.append({"token": sample_toks[f], "timestamp": ts, "prev": sample_toks[f - 1] if f else "",
                         "next": sample_toks[f + 1] if f + 1 < spec.frames else "", "scene_token": scene_tok})
@@ -384,7 +409,140 @@ def _manifest(suite, scenes, frames, seed, lidar: LidarConfig) -> dict:
             "lidar": asdict(lidar)}
 
 
+# Top-level paths a simulator run writes (its files inside them are listed by ``_written_files``).
 OWNED = (VERSION, "samples", "maps", ".ehope_sim", "splits.json", "side_table.json")
+MANIFEST = Path(".ehope_sim") / "manifest.json"
+
+
+def dataset_manifest(suite: str, scenes: int | None = None, frames: int | None = None, seed: int = 0,
+                     lidar: LidarConfig | None = None, scenarios=None) -> dict:
+    """The settings ``generate_dataset`` records in ``.ehope_sim/manifest.json`` for these
+    arguments (checked as ``generate_dataset`` checks them), without the ``complete`` flag."""
+    lidar = lidar or LidarConfig()
+    frames = 100 if frames is None else int(frames)
+    if frames < 2:
+        raise ConfigError(f"--frames must be at least 2, got {frames}")
+    if scenes is not None and scenes < 1:
+        raise ConfigError(f"--scenes must be at least 1, got {scenes}")
+    if suite == "longtail" and scenes is not None and scenes > len(LONGTAIL_SCENARIOS):
+        raise ConfigError(f"the longtail suite has {len(LONGTAIL_SCENARIOS)} scenarios; --scenes {scenes} is too many")
+    plans = plan_suite(suite, scenes, seed, scenarios)
+    return _manifest(suite, [p.name for p in plans], frames, seed, lidar)
+
+
+def read_manifest(root) -> dict | None:
+    """The simulator manifest of the dataroot ``root`` (None when it has none): the settings
+    of the run that wrote it, plus ``"complete": true`` once that run finished."""
+    path = Path(root) / MANIFEST
+    if not path.is_file():
+        return None
+    old = read_json(path, "simulator manifest")
+    if not isinstance(old, dict) or old.get("generator") != "ehope.sim":
+        raise DataError(f"simulator manifest {path} was not written by ehope simulate (no generator 'ehope.sim')")
+    return old
+
+
+def _scene_span(names) -> str:
+    if not isinstance(names, list):
+        return repr(names)
+    if len(names) <= 3:
+        return f"{len(names)} ({', '.join(map(str, names))})"
+    return f"{len(names)} ({names[0]} .. {names[-1]})"
+
+
+def manifest_differences(found: dict, wanted: dict) -> list[str]:
+    """Each setting that differs between two simulator manifests, as 'NAME FOUND (wanted WANTED)'.
+    The ``complete`` flag is not a setting and is ignored."""
+    diffs = []
+    for key in sorted((set(found) | set(wanted)) - {"complete", "lidar", "scenes"}):
+        if found.get(key) != wanted.get(key):
+            diffs.append(f"{key} {found.get(key)!r} (wanted {wanted.get(key)!r})")
+    if found.get("scenes") != wanted.get("scenes"):
+        diffs.append(f"scenes {_scene_span(found.get('scenes'))} (wanted {_scene_span(wanted.get('scenes'))})")
+    f_lidar, w_lidar = found.get("lidar"), wanted.get("lidar")
+    if isinstance(f_lidar, dict) and isinstance(w_lidar, dict):
+        for key in sorted(set(f_lidar) | set(w_lidar)):
+            if f_lidar.get(key) != w_lidar.get(key):
+                diffs.append(f"lidar {key} {f_lidar.get(key)!r} (wanted {w_lidar.get(key)!r})")
+    elif f_lidar != w_lidar:
+        diffs.append(f"lidar {f_lidar!r} (wanted {w_lidar!r})")
+    return diffs
+
+
+def _written_files(out: Path, old: dict) -> list[Path]:
+    """Every file a simulator run with manifest ``old`` writes at ``out`` (names are
+    deterministic in the settings, so an interrupted run's files are covered too)."""
+    path = out / MANIFEST
+    try:
+        suite, names, frames = old["suite"], list(old["scenes"]), int(old["frames"])
+        seed, freq = old["seed"], float(old["lidar"]["frequency_hz"])
+        indices = [int(str(n).rsplit("-", 1)[1]) for n in names]
+        if suite not in SUITES or freq <= 0:
+            raise ValueError(suite)
+    except (KeyError, TypeError, ValueError, IndexError):
+        raise DataError(f"simulator manifest {path} is not in a format this version reads; "
+                        f"remove {out} yourself if it is no longer needed") from None
+    files = [out / MANIFEST] + [out / ".ehope_sim" / "scenes" / f"{n}.json" for n in names]
+    files += [out / VERSION / f"{t}.json" for t in TABLES] + [out / VERSION / "splits.json"]
+    files += [out / "splits.json", out / "side_table.json", out / "maps" / f"{token('map', suite, seed)}.png"]
+    for i in indices:
+        files += [out / _pcd_filename(suite, i, ts) for ts in _timestamps(suite, i, frames, freq)]
+    return files
+
+
+def _looks_like_dataset(out: Path) -> list[str]:
+    """Entries of ``out`` a dataset (ours or another) would have: the simulator's paths, a
+    nuScenes version folder (``v1.0-*``) or ``sweeps/``."""
+    return sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir()
+                  if p.name in OWNED or p.name == "sweeps" or (p.is_dir() and p.name.startswith("v1.0-")))
+
+
+def remove_previous_run(out, keep_manifest: bool = False) -> int:
+    """``--force``: delete the files an earlier simulator run wrote at ``out``, and nothing else.
+
+    The earlier run is known from its manifest (``.ehope_sim/manifest.json``): its tables,
+    splits, side table, map placeholder, per-scene parts and point clouds (whose names
+    follow from its settings), with the temporary files of an interrupted atomic write;
+    folders left empty are removed. Other files, e.g. a user's own in ``samples/``, stay.
+    A folder with dataset paths but no simulator manifest (a real nuScenes dataroot, or one
+    whose manifest was deleted) is refused: nothing there is provably the simulator's.
+    Returns the number of files removed. ``keep_manifest`` leaves the manifest itself, so a
+    later call (``generate_dataset(force=True)``) still knows the folder is the simulator's.
+    """
+    out = Path(out)
+    if not out.is_dir():
+        return 0
+    old = read_manifest(out)
+    if old is None:
+        found = _looks_like_dataset(out)
+        if found:
+            raise OutputExistsError(
+                f"{out} holds {', '.join(found)} but no simulator manifest ({MANIFEST}): it is not a data set "
+                "ehope simulate wrote (a real nuScenes dataroot?), so --force will not delete anything there; "
+                "choose another --out")
+        return 0
+    files = [f for f in _written_files(out, old) if not (keep_manifest and f == out / MANIFEST)]
+    by_dir: dict[Path, set[str]] = {}
+    for f in files:
+        by_dir.setdefault(f.parent, set()).add(f.name)
+    removed = 0
+    for folder, names in by_dir.items():
+        if not folder.is_dir() or folder.is_symlink():
+            continue
+        for entry in folder.iterdir():
+            name = entry.name
+            # atomic_write_bytes' temporary files: ".<name>.<random>.tmp"
+            tmp_of = name[1:-4].rsplit(".", 1)[0] if name.startswith(".") and name.endswith(".tmp") else None
+            if (name in names or tmp_of in names) and (entry.is_file() or entry.is_symlink()):
+                entry.unlink()
+                removed += 1
+    for folder in (out / "samples" / CHANNEL, out / "samples", out / "maps", out / VERSION,
+                   out / ".ehope_sim" / "scenes", out / ".ehope_sim"):
+        try:
+            folder.rmdir()  # only when empty: anything else in it is not ours
+        except OSError:
+            pass
+    return removed
 
 
 def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | None = None, seed: int = 0,
@@ -395,40 +553,30 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     ``scenes``: number of scenes (longtail: the first N of the 50 scripted scenarios; train:
     default 60); ``frames``: frames per scene (default 100 at 10 Hz); ``seed``: same seed,
     same bytes. An unfinished run with the same arguments resumes; a finished or different
-    one is kept unless ``force``. ``scenarios``: long-tail scenario names to render instead
-    of the first ``scenes``. Returns the dataroot path.
+    one is kept unless ``force``, which deletes only what that earlier simulator run wrote
+    (``remove_previous_run``; a folder holding another dataset is refused even then).
+    ``scenarios``: long-tail scenario names (each once) to render instead of the first
+    ``scenes``; giving both is an error. Returns the dataroot path.
     """
     out = Path(out)
     lidar = lidar or LidarConfig()
-    frames = 100 if frames is None else int(frames)
-    if frames < 2:
-        raise ConfigError(f"--frames must be at least 2, got {frames}")
-    if scenes is not None and scenes < 1:
-        raise ConfigError(f"--scenes must be at least 1, got {scenes}")
-    if suite == "longtail" and scenes is not None and scenes > len(LONGTAIL_SCENARIOS):
-        raise ConfigError(f"the longtail suite has {len(LONGTAIL_SCENARIOS)} scenarios; --scenes {scenes} is too many")
-    if scenarios is not None and suite != "longtail":
-        raise ConfigError("scenarios= picks long-tail scenarios; it needs suite='longtail'")
+    manifest = dataset_manifest(suite, scenes, frames, seed, lidar, scenarios)
+    frames = manifest["frames"]
     plans = plan_suite(suite, scenes, seed, scenarios)
-    manifest = _manifest(suite, [p.name for p in plans], frames, seed, lidar)
     work = out / ".ehope_sim"
     mpath = work / "manifest.json"
     check_writable(out, force=True, kind="dir")  # a file there is refused even with force
     if force and out.exists():
-        for name in OWNED:
-            p = out / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
+        remove_previous_run(out)
     elif mpath.is_file():
-        old = read_json(mpath, "simulator manifest")
+        old = read_manifest(out)
         if old.get("complete"):
             raise OutputExistsError(f"{out} already holds a finished dataset; pass --force to overwrite it")
-        old.pop("complete", None)
-        if old != manifest:
+        diffs = manifest_differences(old, manifest)
+        if diffs:
             raise OutputExistsError(
-                f"{out} holds an unfinished dataset made with other settings; pass --force to overwrite it")
+                f"{out} holds an unfinished dataset made with other settings ({'; '.join(diffs)}); "
+                "pass --force to overwrite it")
     else:
         check_writable(out, force=False, kind="dir")
     (work / "scenes").mkdir(parents=True, exist_ok=True)
