@@ -10,8 +10,15 @@ Both use a 16-beam x 360-step LiDAR so they build in a few seconds.
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
 
 from ehope.sim import LidarConfig, generate_dataset
+
+# No per-example deadline: on a shared 2-core machine one example can take 0.3 s for reasons
+# that have nothing to do with the code (hypothesis' 200 ms default made
+# test_yaw_quaternion_matches_pyquaternion fail under load). Speed is the benchmarks' job.
+settings.register_profile("ehope", deadline=None)
+settings.load_profile("ehope")
 
 TINY_LIDAR = LidarConfig(beams=16, azimuth_steps=360)
 TINY_LONGTAIL_SCENARIOS = ("occlusion_parked_car_truck", "construction_left_lane_closed", "intersection_straight")
