@@ -485,8 +485,6 @@ def parse_rows(spec: str) -> list[Row]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import platform
-
     rows = parse_rows(args.rows)
     sched = dataclasses.replace(QUICK) if args.quick else Schedule()
     for key in ("steps", "batch_size", "threads", "val_max_frames", "longtail_max_frames", "lr", "clip_length",
@@ -520,7 +518,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"== row {needed}", file=sys.stderr)
         results[needed] = run_row(ROW_BY_NAME[needed], args, sched, train_root, longtail_root, out)
     command = "ehope reproduce " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else "ehope reproduce"
-    machine = f"{platform.machine()} CPU, {sched.threads} torch thread(s), torch {torch.__version__}, device {args.device}"
+    from ehope.bench.machine import cpu_description
+
+    machine = f"{cpu_description()} CPU, {sched.threads} torch thread(s), torch {torch.__version__}, device {args.device}"
     tables = make_tables(results, command, args.quick, machine)
     results_dir.mkdir(parents=True, exist_ok=True)
     for name, text in tables.items():
