@@ -240,8 +240,7 @@ def load_state_dict(path: str | Path, verify: bool = True) -> tuple[dict[str, to
     """
     from safetensors.torch import load as st_load
 
-    weights_path, json_path, _ = checkpoint_paths(path)
-    existing_weights(path)
+    weights_path, json_path = existing_weights(path), checkpoint_paths(path)[1]
     data = weights_path.read_bytes()
     try:
         tensors = st_load(data)

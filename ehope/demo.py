@@ -126,21 +126,20 @@ def step_dataset(ctx: DemoContext) -> None:
     wanted = dataset_manifest("longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, scenarios=list(cfg.scenarios))
     old = read_manifest(root) if root.is_dir() else None
     diffs = manifest_differences(old, wanted) if old is not None else []
-    if old is None:
-        pass
-    elif not diffs:
-        if old.get("complete"):
+    if old is not None:
+        if not diffs and old.get("complete"):
             log(f"reusing the data set in {root}")
             return
-        log(f"resuming the unfinished data set in {root}")
-    elif old.get("complete"):
-        raise ConfigError(f"{root} holds a data set made with other settings: {'; '.join(diffs)}; "
-                          "remove it or choose another --out")
-    elif not cfg.force:
-        raise ConfigError(f"{root} holds an unfinished data set made with other settings: {'; '.join(diffs)}; "
-                          "pass --force to regenerate it, or choose another --out")
-    else:
-        log(f"--force: regenerating {root} (an unfinished data set made with other settings: {'; '.join(diffs)})")
+        if not diffs:
+            log(f"resuming the unfinished data set in {root}")
+        elif old.get("complete"):
+            raise ConfigError(f"{root} holds a data set made with other settings: {'; '.join(diffs)}; "
+                              "remove it or choose another --out")
+        elif not cfg.force:
+            raise ConfigError(f"{root} holds an unfinished data set made with other settings: {'; '.join(diffs)}; "
+                              "pass --force to regenerate it, or choose another --out")
+        else:
+            log(f"--force: regenerating {root} (an unfinished data set made with other settings: {'; '.join(diffs)})")
     log(f"data set: {len(cfg.scenarios)} long-tail scenarios (one per family) x {cfg.frames} frames, "
         f"{cfg.beams}-beam LiDAR -> {root}")
     # force only replaces a data set of other settings (or a folder without one); a matching

@@ -55,8 +55,7 @@ def load_model(checkpoint: str | Path, config: str | Path | None = None, device:
     from ehope.model.config import config_from_dict
 
     device = check_device(device)
-    weights, json_path, _ = checkpoint_paths(checkpoint)
-    existing_weights(checkpoint)
+    weights, json_path = existing_weights(checkpoint), checkpoint_paths(checkpoint)[1]
     meta = read_meta(weights) if json_path.is_file() else None
     if config is not None:
         model_config = load_config(config)

@@ -181,10 +181,12 @@ def check_world(root: Path, suite: str, sched: Schedule, seed: int, option: str)
     return "reuse" if found.get("complete") else "resume"
 
 
-def ensure_world(root: Path, suite: str, sched: Schedule, seed: int, option: str = "--train-root") -> Path:
+def ensure_world(root: Path, suite: str, sched: Schedule, seed: int, option: str = "--train-root",
+                 action: str | None = None) -> Path:
     """The dataroot at ``root`` with this run's settings: reused when finished, generated
-    (or resumed) by the simulator otherwise; a mismatch is refused (``check_world``)."""
-    if check_world(root, suite, sched, seed, option) == "reuse":
+    (or resumed) by the simulator otherwise; a mismatch is refused (``check_world``, unless
+    its ``action`` for this root was decided already)."""
+    if (action or check_world(root, suite, sched, seed, option)) == "reuse":
         return root
     from ehope.sim import LidarConfig, generate_dataset
 
@@ -500,10 +502,10 @@ def run(args: argparse.Namespace) -> int:
         check_writable(results_dir / name, args.force, kind="file")
     train_root, longtail_root = world_roots(args)
     # Both worlds checked before either is generated (a mismatch fails in a second).
-    check_world(train_root, "train", sched, args.seed, "--train-root")
-    check_world(longtail_root, "longtail", sched, args.seed, "--longtail-root")
-    train_root = ensure_world(train_root, "train", sched, args.seed, "--train-root")
-    longtail_root = ensure_world(longtail_root, "longtail", sched, args.seed, "--longtail-root")
+    train_action = check_world(train_root, "train", sched, args.seed, "--train-root")
+    longtail_action = check_world(longtail_root, "longtail", sched, args.seed, "--longtail-root")
+    train_root = ensure_world(train_root, "train", sched, args.seed, "--train-root", train_action)
+    longtail_root = ensure_world(longtail_root, "longtail", sched, args.seed, "--longtail-root", longtail_action)
 
     results: dict[str, dict] = {}
     for row in rows:

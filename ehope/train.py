@@ -643,7 +643,7 @@ def _resume(path, model, optimizer, scheduler, scaler, cfg: TrainConfig, info: D
     diff += [f"data {k}: saved {saved_data[k]!r}, now {data_info[k]!r}" for k in RESUME_DATA_KEYS
              if data_info and k in saved_data and k in data_info and saved_data[k] != data_info[k]]
     if model_config is not None and meta.config:
-        now = config_to_dict(model_config)
+        now = _plain(model_config)
         diff += [f"model config {k}: differs from the checkpoint's" for k in sorted(set(now) | set(meta.config))
                  if k != "name" and now.get(k) != meta.config.get(k)]
     if extra is not None and "memory" in meta.extra and _plain(extra.get("memory")) != _plain(meta.extra["memory"]):

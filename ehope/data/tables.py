@@ -8,8 +8,9 @@ table file, the record and the field.
 
 Checked: every table is a list of JSON objects; the fields that ``ehope.data`` and the
 summaries read exist (and poses have 3 translation and 4 rotation numbers); the tokens
-that chain samples and sweeps (``first_sample_token``, ``next`` / ``prev``, a sample's
-``data`` and ``anns``, a sweep's sensor calibration and ego pose) resolve.
+that chain samples and sweeps (``first_sample_token``, ``next`` / ``prev``, a sweep's sensor
+calibration and ego pose) resolve. (A sample's ``data`` and ``anns`` are built by the devkit
+from the sweep and annotation tables, so they always resolve.)
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from ehope.errors import DataError
 # table -> fields read by this package
 REQUIRED_FIELDS = {
     "scene": ("token", "name", "first_sample_token"),
-    "sample": ("token", "timestamp", "scene_token", "next", "prev", "data", "anns"),
+    "sample": ("token", "timestamp", "scene_token", "next", "prev"),
     "sample_data": ("token", "filename", "timestamp", "prev", "next", "calibrated_sensor_token", "ego_pose_token"),
     "sample_annotation": ("token", "instance_token", "translation", "size", "rotation", "num_lidar_pts"),
     "ego_pose": ("token", "translation", "rotation"),
@@ -69,20 +70,6 @@ def check_tables(nusc, table_root: str | Path) -> None:
                 if value not in tokens[target]:
                     raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}) field {field!r} "
                                     f"refers to {target} {value!r}, which is not in {target}.json")
-    sd_tokens, ann_tokens = tokens["sample_data"], {a["token"] for a in nusc.sample_annotation}
-    where = table_root / "sample.json"
-    for i, rec in enumerate(nusc.sample):
-        if not isinstance(rec["data"], dict) or not isinstance(rec["anns"], list):
-            raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}): 'data' must map "
-                            "channels to sample_data tokens and 'anns' be a list of annotation tokens")
-        for channel, token in rec["data"].items():
-            if token not in sd_tokens:
-                raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}) channel {channel} "
-                                f"refers to sample_data {token!r}, which is not in sample_data.json")
-        for token in rec["anns"]:
-            if token not in ann_tokens:
-                raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}) refers to "
-                                f"sample_annotation {token!r}, which is not in sample_annotation.json")
 
 
 def _is_vector(value, n: int) -> bool:
