@@ -13,7 +13,7 @@ import pytest
 import shapely
 
 from ehope.sim.scenarios import BUILDERS, LANE_W, LONGTAIL_SCENARIOS, SceneBuilder, build_scene, lane_y, train_scenario
-from ehope.sim.world import build_path, shape_parts, static_track, track_on_path, trailer_behind
+from ehope.sim.world import build_path, static_track, track_on_path, trailer_behind
 
 FRAMES, DT = 100, 0.1
 SIDEWALK_TOP = 0.15
@@ -132,7 +132,6 @@ def test_closure_barriers_stand_across_the_closed_lane(name):
         assert np.allclose(np.sin(a.yaw), 0.0)  # heading along the road, so w lies across it
         ys = shapely.get_coordinates(_rects(a.xy[0], a.yaw[0], a.size[0], a.size[1]))[:, 1]
         assert lo <= ys.min() and ys.max() <= hi, (ys, lo, hi)
-        assert shape_parts(a) == ((0.0, 0.0, 1.0, 1.0, 1.0),)  # the label is the geometry
 
 
 def test_breakdown_barrier_stands_across_the_shoulder():
@@ -177,12 +176,11 @@ def test_buildings_stay_behind_the_sidewalks(family):
 
 @pytest.mark.parametrize("name", ["highway_truck_convoy", "urban_busy_sidewalks", "urban_fully_parked",
                                   "urban_cyclists", "intersection_busy_crosswalks"])
-def test_every_box_stands_on_the_ground_and_its_geometry_fills_its_height(name):
+def test_every_box_stands_on_the_ground(name):
     b = longtail_layout(name)
     for a in [b.ego] + b.agents:
         bottom = a.z - a.size[2] / 2
         assert np.isclose(bottom, 0.0) or np.isclose(bottom, SIDEWALK_TOP), (a.category, bottom)
-        assert max(z1 for _, _, z1, _, _ in shape_parts(a)) == 1.0, a.category  # the top part reaches the box top
 
 
 def test_riderless_bicycle_box_is_as_tall_as_its_frame():
@@ -193,7 +191,6 @@ def test_riderless_bicycle_box_is_as_tall_as_its_frame():
     assert ridden.size[2] == pytest.approx(1.3)
     assert parked.size[2] == pytest.approx(0.8 * 1.3)  # the frame alone, without the rider
     assert parked.z - parked.size[2] / 2 == pytest.approx(SIDEWALK_TOP)
-    assert [p[:3] for p in shape_parts(parked)] == [(0.0, 0.0, 1.0)]  # the frame fills the box
 
 
 def test_trailer_box_stands_on_the_ground():

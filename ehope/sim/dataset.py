@@ -44,7 +44,8 @@ from ehope.sim.lidar import V1_DEFAULTS, BoxSet, LidarConfig, RayCaster, Weather
 from ehope.sim.scenarios import (
     EXTRA_SCENARIOS, FIGURE6_FRAMES, LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario,
 )
-from ehope.sim.world import CATEGORY_SPECS, STRUCTURE_SPECS, SceneSpec, shape_parts
+from ehope.sim.shapes import CATEGORY_SPECS, agent_parts
+from ehope.sim.world import STRUCTURE_SPECS, SceneSpec
 
 VERSION = "v1.0-ehope"
 # The world a dataset was rendered in, recorded in its manifest as "world". World 2: boxes
@@ -180,20 +181,15 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
     per-structure-name point counts, noise level, per-point agent index (P,) (-1: not an agent))."""
     agents = spec.agents
     n_agents = len(agents)
-    # Part boxes (shapes) of every agent, as offsets in its own frame.
-    owner, p_dx, p_z, p_size, p_refl = [], [], [], [], []
-    for i, a in enumerate(agents):
-        w, l, h = a.size
-        z_bottom = a.z - h / 2
-        for fx, z0, z1, fl, fw in shape_parts(a):
-            owner.append(i)
-            p_dx.append(fx * l)
-            p_z.append(z_bottom + h * (z0 + z1) / 2)
-            p_size.append((w * fw, l * fl, h * (z1 - z0)))
-            p_refl.append(a.reflectivity)
-    owner = np.array(owner, np.int64)
-    p_dx, p_z, p_refl = np.array(p_dx), np.array(p_z), np.array(p_refl)
-    p_size = np.array(p_size).reshape(len(owner), 3)
+    # Part boxes (shapes) of every agent, in its own frame (``ehope.sim.shapes.agent_parts``).
+    shapes = [agent_parts(a, spec.frames) for a in agents]
+    owner = np.concatenate([np.full(len(p.size), i, np.int64) for i, p in enumerate(shapes)]) if shapes \
+        else np.zeros(0, np.int64)
+    p_size = np.concatenate([p.size for p in shapes]).reshape(len(owner), 3) if shapes else np.zeros((0, 3))
+    p_refl = np.concatenate([p.reflectivity for p in shapes]) if shapes else np.zeros(0)
+    p_bottom = np.array([a.z - a.size[2] / 2 for a in agents])[owner] if shapes else np.zeros(0)
+    animated = any(len(p.center) > 1 for p in shapes)
+    rigid_offset = np.concatenate([p.at(0) for p in shapes]).reshape(len(owner), 3) if shapes else np.zeros((0, 3))
     st = spec.structures
     s_center = np.array([x.center for x in st]).reshape(len(st), 3)
     s_size = np.array([x.size for x in st]).reshape(len(st), 3)
@@ -228,9 +224,12 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
         parts = np.flatnonzero(is_near[owner]) if n_agents else np.zeros(0, np.int64)
         po = owner[parts]
         pyaw = ayaw[po]
-        px = axy[po, 0] + p_dx[parts] * np.cos(pyaw) - lx
-        py = axy[po, 1] + p_dx[parts] * np.sin(pyaw) - ly
-        c_parts = np.stack([px * cl + py * sl, -px * sl + py * cl, p_z[parts] - h], -1).reshape(-1, 3)
+        offset = np.concatenate([p.at(f) for p in shapes]).reshape(len(owner), 3)[parts] if animated \
+            else rigid_offset[parts]
+        cp, sp = np.cos(pyaw), np.sin(pyaw)
+        px = axy[po, 0] + offset[:, 0] * cp - offset[:, 1] * sp - lx
+        py = axy[po, 1] + offset[:, 0] * sp + offset[:, 1] * cp - ly
+        c_parts = np.stack([px * cl + py * sl, -px * sl + py * cl, p_bottom[parts] + offset[:, 2] - h], -1).reshape(-1, 3)
         sdx, sdy = s_center[:, 0] - lx, s_center[:, 1] - ly
         s_near = np.flatnonzero(np.hypot(sdx, sdy) - s_radius < reach)
         c_struct = np.stack([sdx[s_near] * cl + sdy[s_near] * sl, -sdx[s_near] * sl + sdy[s_near] * cl,
