@@ -16,6 +16,7 @@ MEMORY = ["--agents", "8", "--frames", "1", "--stream", "0"]
 SCALING = ["--agents", "8", "--threads", "1", "--repeats", "1", "--routes", "0", "--qr-route", "--cholesky-route",
            "--polar-route", "--no-progress"]
 ROUTING = ["--frames", "2", "--warmup", "0"]
+LATENCY = ["--frames", "2", "--warmup", "0", "--threads", "1"]
 
 BAD = [
     ("sim", SIM + ["--per-family", "0"], "--per-family"),
@@ -34,6 +35,10 @@ BAD = [
     ("memory", MEMORY + ["--stream", "5", "--stream-agents", "0"], "--stream-agents"),
     ("memory", MEMORY + ["--dim", "6"], "--dim"),  # was MemoryConfig's message, naming no option
     ("memory", MEMORY + ["--device", "tpu"], "--device"),
+    ("latency", LATENCY + ["--frames", "0"], "--frames"),
+    ("latency", LATENCY + ["--warmup", "-1"], "--warmup"),
+    ("latency", LATENCY + ["--threads", "1", "0"], "--threads"),
+    ("latency", LATENCY + ["--threads", "100000"], "--threads"),
     ("routing", ROUTING + ["--frames", "0"], "--frames"),  # wrote an empty result
     ("routing", ROUTING + ["--frames", "-1"], "--frames"),  # was Python slicing: all but the last
     ("routing", ROUTING + ["--warmup", "-1"], "--warmup"),

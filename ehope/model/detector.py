@@ -298,8 +298,10 @@ class EnhancedHOPE(nn.Module):
         timings["backbone"] = time.perf_counter() - t
         t = time.perf_counter()
         head = self.head(feat)
-        agents = self.agent_encoder(feat, head)
         timings["head"] = time.perf_counter() - t
+        t = time.perf_counter()
+        agents = self.agent_encoder(feat, head)
+        timings["agents"] = time.perf_counter() - t
         t = time.perf_counter()
         refined = self._run_routed(
             lambda r, rows: self.interaction(agents.features[rows], agents.positions[rows], agents.mask[rows], r),

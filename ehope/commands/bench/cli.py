@@ -13,6 +13,7 @@ BENCHMARKS: list[tuple[str, str, str]] = [
     ("sim", "ehope.commands.bench.sim", "embedded-world generation: frames/s, MB per 1000 frames, projected long-tail suite time"),
     ("lid", "ehope.commands.bench.lid", "LID monitor ms per frame (xyz, pillar_rp, stem) vs scikit-dimension TwoNN"),
     ("routing", "ehope.commands.bench.routing", "adaptive LID routing vs static deep: latency and GFLOPs per scene family, interleaved per frame"),
+    ("latency", "ehope.commands.bench.latency", "per-stage latency (LID, pillars, backbone, head, agents, interaction, memory, decode, tracker) per route and thread count"),
     ("memory", "ehope.commands.bench.memory", "episodic memory + tracker ms per frame at L = 64 / 384; RSS over a 10,000-frame stream"),
 ]
 
