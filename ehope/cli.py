@@ -23,6 +23,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("summary", "ehope.commands.summary", "table of a dataroot: frames, points, objects per class, occlusion events; --realism: LiDAR statistics beside real sweeps"),
     ("demo", "ehope.commands.demo", "the main job on the embedded world: small data set, summary table, BEV pictures"),
     ("train", "ehope.commands.train", "train a model (one process or torchrun DDP; exact --resume)"),
+    ("diagnose", "ehope.commands.diagnose", "where the detection accuracy goes: per-class AP, confusion, heading flips, velocity by speed, recall by range and points, size"),
     ("eval", "ehope.commands.eval", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
     ("detect", "ehope.commands.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),
     ("reproduce", "ehope.commands.reproduce", "train and evaluate the rows of the paper's Tables 1-3 on the embedded world"),

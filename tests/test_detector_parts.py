@@ -13,13 +13,25 @@ from hypothesis import strategies as st
 from ehope.errors import ConfigError
 from ehope.model.agents import AgentBoxHead, AgentEncoder
 from ehope.model.backbone import BEVBackbone
+from ehope.model.class_stats import (
+    CLASS_MEAN_SIZE,
+    EGO_BODY_HALF_WIDTH,
+    EGO_BODY_X,
+    class_size_bounds,
+)
 from ehope.model.config import (
     BackboneConfig,
     EHopeConfig,
     config_from_dict,
     load_config,
 )
-from ehope.model.decode import boxes_from_tensors, circle_nms, decode_codes, find_peaks
+from ehope.model.decode import (
+    bound_boxes,
+    boxes_from_tensors,
+    circle_nms,
+    decode_codes,
+    find_peaks,
+)
 from ehope.model.head import CODE_SIZE, HeadOutput
 from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
 from ehope.model.pillars import PillarEncoder
@@ -29,7 +41,7 @@ from ehope.model.targets import (
     encode_boxes,
     gaussian_radius,
 )
-from ehope.structures import Boxes
+from ehope.structures import DETECTION_CLASSES, Boxes, Frame
 
 
 # ---------------------------------------------------------------- config
@@ -238,14 +250,15 @@ def test_find_peaks_recovers_planted_peaks():
     assert single.cells[0, 0] == 4 and single.is_peak[0].tolist() == [True, False, False, False, False]
 
 
-def test_boxes_from_tensors_nms_per_class_and_threshold(small_config):
+@pytest.mark.parametrize("bounded,x0", [(False, 0.0), (True, 10.0)])  # bounded: away from the ego's body
+def test_boxes_from_tensors_nms_per_class_and_threshold(small_config, bounded, x0):
     cfg = small_config()
     box = torch.zeros(4, 9)
-    box[:, 0] = torch.tensor([0.0, 0.2, 0.1, 5.0])
+    box[:, 0] = torch.tensor([0.0, 0.2, 0.1, 5.0]) + x0
     box[:, 3:6] = 1.0
     score = torch.tensor([0.9, 0.8, 0.7, 0.05])
     label = torch.tensor([0, 0, 5, 0])
-    boxes, idx = boxes_from_tensors(box, score, label, cfg)
+    boxes, idx = boxes_from_tensors(box, score, label, cfg, bounded=bounded)
     # box 1 is suppressed by box 0 (same class, 0.2 m), box 2 is another class, box 3 is below threshold
     assert idx.tolist() == [0, 2] and boxes.label.tolist() == [0, 5]
     assert boxes.score.tolist() == pytest.approx([0.9, 0.7])
@@ -320,3 +333,103 @@ def test_default_circle_nms_keeps_adjacent_lanes_and_parked_rows():
     centres = torch.tensor([[10.0, 0.0], [10.0, 3.5], [10.0, -2.6], [10.3, 0.2]])  # lanes, a parked row, a duplicate
     kept = circle_nms(centres, torch.tensor([0.9, 0.8, 0.7, 0.6]), radius)
     assert sorted(kept.tolist()) == [0, 1, 2]
+
+
+# ---------------------------------------------------------------- physical bounds (issue 20)
+def _holds_ego(boxes: Boxes) -> np.ndarray:
+    """Per box: its footprint contains the ego origin, or its centre lies on the ego's body."""
+    c, s = np.cos(boxes.yaw), np.sin(boxes.yaw)
+    x, y = boxes.center[:, 0], boxes.center[:, 1]
+    along, across = -(c * x + s * y), s * x - c * y
+    origin = (np.abs(along) <= boxes.size[:, 1] / 2) & (np.abs(across) <= boxes.size[:, 0] / 2)
+    body = (x >= EGO_BODY_X[0]) & (x <= EGO_BODY_X[1]) & (np.abs(y) <= EGO_BODY_HALF_WIDTH)
+    return origin | body
+
+
+def test_class_size_bounds_follow_the_class_order_and_contain_the_means():
+    b = class_size_bounds()
+    assert b.mean.shape == b.low.shape == b.high.shape == (len(DETECTION_CLASSES), 3)
+    assert np.allclose(b.mean[DETECTION_CLASSES.index("bus")], CLASS_MEAN_SIZE["bus"])
+    assert (b.low < b.mean).all() and (b.mean < b.high).all() and (b.high < b.reject).all()
+    # The decoded absurdities of issue 20 lie beyond the reject bound; a long bus does not.
+    bus, car = DETECTION_CLASSES.index("bus"), DETECTION_CLASSES.index("car")
+    assert (np.array([4.95, 49.5, 9.75]) > b.reject[bus]).any() and 25.0 > b.reject[car, 1]
+    assert (np.array([2.55, 18.75, 3.2]) <= b.high[bus]).all()
+
+
+def test_bound_boxes_hand_cases(small_config):
+    cfg = small_config()  # z range [-3, 3]
+    ped, car, bus, truck = (DETECTION_CLASSES.index(c) for c in ("pedestrian", "car", "bus", "truck"))
+    rows = [  # x, y, z, w, l, h, yaw, vx, vy, label
+        (20, 5, 0, 1.9, 4.5, 1.6, 0, 0, 0, car),  # 0 plain: unchanged
+        (20, -5, 0, 1.9, 15.0, 1.6, 0, 0, 0, car),  # 1 too long, within reject: clamped
+        (-20, 5, 0, 1.9, 25.0, 1.6, 0, 0, 0, car),  # 2 the 25 m car: dropped
+        (30, 8, 0, 4.95, 49.5, 9.75, 0.3, 0, 0, bus),  # 3 the 49.5 m bus: dropped
+        (10, 10, 0, 0.05, 0.05, 0.3, 0, 0, 0, ped),  # 4 tiny pedestrian: clamped up, kept
+        (0.3, 0.1, 0, 0.7, 0.7, 1.7, 0, 0, 0, ped),  # 5 on the ego's body: dropped
+        (-6, 0.5, 0, 2.5, 14.0, 3.0, 0.05, 0, 0, truck),  # 6 footprint holds the origin: dropped
+        (3.0, 0.0, 0, 0.7, 0.7, 1.7, 0, 0, 0, ped),  # 7 centre on the bonnet: dropped
+        (20, 20, 4.0, 1.9, 4.5, 1.6, 0, 0, 0, car),  # 8 above the grid: dropped
+        (20, 25, float("nan"), 1.9, 4.5, 1.6, 0, 0, 0, car),  # 9 non-finite: dropped
+        (-3.0, 0.0, 0, 0.7, 0.7, 1.7, 0, 0, 0, ped),  # 10 behind the rear bumper: kept
+    ]
+    t = torch.tensor([r[:9] for r in rows], dtype=torch.float64)
+    label = torch.tensor([r[9] for r in rows])
+    out, keep = bound_boxes(t, label, cfg)
+    assert keep.tolist() == [True, True, False, False, True, False, False, False, False, False, True]
+    b = class_size_bounds()
+    assert torch.equal(out[0], t[0])
+    assert out[1, 4].item() == pytest.approx(b.high[car, 1]) and torch.equal(out[1, 3:4], t[1, 3:4])
+    assert np.allclose(out[4, 3:6].numpy(), b.low[ped])
+    assert torch.equal(out[:, [0, 1, 2, 6, 7, 8]][keep], t[:, [0, 1, 2, 6, 7, 8]][keep])  # only sizes change
+
+
+def test_bounds_change_nothing_inside_them_and_keep_nms(small_config):
+    """Boxes well inside their bounds and away from the ego decode exactly as without bounds."""
+    cfg = small_config()
+    rng = np.random.default_rng(3)
+    b = class_size_bounds()
+    n = 60
+    label = rng.integers(0, len(DETECTION_CLASSES), n)
+    box = np.zeros((n, 9))
+    box[:, 0], box[:, 1] = rng.uniform(5, 12, n) * rng.choice([-1, 1], n), rng.uniform(-12, 12, n)
+    box[:, 3:6] = b.mean[label] * rng.uniform(0.8, 1.2, (n, 3))
+    box[:, 6] = rng.uniform(-np.pi, np.pi, n)
+    box[:, 3:6] = np.minimum(box[:, 3:6], np.abs(box[:, :1]) - 0.5)  # no footprint reaches the origin
+    box[:, 3:6] = np.maximum(box[:, 3:6], b.low[label])
+    score = torch.from_numpy(rng.uniform(0, 1, n)).float()
+    args = (torch.from_numpy(box).float(), score, torch.from_numpy(label))
+    on, idx_on = boxes_from_tensors(*args, cfg)
+    off, idx_off = boxes_from_tensors(*args, cfg, bounded=False)
+    assert idx_on.tolist() == idx_off.tolist() and len(on) > 10
+    assert np.array_equal(on.size, off.size) and np.array_equal(on.center, off.center)
+
+
+@pytest.mark.parametrize("num_points", [0, 1, 100])
+def test_untrained_head_on_tiny_frames_gives_only_bounded_boxes(small_config, num_points, monkeypatch):
+    import functools
+
+    from ehope.model import detector
+
+    torch.manual_seed(0)
+    model = detector.EnhancedHOPE(small_config())
+    with torch.no_grad():  # an untrained head that fires everywhere, 3 x 14 x 4 m: too long for most classes
+        model.head.heatmap[-1].bias.fill_(3.0)
+        model.head.regression[-1].bias[3:6] = torch.tensor([math.log(3.0), math.log(14.0), math.log(4.0)])
+    rng = np.random.default_rng(num_points)
+    pts = np.concatenate([rng.uniform(-6, 6, (num_points, 2)), rng.uniform(-1.5, 1, (num_points, 1)),
+                          rng.uniform(0, 100, (num_points, 1)), np.zeros((num_points, 1))], 1).astype(np.float32)
+    frame = Frame(points=pts, timestamp=0, ego_to_global=np.eye(4), lidar_to_ego=np.eye(4), sample_token="t")
+    boxes = model.predict([frame])[0].boxes
+    if num_points == 0:
+        assert len(boxes) == 0
+        return
+    b = class_size_bounds()
+    assert len(boxes) > 0
+    assert (boxes.size <= b.high[boxes.label] + 1e-6).all() and (boxes.size >= b.low[boxes.label] - 1e-6).all()
+    assert not _holds_ego(boxes).any() and np.isfinite(boxes.center).all()
+    # The same model without the bounds decodes oversized boxes and boxes on the ego (so this test can fail).
+    monkeypatch.setattr(detector, "boxes_from_tensors", functools.partial(boxes_from_tensors, bounded=False))
+    model.reset()
+    raw = model.predict([frame])[0].boxes
+    assert (raw.size > b.high[raw.label]).any() and _holds_ego(raw).any()

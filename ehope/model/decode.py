@@ -2,8 +2,11 @@
 
 Peaks are cells that equal the 3x3 max of the class-maximum heatmap (CenterNet's max-pool
 NMS); the top K by score are kept. Codes decode back to ego-frame boxes by inverting
-``targets.encode_boxes``. Circle NMS (CenterPoint) keeps, per class, the highest-scoring
-box among those whose centres lie within that class's radius.
+``targets.encode_boxes``. Before thresholding, ``bound_boxes`` holds every box to the
+physical bounds of ``class_stats`` (sizes clamped into the class range or, when absurdly
+large, the box dropped; boxes on the ego's own body or outside the grid's height dropped).
+Circle NMS (CenterPoint) then keeps, per class, the highest-scoring box among those whose
+centres lie within that class's radius.
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ehope.model.class_stats import EGO_BODY_HALF_WIDTH, EGO_BODY_X, class_size_bounds
 from ehope.model.config import EHopeConfig
 from ehope.model.losses import gather_cells
 from ehope.structures import Boxes
@@ -55,6 +59,33 @@ def decode_codes(code: torch.Tensor, cells: torch.Tensor, config: EHopeConfig) -
     return torch.cat([x[..., None], y[..., None], code[..., 2:3], size, yaw[..., None], code[..., 8:10]], dim=-1)
 
 
+def bound_boxes(box: torch.Tensor, label: torch.Tensor, config: EHopeConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, 9) decoded boxes and (K,) labels → (sizes clamped into their class bounds, (K,) keep mask).
+
+    The rules and why are in ``ehope.model.class_stats``: a size axis beyond
+    ``REJECT_FACTOR`` times its class's high bound drops the box, otherwise sizes are
+    clamped into [low, high]; a box whose footprint contains the ego origin or whose centre
+    lies on the ego's body is dropped; so is one centred outside the pillar grid's z range,
+    and one with a non-finite value.
+    """
+    bounds = class_size_bounds()
+    cls = label.long().clamp(0, len(bounds.mean) - 1)
+    low, high, reject = (torch.as_tensor(a, dtype=box.dtype, device=box.device)[cls]
+                         for a in (bounds.low, bounds.high, bounds.reject))
+    size = box[:, 3:6]
+    keep = torch.isfinite(box).all(dim=1) & (size <= reject).all(dim=1)
+    size = torch.minimum(torch.maximum(size, low), high)
+    x, y, z, yaw = box[:, 0], box[:, 1], box[:, 2], box[:, 6]
+    # The ego origin in each box's own frame: inside the footprint when within half l and half w.
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    along, across = -(c * x + s * y), s * x - c * y
+    holds_origin = (along.abs() <= size[:, 1] / 2) & (across.abs() <= size[:, 0] / 2)
+    on_body = (x >= EGO_BODY_X[0]) & (x <= EGO_BODY_X[1]) & (y.abs() <= EGO_BODY_HALF_WIDTH)
+    z0, z1 = config.pillars.point_range[2], config.pillars.point_range[5]
+    keep &= ~holds_origin & ~on_body & (z >= z0) & (z <= z1)
+    return torch.cat([box[:, :3], size, box[:, 6:]], dim=1), keep
+
+
 def circle_nms(centers: torch.Tensor, scores: torch.Tensor, radius: float) -> torch.Tensor:
     """Greedy NMS on centre distance: indices (into the inputs) kept, by descending score.
 
@@ -77,13 +108,18 @@ def circle_nms(centers: torch.Tensor, scores: torch.Tensor, radius: float) -> to
 
 
 def boxes_from_tensors(box: torch.Tensor, score: torch.Tensor, label: torch.Tensor, config: EHopeConfig,
-                       valid: torch.Tensor | None = None) -> tuple[Boxes, torch.Tensor]:
-    """One frame: (K, 9) boxes, (K,) scores and labels → thresholded, NMS'd ``Boxes``.
+                       valid: torch.Tensor | None = None, bounded: bool = True) -> tuple[Boxes, torch.Tensor]:
+    """One frame: (K, 9) boxes, (K,) scores and labels → bounded, thresholded, NMS'd ``Boxes``.
 
-    Returns the boxes and the indices (into K) they came from, for attaching agent features.
+    ``bounded`` applies ``bound_boxes`` first (off: the raw head boxes, for measuring what
+    the bounds change). Returns the boxes and the indices (into K) they came from, for
+    attaching agent features.
     """
     dc = config.decode
     keep = score >= dc.score_threshold
+    if bounded:
+        box, plausible = bound_boxes(box, label, config)
+        keep &= plausible
     if valid is not None:
         keep &= valid
     idx = torch.nonzero(keep).flatten()
