@@ -20,6 +20,7 @@ from ehope.engine.checkpoint import (
     load_weights,
     read_meta,
     restore_rng,
+    resumable,
     save_training_state,
     save_weights,
 )
@@ -124,15 +125,23 @@ def test_training_state_roundtrip_and_rng(tmp_path):
     rng = capture_rng()
     expected = torch.rand(5)
     state = TrainingState(step=3, epoch=1, batch_in_epoch=2, optimizer=opt.state_dict(), scheduler=None, scaler=None, rng=rng)
-    save_training_state(tmp_path / "s.safetensors", state)
-    assert checkpoint_paths(tmp_path / "s.safetensors")[2].is_file()
+    save_weights(tmp_path / "s", net, step=3)
+    state_path = save_training_state(tmp_path / "s.safetensors", state)
+    assert state_path == checkpoint_paths(resumable(tmp_path / "s.safetensors"))[2] and state_path.is_file()
+    assert state_path.name == "s.step-00000003.state.safetensors"
     torch.rand(7)
     loaded = load_training_state(tmp_path / "s")
     restore_rng(loaded.rng)
     assert torch.equal(torch.rand(5), expected)
     assert (loaded.step, loaded.epoch, loaded.batch_in_epoch) == (3, 1, 2)
-    (tmp_path / "s.state.pt").write_bytes(b"garbage")
-    with pytest.raises(CheckpointError, match="s.state.pt is corrupt"):
+    # The optimizer state comes back with its exact types and values (int parameter keys, tuples, tensors).
+    back = loaded.optimizer
+    assert back["param_groups"] == opt.state_dict()["param_groups"]
+    for k, v in opt.state_dict()["state"].items():
+        assert set(back["state"][k]) == set(v) and all(torch.equal(back["state"][k][n], v[n]) for n in v)
+    assert type(loaded.rng["python"]) is tuple and loaded.rng["numpy"][1].dtype == rng["numpy"][1].dtype
+    state_path.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="s.step-00000003.state.safetensors is corrupt"):
         load_training_state(tmp_path / "s")
 
 

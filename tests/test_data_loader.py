@@ -203,7 +203,8 @@ def test_missing_and_broken_tables(mini_layout, tmp_path):
     rows = json.loads((root / "v1.0-mini" / "sample_annotation.json").read_text())
     rows[0]["instance_token"] = "ghost"
     (root / "v1.0-mini" / "sample_annotation.json").write_text(json.dumps(rows))
-    with pytest.raises(DataError, match="inconsistent.*ghost"):
+    # The devkit's own KeyError names only the token; the table, record and field are named instead.
+    with pytest.raises(DataError, match=r"sample_annotation.json: record 0 .*'instance_token' refers to instance 'ghost'"):
         NuScenesFrames(root, "v1.0-mini")
 
 

@@ -20,7 +20,7 @@ import torch
 import torch.multiprocessing as mp
 from torch import nn
 
-from ehope.engine.checkpoint import checkpoint_paths, load_state_dict, load_training_state
+from ehope.engine.checkpoint import checkpoint_paths, load_state_dict, load_training_state, resumable
 from ehope.errors import CheckpointError, ConfigError
 from ehope.engine.training import TrainConfig, train
 
@@ -211,14 +211,15 @@ def _stopped(out, **kw):
 
 def test_resume_refuses_a_torn_checkpoint(tmp_path):
     res = _stopped(tmp_path)
-    state_file = checkpoint_paths(res.checkpoint)[2]
+    state_file = checkpoint_paths(resumable(res.checkpoint))[2]
     old_state = tmp_path / "state_step2.bin"
     shutil.copy(state_file, old_state)
     res4 = train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=8, stop_after=4), collate_fn=toy_collate,
                  resume=res.checkpoint)
     assert res4.step == 4
-    # A crash after the weights and JSON of step 4 were written, before the state file was.
-    shutil.copy(old_state, checkpoint_paths(res4.checkpoint)[2])
+    # A step-4 snapshot whose state file is that of step 2 (a crash can no longer leave one: the
+    # state is the snapshot's last file; this one is made by hand).
+    shutil.copy(old_state, checkpoint_paths(resumable(res4.checkpoint))[2])
     with pytest.raises(CheckpointError, match="torn.*step 4.*step 2"):
         train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=8), collate_fn=toy_collate, resume=res4.checkpoint)
 
@@ -274,3 +275,70 @@ def test_ctrl_c_finishes_the_step_and_resumes_exactly(tmp_path):
     for k, v in full.state_dict().items():
         assert torch.equal(v, resumed.state_dict()[k]), f"resumed run differs on {k}"
     assert signal.getsignal(signal.SIGINT) is before  # restored
+
+
+class _Crash(Exception):
+    """A stand-in for a kill in the middle of a checkpoint save."""
+
+
+# The renames of one resumable save, in order: the weights and JSON (``save_weights``), then the
+# snapshot's weights (a hard link), JSON and training state (``save_training_state``).
+SAVE_RENAMES = ("weights", "json", "snapshot weights", "snapshot json", "snapshot state")
+
+
+@pytest.mark.parametrize("crash_at", [*range(len(SAVE_RENAMES)), "prune"],
+                         ids=[*SAVE_RENAMES, "prune"])
+def test_a_crash_at_any_moment_of_a_save_leaves_a_complete_checkpoint(tmp_path, monkeypatch, crash_at):
+    full = _fresh_model()
+    train(full, ToyDataset(), _cfg(tmp_path / "full", steps=8), collate_fn=toy_collate)
+    res = _stopped(tmp_path / "cut")  # a complete snapshot of step 2
+    calls = {"replace": 0}
+    real_replace, real_unlink = os.replace, os.unlink
+
+    def replace(src, dst):
+        if calls["replace"] == crash_at:
+            # A kill -9 would leave the temporary behind; the writer's own cleanup is skipped.
+            os.link(src, os.path.join(os.path.dirname(src), ".last.killed.tmp"))
+            raise _Crash(f"killed before the rename of the {SAVE_RENAMES[crash_at]}")
+        calls["replace"] += 1
+        return real_replace(src, dst)
+
+    def unlink(path, *a, **kw):
+        if crash_at == "prune" and ".step-00000002" in str(path):
+            raise _Crash("killed while removing the old snapshot")
+        return real_unlink(path, *a, **kw)
+
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(os, "unlink", unlink)
+    with pytest.raises(_Crash):
+        train(_fresh_model(), ToyDataset(), _cfg(tmp_path / "cut", steps=8, stop_after=4), collate_fn=toy_collate,
+              resume=res.checkpoint)
+    monkeypatch.undo()
+    # The previous snapshot survives until the new one is whole; resume picks the newest complete one.
+    expected_step = 4 if crash_at == "prune" else 2
+    assert load_training_state(res.checkpoint).step == expected_step
+    assert any(p.name.endswith(".tmp") for p in (tmp_path / "cut").iterdir()) == (crash_at != "prune")
+    resumed = _fresh_model(seed=3)
+    assert train(resumed, ToyDataset(), _cfg(tmp_path / "cut", steps=8), collate_fn=toy_collate,
+                 resume=res.checkpoint).finished
+    for k, v in full.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), f"resumed run differs on {k}"
+    assert not any(p.name.endswith(".tmp") for p in (tmp_path / "cut").iterdir())  # stale temporaries removed
+
+
+def test_a_pickled_training_state_is_never_loaded(tmp_path):
+    res = _stopped(tmp_path)
+    for p in (tmp_path).glob("last.step-*"):
+        p.unlink()
+    marker = tmp_path / "pwned"
+
+    class Exploit:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    import pickle
+
+    (tmp_path / "last.state.pt").write_bytes(pickle.dumps({"step": 2, "x": Exploit()}))
+    with pytest.raises(CheckpointError, match="last.state.pt is a pickle.*not loaded"):
+        train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=8), collate_fn=toy_collate, resume=res.checkpoint)
+    assert not marker.exists()

@@ -8,6 +8,9 @@ from __future__ import annotations
 import argparse
 import math
 
+MAX_SEED = 2**32 - 1  # numpy's seeds are 32-bit; torch's would overflow past 2**64
+MAX_THREADS = 1024  # torch starts every thread it is asked for: 10^5 of them is a typo, not a machine
+
 
 def _int(text: str) -> int:
     try:
@@ -43,7 +46,32 @@ def nonnegative_int(text: str) -> int:
     return _at_least(_int(text), 0, False, text)
 
 
-seed = nonnegative_int
+def seed(text: str) -> int:
+    """An integer in [0, 2**32 - 1] (what numpy accepts as a seed)."""
+    value = _at_least(_int(text), 0, False, text)
+    if value > MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_SEED} (2**32 - 1), got {text}")
+    return value
+
+
+def threads(text: str) -> int:
+    """A thread count in [1, MAX_THREADS]."""
+    value = _at_least(_int(text), 1, False, text)
+    if value > MAX_THREADS:
+        raise argparse.ArgumentTypeError(f"must be at most {MAX_THREADS}, got {text}")
+    return value
+
+
+def check_run_numbers(seed_value: int | None = None, threads_value: int | None = None) -> None:
+    """The same bounds for values that reached a command through a recipe or a dataclass, not argparse."""
+    from ehope.errors import ConfigError
+
+    for option, value, parse in (("--seed", seed_value, seed), ("--threads", threads_value, threads)):
+        if value is not None:
+            try:
+                parse(str(value))
+            except argparse.ArgumentTypeError as err:
+                raise ConfigError(f"{option} {err}") from None
 
 
 def positive_float(text: str) -> float:

@@ -31,6 +31,7 @@ from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_json, check_writable
 from ehope.lid.router import ROUTE_NAMES
 from ehope.metrics.detection import write_nuscenes_results
+from ehope.paths import check_can_write
 from ehope.resources import SHIPPED_WEIGHTS
 from ehope.track import TRACKERS
 
@@ -74,7 +75,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tracker", choices=(*TRACKERS, "none"), default="hope", help="tracker for track ids (default: %(default)s)")
     p.add_argument("--route", type=int, choices=(0, 1, 2), default=None, help="force one route (default: LID routing)")
     p.add_argument("--device", default="cpu", help="torch device (default: %(default)s)")
-    p.add_argument("--threads", type=argtypes.positive_int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=argtypes.threads, default=None, help="torch CPU threads")
     p.add_argument("--max-frames", type=argtypes.positive_int, default=None, help="only the first N frames")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="overwrite an existing --out folder")
@@ -83,7 +84,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    out = check_writable(args.out, args.force, kind="dir")
+    out = check_can_write(check_writable(args.out, args.force, kind="dir"))
     if args.threads:
         torch.set_num_threads(args.threads)
     source = Path(args.input)

@@ -10,8 +10,10 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from ehope.commands import argtypes
 from ehope.commands.options import add_options, from_args
 from ehope.engine.evaluation import EvalOptions, evaluate, format_metrics
+from ehope.paths import check_can_write
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,6 +34,8 @@ def options_from_args(args) -> EvalOptions:
 
 def run(args: argparse.Namespace) -> int:
     opts = options_from_args(args)
+    argtypes.check_run_numbers(threads_value=opts.threads)
+    check_can_write(opts.out)  # before the inference, not when metrics.json is written after it
     metrics = evaluate(opts)
     print(format_metrics(metrics))
     print(f"\nwrote {Path(opts.out) / 'metrics.json'}")

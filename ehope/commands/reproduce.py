@@ -52,7 +52,7 @@ from ehope.commands import argtypes
 from ehope.data import NuScenesFrames
 from ehope.data.side_table import load_side_table
 from ehope.devices import check_device
-from ehope.engine.checkpoint import read_meta
+from ehope.engine.checkpoint import has_training_state, read_meta
 from ehope.engine.evaluation import EvalOptions, evaluate
 from ehope.engine.machine import cpu_description
 from ehope.engine.train_config import TrainConfig
@@ -253,8 +253,7 @@ def run_row(row: Row, args, sched: Schedule, train_root: Path, longtail_root: Pa
     dataset = build_dataset(train_root, "v1.0-ehope", "synth_train", seed=args.seed)
     cfg = train_config(args, sched, row_dir)
     resume = None
-    last = row_dir / "train" / "last.state.pt"
-    if last.exists() and not (row_dir / "train" / "final.safetensors").exists():
+    if has_training_state(row_dir / "train" / "last") and not (row_dir / "train" / "final.safetensors").exists():
         resume = row_dir / "train" / "last.safetensors"  # an interrupted reproduce run picks up here
     result = train(model, dataset, cfg, model_config=config, resume=resume,
                    data_info={"dataroot": str(train_root), "split": "synth_train", "sweeps": 1},

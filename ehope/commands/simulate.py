@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beams", type=int, default=None, help=f"LiDAR beams (default: the preset's: {preset_values('beams')})")
     parser.add_argument("--azimuth-steps", type=int, default=None,
                         help=f"LiDAR azimuth steps per revolution (default: the preset's: {preset_values('azimuth_steps')})")
-    parser.add_argument("--range", type=float, default=None,
+    parser.add_argument("--range", type=argtypes.positive_float, default=None,
                         help=f"LiDAR maximum range in metres (default: the preset's: {preset_values('max_range')})")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 

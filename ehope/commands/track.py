@@ -10,6 +10,8 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from ehope.commands import argtypes
 from ehope.data import NuScenesFrames
 from ehope.data.side_table import load_side_table
@@ -24,6 +26,24 @@ from ehope.metrics.tracking import (
     tracking_results_json,
 )
 from ehope.track import TRACKERS
+
+
+def check_detections(dets: dict, source) -> None:
+    """Refuse detections with a non-finite centre, size, yaw or score, or a size <= 0: a NaN
+    translation would otherwise enter the tracker's filters and corrupt its tracks silently.
+    (Unknown velocities, NaN in devkit files, are zeroed by the reader.)"""
+    for token, boxes in dets.items():
+        for name in ("center", "size", "yaw", "score"):
+            values = np.asarray(getattr(boxes, name), dtype=np.float64).reshape(len(boxes), -1)
+            bad = ~np.isfinite(values).all(axis=1)
+            if name == "size":
+                bad |= ~(values > 0).all(axis=1)
+            if bad.any():
+                j = int(np.flatnonzero(bad)[0])
+                field = {"center": "translation", "yaw": "rotation", "score": "detection_score"}.get(name, name)
+                raise DataError(f"{source}: sample {token}: box {j} has a bad {field} "
+                                f"{values[j].tolist()} (must be finite{', > 0' if name == 'size' else ''})")
+
 
 # -- CLI: ehope track -------------------------------------------------------------------------
 
@@ -65,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         print("detections: noisy ground truth (visible boxes + noise, drop-outs, false positives), not a detector")
     else:
         dets = load_detection_file(args.detections, frames.nusc)
+        check_detections(dets, args.detections)
         print(f"detections: {args.detections} ({len(dets)} samples)")
     summary = {}
     all_tracks = run_tracking(frames, kinds, dets, NoisyGTConfig(seed=args.seed), scenes, use_points=not args.no_points)

@@ -14,11 +14,18 @@ from pathlib import Path
 
 import torch
 
+from ehope.commands import argtypes
 from ehope.commands.options import add_options, from_args
 from ehope.engine.distributed import is_main_process, shutdown
-from ehope.engine.train_config import TrainConfig, TrainData, TrainModel, check_device, load_recipe
-from ehope.engine.train_output import check_out_is_folder, check_output, resume_path
+from ehope.engine.train_config import (
+    TrainConfig,
+    TrainData,
+    TrainModel,
+    check_device,
+    load_recipe,
+)
 from ehope.engine.train_data import dataset_of
+from ehope.engine.train_output import check_out_is_folder, check_output, resume_path
 from ehope.engine.training import build_model, init_from, train
 from ehope.errors import ConfigError
 from ehope.resources import config_path, shipped_configs
@@ -51,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     model_opts = from_args(TrainModel, args, recipe and recipe.model)
     data = from_args(TrainData, args, recipe and recipe.data)
     cfg = from_args(TrainConfig, args, recipe and recipe.train)
+    argtypes.check_run_numbers(cfg.seed, cfg.threads)
     check_device(cfg.device)
     config = _model_config(model_opts.config)
     out = Path(cfg.out)

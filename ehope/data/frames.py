@@ -7,12 +7,14 @@ folder has no poses: tracks stay in that frame and frames are spaced ``1 / hz`` 
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
 from ehope.data import read_pcd_bin
 from ehope.data.loader import NEAR_RECORD_RANGE
+from ehope.data.points import MAX_POINTS_PER_FRAME
 from ehope.errors import ConfigError, DataError
 from ehope.structures import Frame
 
@@ -27,9 +29,10 @@ def read_frame_file(path: Path) -> np.ndarray:
         pts[:, 4] = 0.0  # ring index → time lag 0 (a single sweep)
         # A LIDAR_TOP file is in its sensor's frame: drop its no-return / ego-body records as the loader does.
         return np.ascontiguousarray(pts[np.einsum("pi,pi->p", pts[:, :3], pts[:, :3]) >= NEAR_RECORD_RANGE ** 2])
+    _check_npy_header(path)
     try:
         arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as err:
+    except (ValueError, OSError, EOFError) as err:
         # numpy's own words ("Cannot load file containing pickled data") say what it refused, not why:
         # a file that is not in .npy format at all (text, another binary) ends up there too.
         with open(path, "rb") as fh:
@@ -44,12 +47,41 @@ def read_frame_file(path: Path) -> np.ndarray:
     return frame_points(arr, str(path))
 
 
+def _check_npy_header(path: Path) -> None:
+    """Refuse an ``.npy`` file by its header, before its data is read: not a real numeric
+    (N, 3|4|5) array, more than ``MAX_POINTS_PER_FRAME`` rows, or shorter than its shape says."""
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+            if version not in read:
+                raise DataError(f"{path}: .npy format version {version[0]}.{version[1]} is not read here "
+                                "(numpy.save writes 1.0 for a plain numeric array)")
+            shape, _, dtype = read[version](fh)
+            offset = fh.tell()
+    except (ValueError, OSError, SyntaxError, TypeError):
+        return  # not an .npy header at all: np.load's error path below names it
+    _check_layout(dtype, shape, str(path))
+    need = offset + math.prod(shape) * dtype.itemsize
+    if path.stat().st_size < need:
+        raise DataError(f"{path}: its header declares a {dtype} {shape} array ({need:,} bytes), the file has "
+                        f"{path.stat().st_size:,}: truncated")
+
+
+def _check_layout(dtype: np.dtype, shape: tuple, where: str) -> None:
+    real = dtype.kind in "iuf" and dtype.fields is None  # integers, floats: not complex, object, records, bool
+    if len(shape) != 2 or shape[1] not in (3, 4, 5) or not real:
+        raise DataError(f"{where}: expected a real numeric (N, 3|4|5) array of x, y, z[, intensity[, time lag]], "
+                        f"got {dtype} {tuple(shape)}")
+    if shape[0] > MAX_POINTS_PER_FRAME:
+        raise DataError(f"{where}: {shape[0]:,} points, more than the {MAX_POINTS_PER_FRAME:,} a frame may hold "
+                        "(ehope.data.points.MAX_POINTS_PER_FRAME)")
+
+
 def frame_points(arr, where: str = "points") -> np.ndarray:
     """(N, 5) float32 ``Frame`` points from an (N, 3|4|5) array; rows with a non-finite value dropped."""
     arr = np.asarray(arr)
-    if arr.ndim != 2 or arr.shape[1] not in (3, 4, 5) or not np.issubdtype(arr.dtype, np.number):
-        raise DataError(f"{where}: expected a numeric (N, 3|4|5) array of x, y, z[, intensity[, time lag]], "
-                        f"got {arr.dtype} {arr.shape}")
+    _check_layout(arr.dtype, arr.shape, where)
     pts = np.zeros((len(arr), 5), np.float32)
     pts[:, : arr.shape[1]] = arr
     finite = np.isfinite(pts).all(axis=1)

@@ -26,10 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ehope.data.points import load_pcd_bin
+from ehope.data.points import MAX_POINTS_PER_FRAME, load_pcd_bin
 from ehope.data.tables import check_tables
 from ehope.errors import DataError
 from ehope.geometry import invert_transform, make_transform, transform_points
+from ehope.paths import inside
 from ehope.structures import CLASS_INDEX, Boxes, Frame
 
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -74,11 +75,13 @@ def open_nuscenes(dataroot: str | os.PathLike, version: str = "v1.0-ehope", verb
     except AssertionError as err:  # the devkit asserts on e.g. a missing map mask file
         raise DataError(f"nuScenes dataroot {root} rejected by the devkit: {err}") from None
     except KeyError as err:
-        raise DataError(f"nuScenes tables in {table_root} are inconsistent: token {err} is referenced but missing") from None
+        raise DataError(_find_malformed_table(table_root)
+                        or f"nuScenes tables in {table_root} are inconsistent: token {err} is referenced but missing") from None
     except (TypeError, AttributeError, IndexError) as err:
-        raise DataError(f"nuScenes tables in {table_root} have an unexpected layout: {type(err).__name__}: {err}") from None
+        raise DataError(_find_malformed_table(table_root)
+                        or f"nuScenes tables in {table_root} have an unexpected layout: {type(err).__name__}: {err}") from None
     except Exception as err:  # the devkit raises bare Exception for e.g. a map table without log_tokens
-        raise DataError(f"nuscenes-devkit could not open {table_root}: {err}") from None
+        raise DataError(_find_malformed_table(table_root) or f"nuscenes-devkit could not open {table_root}: {err}") from None
     check_tables(nusc, table_root)  # what the devkit lets through: non-list tables, missing fields, dangling tokens
     return nusc
 
@@ -93,6 +96,25 @@ def _find_broken_table(table_root: Path) -> str:
         except json.JSONDecodeError as err:
             return f"nuScenes table {path} is not valid JSON (line {err.lineno}, column {err.colno}): {err.msg}"
     return f"a nuScenes table in {table_root} is not valid JSON"
+
+
+def _find_malformed_table(table_root: Path) -> str | None:
+    """What ``check_tables`` says of the raw tables (error path only: a ``{}`` table or a
+    dangling token makes the devkit fail on whatever refers to it, naming the wrong thing)."""
+    import types
+
+    tables = {}
+    for name in TABLE_NAMES:
+        try:
+            with open(table_root / f"{name}.json", encoding="utf-8") as fh:
+                tables[name] = json.load(fh)
+        except (OSError, ValueError):
+            return None  # reported by the caller's own message
+    try:
+        check_tables(types.SimpleNamespace(dataroot=str(table_root.parent), **tables), table_root)
+    except DataError as err:
+        return str(err)
+    return None
 
 
 def split_scene_names(nusc, split: str | None) -> list[str]:
@@ -188,6 +210,8 @@ class NuScenesFrames(Sequence):
             scene = self.nusc.get("scene", self.nusc.field2token("scene", "name", name)[0])
             indices, token, k = [], scene["first_sample_token"], 0
             while token:
+                if k > len(self.nusc.sample):  # only an unchecked ``nusc`` can get here (check_tables)
+                    raise DataError(f"scene {name}: its sample chain does not end (a 'next' cycle in sample.json)")
                 sample = self.nusc.get("sample", token)
                 indices.append(len(self._refs))
                 self._refs.append(FrameRef(token, scene["token"], name, k, int(sample["timestamp"])))
@@ -233,7 +257,7 @@ class NuScenesFrames(Sequence):
     def lidar_path(self, i: int) -> Path:
         """The key sweep's ``.pcd.bin`` path of frame ``i``."""
         sd = self.nusc.get("sample_data", self.nusc.get("sample", self._refs[i].sample_token)["data"][LIDAR_CHANNEL])
-        return self.dataroot / sd["filename"]
+        return inside(self.dataroot, sd["filename"], f"sample_data {sd['token']} field 'filename'")
 
     # --- loading ----------------------------------------------------------------------
     def _poses(self, sd: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -254,7 +278,8 @@ class NuScenesFrames(Sequence):
         chunks, num_raw, dropped, near, used = [], 0, 0, 0, 0
         current = sd
         while current is not None and used < self.sweeps:
-            pf = load_pcd_bin(self.dataroot / current["filename"])
+            pf = load_pcd_bin(inside(self.dataroot, current["filename"],
+                                     f"sample_data {current['token']} field 'filename'"))
             num_raw, dropped = num_raw + pf.num_raw, dropped + pf.num_dropped
             xyz = pf.points[:, :3].astype(np.float64)
             far = np.einsum("pi,pi->p", xyz, xyz) >= NEAR_RECORD_RANGE ** 2
@@ -273,6 +298,9 @@ class NuScenesFrames(Sequence):
             used += 1
             current = self.nusc.get("sample_data", current["prev"]) if current["prev"] else None
         points = np.concatenate(chunks) if chunks else np.zeros((0, 5), np.float32)
+        if len(points) > MAX_POINTS_PER_FRAME:
+            raise DataError(f"sample {ref.sample_token}: {used} sweep(s) stack to {len(points):,} points, more than "
+                            f"the {MAX_POINTS_PER_FRAME:,} a frame may hold (use fewer --sweeps)")
 
         meta = {"num_raw_points": num_raw, "nonfinite_dropped": dropped, "near_dropped": near,
                 "empty": len(points) == 0,

@@ -3,7 +3,8 @@
 A ``.pcd.bin`` file is a flat array of little-endian float32 records, five per point:
 x, y, z, intensity, ring index (docs/conventions.md §2). Nothing else is in the file, so its size
 must be a multiple of 20 bytes; anything else means the file was truncated or is not a
-LiDAR file, and we say so instead of reshaping garbage.
+LiDAR file, and we say so instead of reshaping garbage. A file of more than
+``MAX_POINTS_PER_FRAME`` records is refused by its size, before anything is read.
 """
 from __future__ import annotations
 
@@ -17,6 +18,11 @@ from ehope.errors import DataError
 
 POINT_DIMS = 5
 RECORD_BYTES = POINT_DIMS * 4
+# The most points one frame may hold (a file, or the sweeps stacked into one frame). Real
+# spinning LiDARs give up to a few 100 000 points per sweep; the bound keeps a corrupt or
+# hostile file from allocating gigabytes here and in every O(N) step after (voxelisation,
+# the rule monitor's neighbour queries).
+MAX_POINTS_PER_FRAME = 2_000_000
 
 
 @dataclass
@@ -39,6 +45,9 @@ def load_pcd_bin(path: str | os.PathLike) -> PointFile:
             f"LiDAR file {path} has {size} bytes, not a multiple of {RECORD_BYTES} "
             f"({POINT_DIMS} float32 per point): truncated or not a .pcd.bin file"
         )
+    if size // RECORD_BYTES > MAX_POINTS_PER_FRAME:
+        raise DataError(f"LiDAR file {path} holds {size // RECORD_BYTES:,} points, more than the "
+                        f"{MAX_POINTS_PER_FRAME:,} a frame may hold (ehope.data.points.MAX_POINTS_PER_FRAME)")
     try:
         raw = np.fromfile(path, dtype="<f4")
     except OSError as err:

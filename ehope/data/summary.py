@@ -8,8 +8,8 @@ objects; the class-range condition of §7 is applied by the Occ-Track metric, no
 Hidden signs (not annotated, so not in the detection metrics) are counted beside them as
 "(+N sign)".
 
-Point counts are the records in each key frame's ``.pcd.bin`` (file size / 20 bytes), so
-the summary reads no point data and stays fast on large dataroots.
+Point counts are the finite records in each key frame's ``.pcd.bin`` (the loader's count); a
+file larger than ``MAX_POINTS_PER_FRAME`` records is refused by its size before it is read.
 """
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ import numpy as np
 from ehope.data.loader import LIDAR_CHANNEL, open_nuscenes, split_scene_names
 from ehope.data.points import load_pcd_bin
 from ehope.data.side_table import FILENAME, load_side_table
+from ehope.errors import DataError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
 from ehope.structures import DETECTION_CLASSES
 
@@ -130,8 +131,11 @@ def summarize_dataset(dataroot: str | os.PathLike, version: str = "v1.0-ehope", 
     for name in scenes:
         scene = nusc.get("scene", nusc.field2token("scene", "name", name)[0])
         points, objects, instances = [], dict.fromkeys(DETECTION_CLASSES, 0), {c: set() for c in DETECTION_CLASSES}
-        token = scene["first_sample_token"]
+        token, walked = scene["first_sample_token"], 0
         while token:
+            walked += 1
+            if walked > len(nusc.sample):  # only an unchecked ``nusc`` can get here (check_tables)
+                raise DataError(f"scene {name}: its sample chain does not end (a 'next' cycle in sample.json)")
             sample = nusc.get("sample", token)
             sd = nusc.get("sample_data", sample["data"][LIDAR_CHANNEL])
             path = root / sd["filename"]

@@ -33,15 +33,38 @@ class DistInfo:
         return self.rank == 0
 
 
+MAX_WORLD_SIZE = 65536  # ranks; a larger WORLD_SIZE is a typo, not a cluster
+
+
+def _env_int(name: str, default: int, low: int, high: int) -> int:
+    """An integer from torchrun's environment in [low, high]; ConfigError naming the variable otherwise."""
+    text = os.environ.get(name, "").strip() or str(default)
+    try:
+        value = int(text)
+    except ValueError:
+        raise ConfigError(f"environment variable {name}={text!r} is not an integer") from None
+    if not low <= value <= high:
+        raise ConfigError(f"environment variable {name}={value} must be in [{low}, {high}]")
+    return value
+
+
+def dist_info_from_env() -> DistInfo:
+    """``RANK``, ``WORLD_SIZE`` and ``LOCAL_RANK`` as torchrun sets them (one process when unset), checked."""
+    world = _env_int("WORLD_SIZE", 1, 1, MAX_WORLD_SIZE)
+    rank = _env_int("RANK", 0, 0, MAX_WORLD_SIZE - 1)
+    if rank >= world:
+        raise ConfigError(f"environment variable RANK={rank} must be less than WORLD_SIZE={world}")
+    return DistInfo(rank, world, _env_int("LOCAL_RANK", 0, 0, MAX_WORLD_SIZE - 1))
+
+
 def is_main_process() -> bool:
     """Rank 0 (or the only process), read from torchrun's environment before any group exists."""
-    return int(os.environ.get("RANK", "0")) == 0
+    return dist_info_from_env().is_main
 
 
 def setup_distributed(device: str) -> tuple[DistInfo, torch.device]:
     """Join the process group when launched by torchrun (WORLD_SIZE > 1); pick the device."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    info = DistInfo(int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0")))
+    info = dist_info_from_env()
     dev = check_device(device)
     if info.enabled:
         if dev.type == "cuda":
@@ -50,7 +73,14 @@ def setup_distributed(device: str) -> tuple[DistInfo, torch.device]:
             dev = torch.device("cuda", info.local_rank)
             torch.cuda.set_device(dev)
         if not dist.is_initialized():
-            dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+            missing = [v for v in ("MASTER_ADDR", "MASTER_PORT") if not os.environ.get(v)]
+            if missing:
+                raise ConfigError(f"WORLD_SIZE={info.world_size} asks for several ranks, but {', '.join(missing)} "
+                                  "is not set: start the run with torchrun, or unset WORLD_SIZE")
+            try:
+                dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+            except (ValueError, RuntimeError) as err:  # e.g. a MASTER_PORT that is not a port
+                raise ConfigError(f"cannot join the process group of {info.world_size} ranks: {err}") from None
     return info, dev
 
 

@@ -18,7 +18,13 @@ import json
 import sys
 from pathlib import Path
 
-from ehope.engine.checkpoint import checkpoint_paths, load_training_state, read_meta
+from ehope.engine.checkpoint import (
+    checkpoint_files,
+    has_training_state,
+    load_training_state,
+    read_meta,
+    resumable,
+)
 from ehope.engine.train_config import TrainConfig
 from ehope.errors import CheckpointError, ConfigError
 from ehope.io import OutputExistsError, check_writable
@@ -34,13 +40,16 @@ def check_out_is_folder(out: Path) -> None:
 def resume_path(resume: str | Path | None, out: Path) -> Path | None:
     """The checkpoint ``--resume`` names: ``auto`` = ``OUT/last`` when it exists (else None)."""
     if resume == "auto":
-        return out / "last.safetensors" if checkpoint_paths(out / "last")[2].exists() else None
+        return out / "last.safetensors" if has_training_state(out / "last") else None
     if resume is None:
         return None
     resume = Path(resume)
-    if not checkpoint_paths(resume)[2].is_file():
-        raise CheckpointError(f"--resume {resume}: training state {checkpoint_paths(resume)[2]} not found "
-                              "(a resumable checkpoint is OUT/last.safetensors)")
+    if resume.is_dir():
+        raise CheckpointError(f"--resume {resume} is a folder; give its checkpoint, e.g. {resume / 'last.safetensors'}")
+    try:
+        resumable(resume)
+    except CheckpointError as err:
+        raise CheckpointError(f"--resume {resume}: {err} (a resumable checkpoint is OUT/last.safetensors)") from None
     return resume
 
 
@@ -81,7 +90,7 @@ def _check_resume_out(out: Path, resume: Path) -> None:
     """Resuming into a non-empty ``out``: it must be this run's own folder (see the module docstring)."""
     if not out.exists() or not any(out.iterdir()):
         return
-    own = {p.resolve() for p in checkpoint_paths(resume)}
+    own = {p.resolve() for p in checkpoint_files(resume)}
     tc = out / "train_config.json"
     if not tc.exists():
         if all(p.resolve() in own for p in out.iterdir()):

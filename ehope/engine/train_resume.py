@@ -1,10 +1,11 @@
 """Exact resume: check that a checkpoint continues this very run, then restore its state.
 
-``NAME.state.pt`` beside the weights holds optimizer, scheduler, scaler, every rank's RNG
-states and the data position (epoch, batches consumed). A resume is refused (ConfigError,
-listing what differs) when the options of ``TrainConfig.resume_keys``, the data record
-(``RESUME_DATA_KEYS``), the model config (its memory included) or the number of ranks differ;
-and (CheckpointError) when the three files of the checkpoint are from different steps.
+The newest complete snapshot of the checkpoint (``ehope.engine.checkpoint.resumable``) holds
+optimizer, scheduler, scaler, every rank's RNG states and the data position (epoch, batches
+consumed). A resume is refused (ConfigError, listing what differs) when the options of
+``TrainConfig.resume_keys``, the data record (``RESUME_DATA_KEYS``), the model config (its
+memory included) or the number of ranks differ; and (CheckpointError) when no snapshot is
+complete (its files from different steps, or a pickled state of an older version).
 """
 from __future__ import annotations
 
@@ -21,7 +22,9 @@ from ehope.engine.checkpoint import (
     load_training_state,
     load_weights,
     read_meta,
+    remove_stale_temporaries,
     restore_rng,
+    resumable,
 )
 from ehope.engine.distributed import DistInfo
 from ehope.engine.train_config import TrainConfig
@@ -61,15 +64,15 @@ def resume_differences(meta: CheckpointMeta, state: TrainingState, cfg: TrainCon
 
 def restore(path, model: nn.Module, optimizer, scheduler, scaler, cfg: TrainConfig, info: DistInfo, *,
             model_config=None, data_info: dict | None = None) -> tuple[int, int, int]:
-    """Load checkpoint ``path`` into the run's objects; returns ``(step, epoch, batches consumed in epoch)``."""
+    """Load checkpoint ``path`` into the run's objects; returns ``(step, epoch, batches consumed in epoch)``.
+
+    Rank 0 first removes the temporaries a killed save left beside the checkpoint.
+    """
+    if info.is_main:
+        remove_stale_temporaries(path)
+    path = resumable(path)  # the newest snapshot whose weights, JSON and state agree
     state = load_training_state(path)
     meta = read_meta(path)
-    if meta.step != state.step:
-        # The three files are each written atomically, but not as one: a crash between them
-        # leaves weights of one step beside the optimizer and RNG state of another.
-        raise CheckpointError(f"checkpoint {path} is torn: its weights are from step {meta.step}, its training "
-                              f"state ({checkpoint_paths(path)[2].name}) from step {state.step}; resume from an "
-                              "earlier checkpoint")
     diff = resume_differences(meta, state, cfg, model_config, data_info)
     if diff:
         raise ConfigError(f"cannot resume {path} exactly; options differ: " + "; ".join(diff))

@@ -19,8 +19,9 @@ What the loop owns (the losses themselves are the model's, ``EnhancedHOPE.traini
 - A tqdm bar with loss and frames/s; scalars to ``log.jsonl`` always and to TensorBoard
   when the ``tensorboard`` package is installed (``ehope.engine.train_log``).
 
-Outputs in ``out/``: ``last.safetensors|.json|.state.pt`` (resumable, every
-``checkpoint_every`` steps and on interruption), ``final.safetensors|.json`` at the end,
+Outputs in ``out/``: ``last.step-N.safetensors|.json|.state.safetensors`` snapshots
+(resumable, every ``checkpoint_every`` steps and on interruption; the previous complete one
+is kept until the next is whole, ``ehope.engine.checkpoint``), ``final.safetensors|.json`` at the end,
 ``log.jsonl``, ``train_config.json``. Nothing is written until the options, data, checkpoint
 and old log have been checked, so a run that fails before it starts leaves nothing behind
 (the rules for an existing ``out/`` are in ``ehope.engine.train_output``).

@@ -19,6 +19,16 @@ from ehope.resources import config_path, shipped_configs
 from ehope.structures import DETECTION_CLASSES
 
 NUM_ROUTES = 3
+# Upper bounds of the sizes a config may ask for. A config (or a checkpoint's JSON) is input:
+# a channel count of 10^9 or a memory horizon of 10^12 frames must be a one-line ConfigError,
+# not an allocation that takes the machine down. They are far above any useful model.
+MAX_WIDTH = 8192  # channels / token widths / hidden sizes
+MAX_COUNT = 65536  # agents, objects, detections, tokens per frame, memory horizon (frames)
+MAX_BLOCKS = 64  # conv blocks per backbone stage
+MAX_STRIDE = 16  # per backbone stage
+MAX_HEADS = 256
+MAX_GRID_CELLS = 4096 * 4096  # pillars of the BEV grid (nx * ny)
+MAX_LID_BUDGET = 1_000_000  # rows of the LID monitor's neighbour search
 INTERACTION_KINDS = ("ghn", "transformer", "euclidean", "pairwise", "none")
 ROUTING_MODES = ("lid", "static_deep", "random")
 
@@ -53,7 +63,11 @@ class PillarConfig:
             n = (hi - lo) / size
             if abs(n - round(n)) > 1e-6:
                 raise ConfigError(f"{where}.pillar_size[{axis}]={size} does not divide the range {hi - lo}")
-        _positive(self.channels, f"{where}.channels")
+        _positive(self.channels, f"{where}.channels", MAX_WIDTH)
+        nx, ny = self.grid_size
+        if nx * ny > MAX_GRID_CELLS:
+            raise ConfigError(f"{where}: the pillar grid {nx}x{ny} has more than {MAX_GRID_CELLS:,} cells "
+                              "(ehope.model.config.MAX_GRID_CELLS)")
 
 
 @dataclass
@@ -73,11 +87,17 @@ class BackboneConfig:
         n = len(self.channels)
         if n == 0 or len(self.strides) != n:
             raise ConfigError(f"{where}: channels and strides need the same (non-zero) length")
+        for i, (c, st) in enumerate(zip(self.channels, self.strides)):
+            _positive(c, f"{where}.channels[{i}]", MAX_WIDTH)
+            _positive(st, f"{where}.strides[{i}]", MAX_STRIDE)
+        _positive(self.neck_channels, f"{where}.neck_channels", MAX_WIDTH)
+        _positive(self.out_stride, f"{where}.out_stride", MAX_STRIDE ** n)
+        _positive(self.groups, f"{where}.groups", MAX_WIDTH)
         if len(self.blocks) != NUM_ROUTES or any(len(b) != n for b in self.blocks):
             raise ConfigError(f"{where}.blocks: expected {NUM_ROUTES} routes x {n} stages, got {self.blocks}")
         for s in range(n):
             counts = [self.blocks[r][s] for r in range(NUM_ROUTES)]
-            if min(counts) < 0 or counts != sorted(counts):
+            if min(counts) < 0 or max(counts) > MAX_BLOCKS or counts != sorted(counts):
                 raise ConfigError(f"{where}.blocks: stage {s} block counts must be >= 0 and non-decreasing "
                                   f"from shallow to deep, got {counts}")
         _positive(self.groups, f"{where}.groups")
@@ -107,13 +127,13 @@ class HeadConfig:
     velocity: bool = True  # regress (vx, vy); meaningful with stacked sweeps (time-lag column)
 
     def validate(self, where: str) -> None:
-        _positive(self.channels, f"{where}.channels")
+        _positive(self.channels, f"{where}.channels", MAX_WIDTH)
         if self.num_classes != len(DETECTION_CLASSES):
             raise ConfigError(f"{where}.num_classes must be {len(DETECTION_CLASSES)} (the nuScenes classes)")
-        _positive(self.min_radius, f"{where}.min_radius")
+        _positive(self.min_radius, f"{where}.min_radius", MAX_WIDTH)
         if not 0 < self.gaussian_overlap < 1:
             raise ConfigError(f"{where}.gaussian_overlap must lie in (0, 1), got {self.gaussian_overlap}")
-        _positive(self.max_objects, f"{where}.max_objects")
+        _positive(self.max_objects, f"{where}.max_objects", MAX_COUNT)
 
 
 @dataclass
@@ -127,9 +147,9 @@ class AgentConfig:
     hidden: int = 128  # box-head MLP width
 
     def validate(self, where: str) -> None:
-        _positive(self.num_agents, f"{where}.num_agents")
-        _positive(self.dim, f"{where}.dim")
-        _positive(self.hidden, f"{where}.hidden")
+        _positive(self.num_agents, f"{where}.num_agents", MAX_COUNT)
+        _positive(self.dim, f"{where}.dim", MAX_WIDTH)
+        _positive(self.hidden, f"{where}.hidden", MAX_WIDTH)
         if not 0 <= self.min_score < 1:
             raise ConfigError(f"{where}.min_score must lie in [0, 1), got {self.min_score}")
         if self.match_radius <= 0:
@@ -161,6 +181,20 @@ class RoutingConfig:
     def validate(self, where: str) -> None:
         if self.mode not in ROUTING_MODES:
             raise ConfigError(f"{where}.mode must be one of {ROUTING_MODES}, got {self.mode!r}")
+        # The LID package's own configs, typed and bounded here so that a checkpoint's JSON with
+        # e.g. string centres is refused by name (their constructors would iterate the string).
+        from ehope.lid.monitor import LIDConfig
+        from ehope.lid.router import RouterConfig
+
+        for name, cls in (("monitor", LIDConfig), ("router", RouterConfig)):
+            try:
+                built = _build(cls, getattr(self, name), f"{where}.{name}")
+            except ConfigError as err:
+                raise ConfigError(str(err).replace("\n", " ")) from None
+            if name == "monitor":
+                _positive(built.point_budget, f"{where}.monitor.point_budget", MAX_LID_BUDGET)
+                _positive(built.embedding_budget, f"{where}.monitor.embedding_budget", MAX_LID_BUDGET)
+                _positive(built.rp_dim, f"{where}.monitor.rp_dim", MAX_WIDTH)
 
 
 @dataclass
@@ -180,7 +214,7 @@ class DecodeConfig:
             raise ConfigError(f"{where}.score_threshold must lie in [0, 1)")
         if len(self.nms_radius) != len(DETECTION_CLASSES) or min(self.nms_radius) < 0:
             raise ConfigError(f"{where}.nms_radius: expected {len(DETECTION_CLASSES)} radii >= 0")
-        _positive(self.max_detections, f"{where}.max_detections")
+        _positive(self.max_detections, f"{where}.max_detections", MAX_COUNT)
 
 
 @dataclass
@@ -243,6 +277,12 @@ class MemoryConfig:
             self.__post_init__()  # fields may have been set after construction
         except ConfigError as err:
             raise ConfigError(f"{where}: {err}") from None
+        for name, high in (("dim", MAX_WIDTH), ("heads", MAX_HEADS), ("horizon", MAX_COUNT),
+                           ("tokens_per_frame", MAX_COUNT), ("ltm_key_dim", MAX_WIDTH), ("ltm_hidden", MAX_WIDTH)):
+            if getattr(self, name) is not None:
+                _positive(getattr(self, name), f"{where}.{name}", high)
+        for name in ("pos_scale", "time_scale"):
+            _positive(getattr(self, name), f"{where}.{name}")
 
 
 @dataclass
@@ -303,9 +343,12 @@ class EHopeConfig:
         return self.pillars.pillar_size[0] * s, self.pillars.pillar_size[1] * s
 
 
-def _positive(value, where: str) -> None:
-    if not isinstance(value, (int, float)) or value <= 0:
+def _positive(value, where: str, high: float | None = None) -> None:
+    """``value`` > 0 (and at most ``high``, one of the MAX_* bounds above), else ConfigError naming the key."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
         raise ConfigError(f"{where} must be a positive number, got {value!r}")
+    if high is not None and value > high:
+        raise ConfigError(f"{where}={value!r} is more than the {high:,} allowed (ehope.model.config MAX_* bounds)")
 
 
 def _convert(value, hint, where: str):
@@ -347,6 +390,14 @@ def _convert(value, hint, where: str):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         (item,) = typing.get_args(hint)
         return [_convert(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        args = typing.get_args(hint)
+        items = [args[0]] * len(value) if len(args) == 2 and args[1] is Ellipsis else list(args)
+        if len(items) != len(value):
+            raise ConfigError(f"{where}: expected {len(items)} values, got {len(value)}")
+        return tuple(_convert(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, items)))
     raise ConfigError(f"{where}: unsupported type {hint}")
 
 
