@@ -27,6 +27,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("eval", "ehope.commands.eval", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
     ("detect", "ehope.commands.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),
     ("reproduce", "ehope.commands.reproduce", "train and evaluate the rows of the paper's Tables 1-3 on the embedded world"),
+    ("export", "ehope.commands.export", "write the detector as ONNX graphs (one per route + box head) for onnxruntime"),
     ("lid", "ehope.commands.lid", "LID d̂ per frame and scene family, Figure-4 plot, AUROC separation table"),
     ("calibrate", "ehope.commands.calibrate", "set the LID routing thresholds tau1 < tau2 and centres from a split"),
     ("track", "ehope.commands.track", "track a split (HOPE / greedy / Kalman), write track JSON, print Occ-Track and Occ-Recall"),

@@ -14,6 +14,7 @@ BENCHMARKS: list[tuple[str, str, str]] = [
     ("lid", "ehope.commands.bench.lid", "LID monitor ms per frame (xyz, pillar_rp, stem) vs scikit-dimension TwoNN"),
     ("routing", "ehope.commands.bench.routing", "adaptive LID routing vs static deep: latency and GFLOPs per scene family, interleaved per frame"),
     ("latency", "ehope.commands.bench.latency", "per-stage latency (LID, pillars, backbone, head, agents, interaction, memory, decode, tracker) per route and thread count"),
+    ("onnx", "ehope.commands.bench.onnx", "onnxruntime vs eager latency per route: whole frame and the exported network part, median and p95, 1 and 2 threads"),
     ("memory", "ehope.commands.bench.memory", "episodic memory + tracker ms per frame at L = 64 / 384; RSS over a 10,000-frame stream"),
 ]
 
