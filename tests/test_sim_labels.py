@@ -1,4 +1,4 @@
-"""Labels as nuScenes writes them (world v2): boxes enclose their object's points, one size per
+"""Labels as nuScenes writes them (world v2 on): boxes enclose their object's points, one size per
 instance, num_lidar_pts = the devkit's points_in_box count; the world version in the manifest."""
 from __future__ import annotations
 
@@ -145,15 +145,46 @@ def test_world_version_is_written_and_shown(tmp_path):
     kw = _small(tmp_path)
     root = generate_dataset(**kw)
     manifest = json.loads((root / ".ehope_sim" / "manifest.json").read_text())
-    assert manifest["world"] == WORLD_VERSION == 2 and manifest["complete"]
+    assert manifest["world"] == WORLD_VERSION == 3 and manifest["complete"]
+    assert manifest["terrain"] is False  # the v1 sensor's data sets keep the flat world
     assert load_side_table(root).generator["world"] == WORLD_VERSION
-    assert world_version(root) == 2 and read_manifest(root)["world"] == 2
+    assert world_version(root) == 3 and read_manifest(root)["world"] == 3
     (tmp_path / "empty").mkdir()
     assert world_version(tmp_path / "empty") is None
     _make_v1(root, complete=True)
     assert world_version(root) == 1 and read_manifest(root)["world"] == 1
     wanted = ds.dataset_manifest("longtail", scenes=1, frames=2, lidar=kw["lidar"])
-    assert "world 1 (wanted 2)" in manifest_differences(read_manifest(root), wanted)
+    assert "world 1 (wanted 3)" in manifest_differences(read_manifest(root), wanted)
+
+
+@pytest.mark.parametrize("complete", [False, True])
+def test_a_world_v2_data_set_is_never_resumed(tmp_path, complete):
+    kw = _small(tmp_path)
+    root = generate_dataset(**kw)
+    path = root / ".ehope_sim" / "manifest.json"
+    old = json.loads(path.read_text())
+    old["world"], old["complete"] = 2, complete
+    del old["terrain"]  # world 2 had no terrain setting
+    path.write_text(json.dumps(old))
+    with pytest.raises(WorldVersionError, match=r"world v2 .*v3.*--force") as err:
+        generate_dataset(**kw)
+    assert "\n" not in str(err.value)
+    generate_dataset(**dict(kw, force=True))
+    assert world_version(root) == WORLD_VERSION
+
+
+def test_terrain_setting_is_recorded_and_a_mismatch_refused(tmp_path):
+    lidar = LidarConfig.preset("nuscenes", beams=4, azimuth_steps=64)
+    assert ds.dataset_manifest("longtail", 1, 2, 0, lidar)["terrain"] is True  # on for every sensor but v1's
+    assert ds.dataset_manifest("longtail", 1, 2, 0, LidarConfig())["terrain"] is False
+    flat = ds.dataset_manifest("longtail", 1, 2, 0, lidar, terrain=False)
+    assert "terrain False (wanted True)" in manifest_differences(flat, ds.dataset_manifest("longtail", 1, 2, 0, lidar))
+    kw = dict(_small(tmp_path), lidar=lidar, terrain=False)
+    root = generate_dataset(**kw)
+    path = root / ".ehope_sim" / "manifest.json"
+    path.write_text(json.dumps(dict(json.loads(path.read_text()), complete=False)))  # as if cut off
+    with pytest.raises(OutputExistsError, match="terrain False .wanted True."):
+        generate_dataset(**dict(kw, terrain=None))
 
 
 @pytest.mark.parametrize("complete", [False, True])

@@ -45,14 +45,24 @@ from ehope.sim.scenarios import (
     EXTRA_SCENARIOS, FIGURE6_FRAMES, LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario,
 )
 from ehope.sim.shapes import CATEGORY_SPECS, agent_parts
+from ehope.sim.terrain import GroundView, Terrain, scene_terrain
 from ehope.sim.world import STRUCTURE_SPECS, SceneSpec
 
 VERSION = "v1.0-ehope"
 # The world a dataset was rendered in, recorded in its manifest as "world". World 2: boxes
 # enclose their object's points and num_lidar_pts counts the sweep's points inside the box,
 # as nuScenes does. A manifest without the key is world 1 (boxes flush on the surfaces,
-# num_lidar_pts = ray hits); this version neither resumes nor extends one.
-WORLD_VERSION = 2
+# num_lidar_pts = ray hits); this version neither resumes nor extends one. World 3: the
+# ground is a height field (``ehope.sim.terrain``) that agents, structures and the ego stand
+# on, the ego's body is cast, foliage is porous ("terrain" in the manifest), and agents have
+# shape (``ehope.sim.shapes``).
+WORLD_VERSION = 3
+TERRAIN_STREAM = 3_000_017  # the terrain's random stream, apart from the scene's own
+# Structures that follow the ground (pitched and rolled with its slope, sunk a little into it
+# so a slab spanning a changing grade shows no gap); the others stand upright, those on the
+# ground sunk to the lowest terrain under their footprint.
+GROUND_FOLLOWING = ("sidewalk", "wall", "guardrail", "fence")
+GROUND_SINK = 0.1  # metres
 ANNOTATION_MARGIN_SIGMAS = 3.0  # box slack per face, in units of the sensor's range noise
 CHANNEL = "LIDAR_TOP"
 ANNOTATION_RANGE = 80.0  # metres from the ego within which agents are annotated
@@ -175,11 +185,78 @@ def _ground_paint(spec: SceneSpec, lidar_pose):
     return paint
 
 
-def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np.random.Generator):
+def default_terrain(lidar: LidarConfig) -> bool:
+    """Whether a data set has the world-3 scenery (terrain, porous foliage) unless told:
+    every sensor but v1's (whose data sets, the demo's and the shipped weights', stay flat)."""
+    return lidar.name != "v1"
+
+
+def agent_ground(spec: SceneSpec) -> np.ndarray:
+    """(agents, T) height of the terrain under each agent's centre per frame (0: flat world).
+    An agent's box centre stands ``AgentTrack.z`` above it, in the cast and in its labels."""
+    if spec.terrain is None or not spec.agents:
+        return np.zeros((len(spec.agents), spec.frames))
+    return np.stack([spec.terrain.height(a.xy[:, 0], a.xy[:, 1])[0] for a in spec.agents])
+
+
+def ego_attitude(terrain: Terrain, x: float, y: float, yaw: float) -> tuple[float, np.ndarray]:
+    """The ego on the terrain: the height under its origin and its ego-to-scene rotation
+    (3, 3) R_z(yaw) R_y(pitch) R_x(roll), pitch and roll from the ground under its wheels."""
+    z, pitch, roll = terrain.attitude(x, y, yaw)
+    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return z, np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ ry @ rx
+
+
+def _rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation → unit quaternion (w, x, y, z), w >= 0."""
+    w = np.sqrt(max(0.0, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1.0 + r[0, 0] - r[1, 1] - r[2, 2])) / 2, r[2, 1] - r[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1.0 - r[0, 0] + r[1, 1] - r[2, 2])) / 2, r[0, 2] - r[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1.0 - r[0, 0] - r[1, 1] + r[2, 2])) / 2, r[1, 0] - r[0, 1])
+    q = np.array([w, x, y, z])
+    return q / np.linalg.norm(q)
+
+
+def _structures_on_terrain(spec: SceneSpec):
+    """The structures' centres, sizes, pitches and rolls standing on the scene's terrain."""
+    st = spec.structures
+    center = np.array([x.center for x in st], np.float64).reshape(len(st), 3)
+    size = np.array([x.size for x in st], np.float64).reshape(len(st), 3)
+    yaw = np.array([x.yaw for x in st], np.float64).reshape(len(st))
+    follow = np.array([x.kind in GROUND_FOLLOWING for x in st], bool).reshape(len(st))
+    if not len(st):
+        return center, size, np.zeros(0), np.zeros(0)
+    h, gx, gy = spec.terrain.height(center[:, 0], center[:, 1])
+    c, s = np.cos(yaw), np.sin(yaw)
+    pitch = np.where(follow, np.arctan(gx * c + gy * s), 0.0)
+    roll = np.where(follow, np.arctan(-gx * s + gy * c), 0.0)
+    # Upright structures on the ground reach down to the lowest terrain under their footprint.
+    hl, hw = size[:, 1:2] / 2, size[:, 0:1] / 2
+    cx = center[:, :1] + np.array([1, 1, -1, -1]) * hl * c[:, None] - np.array([1, -1, -1, 1]) * hw * s[:, None]
+    cy = center[:, 1:2] + np.array([1, 1, -1, -1]) * hl * s[:, None] + np.array([1, -1, -1, 1]) * hw * c[:, None]
+    low = spec.terrain.height(cx, cy, grad=False)[0].min(axis=1)
+    grounded = ~follow & (center[:, 2] - size[:, 2] / 2 < 0.05)
+    sink = np.where(follow, GROUND_SINK, np.where(grounded, np.maximum(h - low, 0.0) + 0.02, 0.0))
+    center[:, 2] += h - sink / 2
+    size[:, 2] += sink
+    return center, size, pitch, roll
+
+
+def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np.random.Generator,
+                 porous: bool = False):
     """Yield, per frame: (points (P, 5) float32, agent indices annotated, per-agent ray hits
     (returned points whose ray hit one of the agent's parts), visibility levels,
-    per-structure-name point counts, noise level, per-point agent index (P,) (-1: not an agent))."""
+    per-structure-name point counts, noise level, per-point agent index (P,) (-1: not an agent)).
+
+    ``spec.terrain`` (None: the flat world) is the ground everything stands on: agents' box
+    centres ``AgentTrack.z`` above it (``agent_ground``), structures on it, the ego on it
+    tilted with its slope (``ego_attitude``; the cast then runs in the tilted sensor frame).
+    ``porous``: foliage lets rays through (``STRUCTURE_SPECS`` porosity)."""
     agents = spec.agents
+    terrain = spec.terrain
     n_agents = len(agents)
     # Part boxes (shapes) of every agent, in its own frame (``ehope.sim.shapes.agent_parts``).
     shapes = [agent_parts(a, spec.frames) for a in agents]
@@ -191,8 +268,14 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
     animated = any(len(p.center) > 1 for p in shapes)
     rigid_offset = np.concatenate([p.at(0) for p in shapes]).reshape(len(owner), 3) if shapes else np.zeros((0, 3))
     st = spec.structures
-    s_center = np.array([x.center for x in st]).reshape(len(st), 3)
-    s_size = np.array([x.size for x in st]).reshape(len(st), 3)
+    if terrain is None:
+        s_center = np.array([x.center for x in st]).reshape(len(st), 3)
+        s_size = np.array([x.size for x in st]).reshape(len(st), 3)
+        s_pitch = s_roll = None
+    else:
+        s_center, s_size, s_pitch, s_roll = _structures_on_terrain(spec)
+        ground_of = agent_ground(spec)
+    s_poro = np.array([STRUCTURE_SPECS[x.kind][2] if porous else 0.0 for x in st]).reshape(len(st))
     s_yaw = np.array([x.yaw for x in st]).reshape(len(st))
     s_refl = np.array([STRUCTURE_SPECS[x.kind][0] for x in st]).reshape(len(st))
     s_rough = np.array([STRUCTURE_SPECS[x.kind][1] for x in st]).reshape(len(st))
@@ -200,12 +283,22 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
     s_radius = 0.5 * np.hypot(s_size[:, 0], s_size[:, 1])
     mx, my, h, myaw = lidar.mount_x, lidar.mount_y, lidar.mount_height, lidar.mount_yaw
     reach = lidar.max_range + CAST_RANGE_MARGIN
+    rz_mount = lidar.yaw_rotation()
     for f in range(spec.frames):
         ex, ey = spec.ego_xy[f]
         eyaw = spec.ego_yaw[f]
         ce, se = np.cos(eyaw), np.sin(eyaw)
         lx, ly = ex + mx * ce - my * se, ey + mx * se + my * ce
         lyaw = eyaw + myaw
+        ground = tilt = None
+        if terrain is not None:
+            # The sensor on the tilted ego; the cast's level frame is the scene's turned by lyaw.
+            ez, r_ego = ego_attitude(terrain, ex, ey, eyaw)
+            sensor = np.array([ex, ey, ez]) + r_ego @ np.array([mx, my, h])
+            lx, ly, lz = sensor
+            r_flat = np.array([[ce, -se, 0.0], [se, ce, 0.0], [0.0, 0.0, 1.0]])
+            tilt = rz_mount.T @ (r_flat.T @ r_ego) @ rz_mount
+            ground = GroundView(terrain, sensor, lyaw)
         cl, sl = np.cos(lyaw), np.sin(lyaw)
         # Agents near the ego, in the LiDAR frame.
         if n_agents:
@@ -229,12 +322,19 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
         cp, sp = np.cos(pyaw), np.sin(pyaw)
         px = axy[po, 0] + offset[:, 0] * cp - offset[:, 1] * sp - lx
         py = axy[po, 1] + offset[:, 0] * sp + offset[:, 1] * cp - ly
-        c_parts = np.stack([px * cl + py * sl, -px * sl + py * cl, p_bottom[parts] + offset[:, 2] - h], -1).reshape(-1, 3)
+        if terrain is None:
+            pz = p_bottom[parts] + offset[:, 2] - h
+        else:
+            pz = p_bottom[parts] + ground_of[po, f] + offset[:, 2] - lz
+        c_parts = np.stack([px * cl + py * sl, -px * sl + py * cl, pz], -1).reshape(-1, 3)
         sdx, sdy = s_center[:, 0] - lx, s_center[:, 1] - ly
         s_near = np.flatnonzero(np.hypot(sdx, sdy) - s_radius < reach)
         c_struct = np.stack([sdx[s_near] * cl + sdy[s_near] * sl, -sdx[s_near] * sl + sdy[s_near] * cl,
-                             s_center[s_near, 2] - h], -1).reshape(-1, 3)
+                             s_center[s_near, 2] - (h if terrain is None else lz)], -1).reshape(-1, 3)
         n_p = len(parts)
+        tilted = {} if terrain is None else {
+            "pitch": np.concatenate([np.zeros(n_p), s_pitch[s_near]]),
+            "roll": np.concatenate([np.zeros(n_p), s_roll[s_near]])}
         boxes = BoxSet(
             center=np.concatenate([c_parts, c_struct]),
             size=np.concatenate([p_size[parts], s_size[s_near]]),
@@ -242,9 +342,10 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
             reflectivity=np.concatenate([p_refl[parts], s_refl[s_near]]),
             roughness=np.concatenate([np.zeros(n_p), s_rough[s_near]]),
             group=np.concatenate([po, n_agents + np.arange(len(s_near))]),
+            porosity=np.concatenate([np.zeros(n_p), s_poro[s_near]]), **tilted,
         )
         weather = Weather(spec.weather_kind, float(spec.weather_intensity[f]))
-        sweep = caster.cast(boxes, rng, weather, _ground_paint(spec, (lx, ly, lyaw)))
+        sweep = caster.cast(boxes, rng, weather, _ground_paint(spec, (lx, ly, lyaw)), ground=ground, tilt=tilt)
         per_agent = lambda v: np.bincount(po, weights=v[:n_p], minlength=n_agents).astype(np.int64)
         counts, nearest, rays = per_agent(sweep.box_points), per_agent(sweep.box_nearest), per_agent(sweep.box_rays)
         annotated = np.flatnonzero(d_ego <= ANNOTATION_RANGE)
@@ -375,11 +476,19 @@ def count_points_in_boxes(xyz, centre, rot, half, cell: float = 1.0) -> np.ndarr
 
 
 def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, lidar: LidarConfig,
-                caster: RayCaster, calib_token: str, pbar=None) -> dict:
-    """Render one scene: write its point clouds and return its table rows and side-table part."""
+                caster: RayCaster, calib_token: str, pbar=None, terrain: bool = False) -> dict:
+    """Render one scene: write its point clouds and return its table rows and side-table part.
+    ``terrain``: the world-3 scenery (the builder's terrain or ``scene_terrain``'s, porous
+    foliage); off, the ground is flat and nothing a builder set as terrain is used."""
     rng = np.random.default_rng([seed, 1 if suite == "longtail" else 2, plan.index])
     dt = 1.0 / lidar.frequency_hz
     spec = build_scene(plan.scenario, plan.name, rng, frames, dt)
+    if not terrain:
+        spec.terrain = None
+    elif spec.terrain is None:
+        spec.terrain = scene_terrain(spec, np.random.default_rng(
+            [seed, 1 if suite == "longtail" else 2, plan.index, TERRAIN_STREAM]))
+    ground_of = agent_ground(spec)
     theta, offset = _scene_transform(rng)
     scene_tok = token(suite, seed, plan.name, "scene")
     log_tok = token(suite, seed, plan.name, "log")
@@ -409,7 +518,7 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
     hull = np.zeros((len(spec.agents), 3))  # largest |box-frame coordinate| of own hits: length, width, height
     frames_kept = []  # per frame: (xyz, annotated, their records, box centres, box rotations, their hits)
     for f, (points, annotated, counts, vis, s_counts, nl, point_agent) in enumerate(
-            render_scene(spec, lidar, caster, rng)):
+            render_scene(spec, lidar, caster, rng, porous=terrain)):
         ts = timestamps[f]
         fname = _pcd_filename(suite, plan.index, ts)
         atomic_write_bytes(out / fname, np.ascontiguousarray(points, np.float32).tobytes())
@@ -421,7 +530,13 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
             "height": 0, "width": 0, "filename": fname, "prev": sd_toks[f - 1] if f else "",
             "next": sd_toks[f + 1] if f + 1 < spec.frames else "",
         })
-        ego_t, ego_q = _r([ego_g[f, 0], ego_g[f, 1], 0.0]), _r(yaw_to_quaternion(ego_gyaw[f]), 8)
+        if spec.terrain is None:
+            ego_t, ego_q = _r([ego_g[f, 0], ego_g[f, 1], 0.0]), _r(yaw_to_quaternion(ego_gyaw[f]), 8)
+        else:  # on the terrain, tilted with it (the scene's placement turns its yaw only)
+            ez, r_ego = ego_attitude(spec.terrain, *spec.ego_xy[f], spec.ego_yaw[f])
+            c, s_ = np.cos(theta), np.sin(theta)
+            r_g = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ r_ego
+            ego_t, ego_q = _r([ego_g[f, 0], ego_g[f, 1], ez]), _r(_rotation_to_quaternion(r_g), 8)
         ego_poses.append({"token": sd_toks[f], "timestamp": ts, "rotation": ego_q, "translation": ego_t})
         recs = []
         for k in annotated:
@@ -434,7 +549,7 @@ def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, 
                 "token": ann_tok, "sample_token": sample_toks[f], "instance_token": inst_tok[k],
                 "visibility_token": str(int(vis[k])),
                 "attribute_tokens": [token("attribute", attr)] if attr else [],
-                "translation": _r([agent_g[k][0][f, 0], agent_g[k][0][f, 1], a.z]),
+                "translation": _r([agent_g[k][0][f, 0], agent_g[k][0][f, 1], a.z + ground_of[k, f]]),
                 "size": None, "rotation": _r(yaw_to_quaternion(agent_g[k][1][f]), 8),
                 "prev": "", "next": "", "num_lidar_pts": 0, "num_radar_pts": 0,
             }
@@ -541,9 +656,9 @@ def _png_placeholder() -> bytes:
             + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
 
 
-def _manifest(suite, scenes, frames, seed, lidar: LidarConfig) -> dict:
+def _manifest(suite, scenes, frames, seed, lidar: LidarConfig, terrain: bool) -> dict:
     return {"generator": "ehope.sim", "format": 1, "world": WORLD_VERSION, "suite": suite, "scenes": scenes,
-            "frames": frames, "seed": seed, "lidar": lidar_settings(lidar)}
+            "frames": frames, "seed": seed, "lidar": lidar_settings(lidar), "terrain": bool(terrain)}
 
 
 # Top-level paths a simulator run writes (its files inside them are listed by ``_written_files``).
@@ -552,10 +667,11 @@ MANIFEST = Path(".ehope_sim") / "manifest.json"
 
 
 def dataset_manifest(suite: str, scenes: int | None = None, frames: int | None = None, seed: int = 0,
-                     lidar: LidarConfig | None = None, scenarios=None) -> dict:
+                     lidar: LidarConfig | None = None, scenarios=None, terrain: bool | None = None) -> dict:
     """The settings ``generate_dataset`` records in ``.ehope_sim/manifest.json`` for these
     arguments (checked as ``generate_dataset`` checks them), without the ``complete`` flag."""
     lidar = lidar or LidarConfig()
+    terrain = default_terrain(lidar) if terrain is None else bool(terrain)
     frames = 100 if frames is None else int(frames)
     if frames < 2:
         raise ConfigError(f"--frames must be at least 2, got {frames}")
@@ -564,7 +680,7 @@ def dataset_manifest(suite: str, scenes: int | None = None, frames: int | None =
     if suite == "longtail" and scenes is not None and scenes > len(LONGTAIL_SCENARIOS):
         raise ConfigError(f"the longtail suite has {len(LONGTAIL_SCENARIOS)} scenarios; --scenes {scenes} is too many")
     plans = plan_suite(suite, scenes, seed, scenarios)
-    return _manifest(suite, [p.name for p in plans], frames, seed, lidar)
+    return _manifest(suite, [p.name for p in plans], frames, seed, lidar, terrain)
 
 
 class WorldVersionError(OutputExistsError, DataError):
@@ -602,7 +718,7 @@ def _refuse_other_world(out: Path, found: dict) -> None:
     if world != WORLD_VERSION:
         raise WorldVersionError(
             f"{out} holds a world v{world} data set and this version writes world v{WORLD_VERSION} "
-            "(boxes enclosing their points, num_lidar_pts counted in the box); it cannot be resumed or "
+            "(terrain, agents with shape, boxes enclosing their points); it cannot be resumed or "
             "extended; pass --force to regenerate it")
 
 
@@ -714,7 +830,7 @@ def remove_previous_run(out, keep_manifest: bool = False) -> int:
 
 def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | None = None, seed: int = 0,
                      force: bool = False, lidar: LidarConfig | None = None, progress: bool = True,
-                     scenarios=None) -> Path:
+                     scenarios=None, terrain: bool | None = None) -> Path:
     """Write a nuScenes-schema dataroot for ``suite`` ("train" or "longtail") at ``out``.
 
     ``scenes``: number of scenes (longtail: the first N of the 50 scripted scenarios; train:
@@ -723,11 +839,13 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     one is kept unless ``force``, which deletes only what that earlier simulator run wrote
     (``remove_previous_run``; a folder holding another dataset is refused even then).
     ``scenarios``: long-tail scenario names (each once) to render instead of the first
-    ``scenes``; giving both is an error. Returns the dataroot path.
+    ``scenes``; giving both is an error. ``terrain``: the world-3 scenery (a height field
+    everything stands on, the ego tilted with it, porous foliage); None: on for every sensor
+    but v1's (``default_terrain``). Recorded in the manifest. Returns the dataroot path.
     """
     out = Path(out)
     lidar = lidar or LidarConfig()
-    manifest = dataset_manifest(suite, scenes, frames, seed, lidar, scenarios)
+    manifest = dataset_manifest(suite, scenes, frames, seed, lidar, scenarios, terrain)
     frames = manifest["frames"]
     plans = plan_suite(suite, scenes, seed, scenarios)
     work = out / ".ehope_sim"
@@ -755,7 +873,7 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     todo = [p for p in plans if not (work / "scenes" / f"{p.name}.json").is_file()]
     pbar = tqdm(total=len(todo) * frames, desc=f"simulate {suite}", unit="frame", disable=not progress)
     for plan in todo:
-        part = write_scene(out, plan, suite, seed, frames, lidar, caster, calib_token, pbar)
+        part = write_scene(out, plan, suite, seed, frames, lidar, caster, calib_token, pbar, manifest["terrain"])
         atomic_write_json(work / "scenes" / f"{plan.name}.json", part)
     pbar.close()
 
@@ -816,7 +934,7 @@ def figure6_dataroot(out, force: bool = False, progress: bool = True) -> Path:
     out = Path(out)
     lidar = LidarConfig()
     plans = plan_suite("longtail", None, 0, [FIGURE6_SCENARIO])
-    settings = _manifest("longtail", [p.name for p in plans], FIGURE6_FRAMES, 0, lidar)
+    settings = _manifest("longtail", [p.name for p in plans], FIGURE6_FRAMES, 0, lidar, default_terrain(lidar))
     finished = dict(settings, complete=True)
 
     def manifest_of(root: Path):

@@ -1,16 +1,19 @@
-"""A spinning multi-beam LiDAR, ray-cast against the ground plane and oriented boxes.
+"""A spinning multi-beam LiDAR, ray-cast against the ground and oriented boxes.
 
 Every ray of one sweep (``beams`` × ``azimuth_steps``) is cast from the sensor origin; the
-nearest of (ground plane, every box) wins, so occlusion is physical: a box fully in the
-shadow of another receives no ray and therefore no point.
+nearest of (ground, the ego's own roof, every box) wins, so occlusion is physical: a box
+fully in the shadow of another receives no ray and therefore no point. Porous boxes
+(foliage) let each ray through with their porosity, to what lies behind.
 
-The cast works in the *level* LiDAR frame: the sensor's frame turned by the mount yaw only,
-with the ground plane at ``z = -mount_height`` (the world is flat). A mount pitch / roll
-tilts the beams inside that frame; the returns are written in the tilted sensor frame, and
-the tilt goes into ``calibrated_sensor`` (``LidarConfig.lidar_to_ego``), so the devkit's
-transform makes the ground level again, as on a real car. Boxes are tested with the slab
-method on the sub-grid of rays their angular footprint covers, so the cost grows with what
-the sensor sees, not with beams × azimuth × boxes.
+The cast works in the *level* LiDAR frame: the sensor's frame turned by its yaw only, with
+gravity along -z. The ground is the plane ``z = -mount_height`` (a flat world) or a height
+field (``cast(ground=...)``, ``ehope.sim.terrain``). A mount pitch / roll tilts the beams
+inside that frame, and so does the ego's own pitch and roll on a slope (``cast(tilt=...)``);
+the returns are written in the tilted sensor frame, the mount tilt goes into
+``calibrated_sensor`` (``LidarConfig.lidar_to_ego``) and the ego's into ``ego_pose``, so the
+devkit's transforms make the world level again, as on a real car. Boxes are tested with
+the slab method on the sub-grid of rays their angular footprint covers, so the cost grows
+with what the sensor sees, not with beams × azimuth × boxes.
 
 Weather (docs/conventions.md §3) acts on the returns: extinction (range and intensity loss), random
 drop-outs, and spurious near-range returns from drops / flakes / fog that replace the
@@ -66,6 +69,7 @@ class LidarConfig:
     mount_roll_deg: float = 0.0  # ... and towards the ego's left (+y) by this
     no_return_records: bool = False  # write a record for every ray, a lost one at the origin (intensity 0)
     intensity_model: str = "v1"  # "v1" (255 x reflectivity x incidence) or "calibrated" (Velodyne 0-100 / 101-255)
+    ego_body: bool = False  # cast the ego's own roof (``EGO_ROOF``): the low beams' records near the sensor
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "LidarConfig":
@@ -145,7 +149,7 @@ class LidarConfig:
 # The world-1 values of the fields added for world 2: a sensor holding all of them is v1's,
 # and its records (manifest, calibration token) leave them out, as world 1 wrote them.
 V1_DEFAULTS = {"name": "v1", "elevations_deg": None, "azimuth_jitter_deg": 0.0, "mount_pitch_deg": 0.0,
-               "mount_roll_deg": 0.0, "no_return_records": False, "intensity_model": "v1"}
+               "mount_roll_deg": 0.0, "no_return_records": False, "intensity_model": "v1", "ego_body": False}
 
 
 def lidar_settings(lidar: LidarConfig) -> dict:
@@ -169,7 +173,7 @@ SENSOR_PRESETS: dict[str, dict] = {
     # calibrated pitch and roll of v1.0-mini; every ray has a record (docs/simulator.md).
     "nuscenes": {"azimuth_steps": 1084, "max_range": 100.0, "azimuth_jitter_deg": 0.13,
                  "mount_pitch_deg": 1.39, "mount_roll_deg": -0.34, "no_return_records": True,
-                 "intensity_model": "calibrated"},
+                 "intensity_model": "calibrated", "ego_body": True},
     # KITTI (HDL-64E): 64 beams from -24.8 to +2 degrees, about 2,083 firings per turn, 120 m,
     # 1.73 m up, x forward. KITTI stores reflectance 0-1; our .pcd.bin holds it x 255.
     "kitti": {"beams": 64, "elevations_deg": _HDL64_ELEVATIONS, "fov_up_deg": 2.0, "fov_down_deg": -24.8,
@@ -218,6 +222,9 @@ class BoxSet:
     reflectivity: np.ndarray  # (N,) in [0, 1]; > 0.9 = retroreflective
     roughness: np.ndarray = field(default=None)  # (N,) extra range noise (m), e.g. vegetation
     group: np.ndarray = field(default=None)  # (N,) int; consecutive boxes of one group are parts of one object
+    porosity: np.ndarray = field(default=None)  # (N,) probability that a ray passes through (foliage); 0 = solid
+    pitch: np.ndarray = field(default=None)  # (N,) radians: the box's length axis rises by this (a slab on a grade)
+    roll: np.ndarray = field(default=None)  # (N,) radians: its width axis' left side rises by this
 
     def __post_init__(self) -> None:
         n = len(self.center)
@@ -225,6 +232,23 @@ class BoxSet:
             self.roughness = np.zeros(n)
         if self.group is None:
             self.group = np.arange(n)
+        for name in ("porosity", "pitch", "roll"):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros(n))
+
+    def rotation(self, k: int) -> np.ndarray:
+        """(3, 3) box-to-frame rotation of box ``k``: R_z(yaw) R_y(-pitch) R_x(roll)."""
+        return box_rotation(self.yaw[k], self.pitch[k], self.roll[k])
+
+
+def box_rotation(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """(3, 3) R_z(yaw) R_y(-pitch) R_x(roll): a box whose length axis rises by ``pitch`` and
+    whose left side rises by ``roll``, turned to ``yaw``."""
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return rz @ ry @ rx
 
 
 @dataclass
@@ -232,16 +256,36 @@ class Sweep:
     """One sweep's returns in the LiDAR frame."""
 
     points: np.ndarray  # (P, 5) float32: x, y, z, intensity 0-255, ring index
-    hit_box: np.ndarray  # (P,) int: index into the BoxSet, -1 ground, -2 weather particle
+    hit_box: np.ndarray  # (P,) int: index into the BoxSet, -1 ground, -2 weather particle, -3 no return,
+    # -4 the ego's own body
     box_points: np.ndarray  # (N,) int: returned points per box
     box_rays: np.ndarray  # (N,) int: rays that would hit the box were nothing in front (its unoccluded
     # footprint); for parts of a group, only the rays no earlier part claimed (sum = the union)
     box_nearest: np.ndarray  # (N,) int: rays on which the box is the nearest surface (before drop-outs)
 
 
+# The ego's own body (``LidarConfig.ego_body``): the cabin roof under a roof-mounted sensor,
+# ``EGO_ROOF`` (w, l) centred under it, its top ``EGO_ROOF_DROP`` below the sensor, down to
+# the belt line. The low beams end on it within about 1 m of the sensor, as in the real files
+# (docs/simulator.md, "The sensor"); hood and trunk are left out, so few body returns lie
+# beyond 1 m, where the loader would keep them.
+EGO_ROOF = (1.6, 1.6)  # metres
+EGO_ROOF_DROP = 0.42  # metres from the sensor down to the roof
+EGO_BELT = 1.0  # metres above the ground: the roof box's bottom
+EGO_BODY_REFLECTIVITY = 0.05  # painted metal, seen from above at a steep angle: dim, not black
+# Ground hits on a height field (``cast(ground=...)``): the terrain is sampled along each
+# firing's azimuth at ``GROUND_SAMPLES`` horizontal ranges spaced geometrically from
+# ``GROUND_R0`` and where it bends; the first sample above a ray brackets its hit, refined
+# by ``GROUND_NEWTON`` Newton steps.
+GROUND_SAMPLES = 48
+GROUND_R0 = 0.5
+GROUND_NEWTON = 2
+_PHI_CLIP = 50.0
+
+
 class RayCaster:
     """Casts one sweep of a ``LidarConfig`` sensor; the ray grid is built once (per sweep
-    when the firings jitter in azimuth)."""
+    when the firings jitter in azimuth or the ego tilts)."""
 
     def __init__(self, config: LidarConfig):
         self.config = config
@@ -251,56 +295,100 @@ class RayCaster:
         self.tilted = bool(config.mount_pitch_deg or config.mount_roll_deg)
         self.level = config.tilt_in_level_frame()
         self._set_grid(self.azimuth)
-        # Footprint slack: a tilted beam's level-frame elevation strays from its nominal one by
-        # up to the tilt, its azimuth by what the grid shows; a jittered firing by half a step.
-        self.pad_el = float(np.arccos(np.clip(self.level[2, 2], -1.0, 1.0))) if self.tilted else 0.0
-        self.pad_cols = 0
-        if self.tilted or config.azimuth_jitter_deg > 0:
-            stray = (np.arctan2(self.dy, self.dx) - self.azimuth[None] + np.pi) % (2 * np.pi) - np.pi
-            self.pad_cols = int(np.ceil(np.abs(stray).max() / self.az_step + JITTER_CLIP)) + 1
+        self.pad_el, self.pad_cols = self._pads(self.level if self.tilted else None, self.azimuth)
+        self._pads0 = (self.pad_el, self.pad_cols)
+        self.body = self._ego_body() if config.ego_body else None
 
-    def _set_grid(self, azimuth: np.ndarray) -> None:
+    def _pads(self, m, azimuth):
+        """Footprint slack: a tilted beam's level-frame elevation strays from its nominal one by
+        up to the tilt, its azimuth by what the grid shows; a jittered firing by half a step."""
+        pad_el = float(np.arccos(np.clip(m[2, 2], -1.0, 1.0))) if m is not None else 0.0
+        pad_cols = 0
+        if m is not None or self.config.azimuth_jitter_deg > 0:
+            stray = (np.arctan2(self.dy, self.dx) - azimuth[None] + np.pi) % (2 * np.pi) - np.pi
+            pad_cols = int(np.ceil(np.abs(stray).max() / self.az_step + JITTER_CLIP)) + 1
+        return pad_el, pad_cols
+
+    def _ego_body(self) -> BoxSet:
+        """The roof box (``EGO_ROOF``) in the mount-level frame (the ego frame turned by the
+        mount yaw, origin at the sensor)."""
+        cfg = self.config
+        top = cfg.mount_height - EGO_ROOF_DROP
+        centre = np.array([[0.0, 0.0, 0.5 * (EGO_BELT + top) - cfg.mount_height]])
+        return BoxSet(center=centre, size=np.array([[EGO_ROOF[0], EGO_ROOF[1], top - EGO_BELT]]),
+                      yaw=np.array([-cfg.mount_yaw]), reflectivity=np.array([EGO_BODY_REFLECTIVITY]))
+
+    def _set_grid(self, azimuth: np.ndarray, tilt: np.ndarray | None = None) -> None:
         """The rays' unit directions for firings at ``azimuth`` (A,): ``sx, sy, sz`` in the
         sensor frame (the returns are written in it), ``dx, dy, dz`` in the level frame (the
-        cast), each (B, A), and the ground hit distance ``t_ground`` (flat world)."""
+        cast), each (B, A), and the ground hit distance ``t_ground`` (flat world). ``tilt``
+        (3, 3): the ego's own pitch and roll in the mount-level frame (the ego on a slope);
+        ``mount_dirs`` are then the directions before it (the ego body's frame)."""
         ce, se = np.cos(self.elevation)[:, None], np.sin(self.elevation)[:, None]
         self.sx = (ce * np.cos(azimuth)[None]).astype(np.float64)
         self.sy = (ce * np.sin(azimuth)[None]).astype(np.float64)
         self.sz = np.broadcast_to(se, self.sx.shape).copy()
+        self.grid_azimuth = azimuth
+
+        def turn(m):
+            return (m[0, 0] * self.sx + m[0, 1] * self.sy + m[0, 2] * self.sz,
+                    m[1, 0] * self.sx + m[1, 1] * self.sy + m[1, 2] * self.sz,
+                    m[2, 0] * self.sx + m[2, 1] * self.sy + m[2, 2] * self.sz)
+
         if self.tilted:
-            m = self.level
-            self.dx = m[0, 0] * self.sx + m[0, 1] * self.sy + m[0, 2] * self.sz
-            self.dy = m[1, 0] * self.sx + m[1, 1] * self.sy + m[1, 2] * self.sz
-            self.dz = m[2, 0] * self.sx + m[2, 1] * self.sy + m[2, 2] * self.sz
+            self.dx, self.dy, self.dz = turn(self.level)
         else:
             self.dx, self.dy, self.dz = self.sx, self.sy, self.sz
+        self.mount_dirs = (self.dx, self.dy, self.dz)
+        if tilt is not None:
+            self.dx, self.dy, self.dz = turn(tilt @ self.level if self.tilted else tilt)
         with np.errstate(divide="ignore"):
             self.t_ground = np.where(self.dz < -1e-9, -self.config.mount_height / self.dz, np.inf)
 
     def cast(self, boxes: BoxSet, rng: np.random.Generator, weather: Weather = Weather(),
-             ground_reflectivity=None) -> Sweep:
-        """Cast all rays; ``ground_reflectivity(x, y)`` optionally paints the ground (lane marks)."""
+             ground_reflectivity=None, ground=None, tilt: np.ndarray | None = None) -> Sweep:
+        """Cast all rays; ``ground_reflectivity(x, y)`` optionally paints the ground (lane marks).
+
+        ``ground``: a height field in the level frame (``ehope.sim.terrain.GroundView``:
+        ``height(x, y) -> (z, dz/dx, dz/dy)`` relative to the sensor, ``roughness(x, y)``);
+        None: the flat ground ``mount_height`` below. ``tilt``: the ego's pitch and roll
+        (3, 3, mount-level → level frame), None: level."""
         cfg = self.config
+        azimuth = self.azimuth
         if cfg.azimuth_jitter_deg > 0:  # this sweep's firing azimuths
             clip = JITTER_CLIP * self.az_step
             jitter = np.clip(rng.standard_normal(cfg.azimuth_steps) * np.deg2rad(cfg.azimuth_jitter_deg), -clip, clip)
-            self._set_grid(self.azimuth + jitter)
+            azimuth = self.azimuth + jitter
+            self._set_grid(azimuth, tilt)
+        elif tilt is not None or self.grid_azimuth is not self.azimuth or self.mount_dirs[0] is not self.dx:
+            self._set_grid(azimuth, tilt)
+        if tilt is not None:
+            self.pad_el, self.pad_cols = self._pads(tilt @ self.level if self.tilted else tilt, azimuth)
+        else:
+            self.pad_el, self.pad_cols = self._pads0
         B, A = self.dx.shape
-        depth = self.t_ground.copy()
+        ground_rough = None
+        if ground is None:
+            depth = self.t_ground.copy()
+            cos_inc = np.abs(self.dz).copy()  # ground normal is +z
+        else:
+            depth, cos_inc, ground_rough = self._ground_hits(ground)
         hit = np.full((B, A), -1, np.int64)
         hit[~np.isfinite(depth)] = -3  # no return
-        cos_inc = np.abs(self.dz).copy()  # ground normal is +z
+        if self.body is not None:
+            self._cast_body(depth, hit, cos_inc)
         n = len(boxes.center)
         box_rays = np.zeros(n, np.int64)
         stamp = np.full(B * A, -1, np.int64)
         limit = cfg.max_range
         for k in range(n):
-            block = self._footprint(boxes.center[k], boxes.size[k], boxes.yaw[k], limit)
+            rot = boxes.rotation(k) if (boxes.pitch[k] or boxes.roll[k]) else None
+            block = self._footprint(boxes.center[k], boxes.size[k], boxes.yaw[k], limit, rot)
             if block is None:
                 continue
             rows, cols = block
             ix = np.ix_(rows, cols)
-            t, cosk = self._slab(ix, boxes.center[k], boxes.size[k], boxes.yaw[k])
+            t, cosk = self._slab(ix, boxes.center[k], boxes.size[k], boxes.yaw[k], rot=rot)
             valid = np.isfinite(t)
             if not valid.any():
                 continue
@@ -310,6 +398,10 @@ class RayCaster:
             g = boxes.group[k]
             box_rays[k] = int((stamp[flat] != g).sum())
             stamp[flat] = g
+            if boxes.porosity[k] > 0:
+                # Foliage: each ray passes through with the box's porosity and goes on to what
+                # lies behind (it still counts in the box's footprint above).
+                t = np.where(rng.random(t.shape) < boxes.porosity[k], np.inf, t)
             closer = t < depth[ix]
             if not closer.any():
                 continue
@@ -330,6 +422,12 @@ class RayCaster:
             g = hit == -1
             tg = depth[g]
             refl[g] = ground_reflectivity(self.dx[g] * tg, self.dy[g] * tg)
+        if ground_rough is not None:
+            g = hit == -1
+            rough[g] = ground_rough[g]
+        on_body = hit == -4
+        if self.body is not None:
+            refl[on_body] = EGO_BODY_REFLECTIVITY
 
         # Wet asphalt reflects the pulse away (fewer, darker ground returns); snow cover is bright.
         if weather.kind in ("rain", "snow") and weather.intensity > 0:
@@ -338,6 +436,8 @@ class RayCaster:
             refl[g] = np.clip(refl[g] * factor, 0.0, 0.9)
         alpha = weather.extinction()
         keep = (hit != -3) & (depth <= limit) & (depth >= cfg.min_range)
+        if self.body is not None:
+            keep |= on_body  # the ego's body returns however near: the real files hold them
         survive = np.exp(-2 * alpha * depth) if alpha > 0 else 1.0
         lamb = np.where(refl > RETRO, 0.85 + 0.15 * cos_inc, 0.25 + 0.75 * cos_inc)
         # A return is lost when the pulse is scattered on the way (extinction), at random
@@ -401,8 +501,85 @@ class RayCaster:
         return Sweep(points=pts, hit_box=hit_sel, box_points=counts.astype(np.int64), box_rays=box_rays,
                      box_nearest=nearest.astype(np.int64))
 
-    def _footprint(self, c, size, yaw, limit):
-        """Rows (beams) and columns (azimuth steps) whose rays can meet this box, or None."""
+    def _cast_body(self, depth, hit, cos_inc) -> None:
+        """The ego's own body (mount-level frame, so it tilts with the ego): nearer than any
+        ground or box hit on the rays that meet it (hit -4)."""
+        rows = np.flatnonzero(self.elevation < self.pad_el + 0.05)  # it lies below the sensor
+        if len(rows) == 0:
+            return
+        ix = np.ix_(rows, np.arange(self.config.azimuth_steps))
+        for k in range(len(self.body.center)):
+            t, cosk = self._slab(ix, self.body.center[k], self.body.size[k], self.body.yaw[k], dirs=self.mount_dirs)
+            closer = t < depth[ix]
+            depth[ix] = np.where(closer, t, depth[ix])
+            hit[ix] = np.where(closer, -4, hit[ix])
+            cos_inc[ix] = np.where(closer, cosk, cos_inc[ix])
+
+    def _ground_hits(self, ground):
+        """Depth, |cos incidence| and range roughness of each ray's first crossing with the
+        height field ``ground`` (inf: none within range).
+
+        Per firing column the ground is sampled along the column's azimuth at geometric
+        ranges and where its cross-sections bend (``ground.kinks``), so the sampled profile is
+        the ground up to its gentle curvature. The ground's elevation slope phi_j = z_j / r_j,
+        kept as a running maximum (the horizon: what a nearer rise hides stays hidden), is
+        first above a ray's slope dz / |d_h| at the sample that brackets its hit; the ray
+        meets the sampled profile there, refined by Newton steps on the ray's own vertical
+        gap G(r) = r dz / |d_h| - z(r), kept within the bracket widened by one sample each way
+        (the rays of a tilted column stray a little from its azimuth)."""
+        cfg = self.config
+        r_max = 1.02 * cfg.max_range + GROUND_R0
+        grid = GROUND_R0 * (r_max / GROUND_R0) ** np.linspace(0, 1, GROUND_SAMPLES)
+        dx, dy, dz = self.dx, self.dy, self.dz
+        B, A = dx.shape
+        hn = np.maximum(np.hypot(dx, dy), 1e-12)
+        ux, uy = dx / hn, dy / hn
+        slope = dz / hn
+        cx, cy = ux[B // 2], uy[B // 2]
+        kinks = np.clip(np.nan_to_num(ground.kinks(cx, cy), nan=r_max), GROUND_R0, r_max)
+        r_s = np.sort(np.concatenate([np.broadcast_to(grid, (A, len(grid))), kinks], axis=1), axis=1)
+        J = r_s.shape[1]
+        gz = ground.height(cx[:, None] * r_s, cy[:, None] * r_s, grad=False)[0]  # (A, J)
+        phi = np.maximum.accumulate(np.clip(gz / r_s, -_PHI_CLIP, _PHI_CLIP), axis=1)
+        off = (2 * _PHI_CLIP + 1) * np.arange(A)
+        q = np.clip(slope, -_PHI_CLIP, _PHI_CLIP) + off[None]
+        j = np.searchsorted((phi + off[:, None]).ravel(), q.ravel(), side="left").reshape(B, A) - J * np.arange(A)[None]
+        found = j < J
+        jf = j[found]
+        jj, col = np.clip(jf, 1, J - 1), np.broadcast_to(np.arange(A)[None], (B, A))[found]
+        k = slope[found]
+        r_lo, r_hi = r_s[col, jj - 1], r_s[col, jj]
+        g_lo, g_hi = r_lo * k - gz[col, jj - 1], r_hi * k - gz[col, jj]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.clip(np.where(g_lo - g_hi > 0, g_lo / (g_lo - g_hi), 1.0), 0.0, 1.0)
+        r = np.where(jf == 0, r_s[col, 0], r_lo + frac * (r_hi - r_lo))
+        lo = np.where(jf > 1, r_s[col, np.maximum(jj - 2, 0)], 0.0)
+        hi = r_s[col, np.minimum(jj + 1, J - 1)]
+        fx, fy = ux[found], uy[found]
+        for _ in range(GROUND_NEWTON):
+            z, gx, gy = ground.height(fx * r, fy * r)
+            gap = r * k - z
+            dgap = k - (gx * fx + gy * fy)
+            ok = np.abs(dgap) > 1e-6
+            r = np.clip(r - np.where(ok, gap / np.where(ok, dgap, 1.0), 0.0), lo, hi)
+        depth = np.full((B, A), np.inf)
+        depth[found] = r / hn[found]
+        norm = np.sqrt(gx * gx + gy * gy + 1.0)
+        cos_inc = np.abs(dz).copy()
+        cos_inc[found] = np.abs(-dx[found] * gx - dy[found] * gy + dz[found]) / norm
+        rough = np.zeros((B, A))
+        rough[found] = ground.roughness(fx * r, fy * r) / np.maximum(cos_inc[found], 0.25)
+        return depth, cos_inc, rough
+
+    def _footprint(self, c, size, yaw, limit, rot=None):
+        """Rows (beams) and columns (azimuth steps) whose rays can meet this box, or None. A
+        pitched or rolled box (``rot``) is bounded by its yaw box grown by the tilt."""
+        if rot is not None:
+            # Half extents of the tilted box along the heading, across it and up.
+            turned = np.abs(np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0],
+                                      [0.0, 0.0, 1.0]]) @ rot)
+            along, across, up = turned @ (np.asarray(size, np.float64)[[1, 0, 2]] / 2)
+            size = (2 * across, 2 * along, 2 * up)
         hw, hl = size[0] / 2, size[1] / 2
         cy, sy = np.cos(yaw), np.sin(yaw)
         # Nearest horizontal distance from the sensor to the box footprint (in the box frame).
@@ -436,19 +613,26 @@ class RayCaster:
             return None
         return rows, cols
 
-    def _slab(self, ix, c, size, yaw):
-        """Entry distance (inf = miss) and |cos incidence| of the rays in ``ix`` on one box."""
-        cy, sy = np.cos(yaw), np.sin(yaw)
-        dx, dy, dz = self.dx[ix], self.dy[ix], self.dz[ix]
-        # Ray directions and the origin in the box frame.
-        lx = dx * cy + dy * sy
-        ly = -dx * sy + dy * cy
-        ox, oy, oz = -c[0] * cy - c[1] * sy, c[0] * sy - c[1] * cy, -c[2]
+    def _slab(self, ix, c, size, yaw, rot=None, dirs=None):
+        """Entry distance (inf = miss) and |cos incidence| of the rays in ``ix`` on one box
+        (``rot``: its full box-to-frame rotation when pitched or rolled; ``dirs``: the ray
+        directions to use, default the level frame's)."""
+        dx, dy, dz = ((self.dx, self.dy, self.dz) if dirs is None else dirs)
+        dx, dy, dz = dx[ix], dy[ix], dz[ix]
+        if rot is None:
+            cy, sy = np.cos(yaw), np.sin(yaw)
+            # Ray directions and the origin in the box frame.
+            lx = dx * cy + dy * sy
+            ly = -dx * sy + dy * cy
+            ox, oy, oz = -c[0] * cy - c[1] * sy, c[0] * sy - c[1] * cy, -c[2]
+            comps = (lx, ly, dz)
+        else:
+            comps = tuple(rot[0, i] * dx + rot[1, i] * dy + rot[2, i] * dz for i in range(3))
+            ox, oy, oz = -(rot.T @ np.asarray(c, np.float64))
         half = size[1] / 2, size[0] / 2, size[2] / 2
-        t_near = np.full(lx.shape, -np.inf)
-        t_far = np.full(lx.shape, np.inf)
-        face = np.zeros(lx.shape, np.int8)
-        comps = (lx, ly, dz)
+        t_near = np.full(comps[0].shape, -np.inf)
+        t_far = np.full(comps[0].shape, np.inf)
+        face = np.zeros(comps[0].shape, np.int8)
         for axis, (d, o, h) in enumerate(zip(comps, (ox, oy, oz), half)):
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 inv = 1.0 / d

@@ -12,17 +12,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ehope.sim.shapes import CATEGORY_SPECS, CYCLES, RIDERLESS_HEIGHT, annotated_size, sample_size  # noqa: F401  (re-exported)
+from ehope.sim.terrain import Road, Terrain
 
-# Static structure kinds: reflectivity and extra range noise (vegetation is ragged).
-STRUCTURE_SPECS: dict[str, tuple[float, float]] = {
-    "building": (0.3, 0.0),
-    "wall": (0.35, 0.0),
-    "guardrail": (0.55, 0.0),
-    "pole": (0.4, 0.0),
-    "vegetation": (0.2, 0.12),
-    "sidewalk": (0.18, 0.0),
-    "sign": (0.97, 0.0),  # retroreflective sheeting
-    "sign_post": (0.4, 0.0),
+# Static structure kinds: reflectivity, extra range noise (vegetation is ragged) and porosity
+# (the probability that a ray passes through: foliage lets about 40 % of rays on to what lies
+# behind; the world-3 scenery only, ``ehope.sim.dataset``).
+STRUCTURE_SPECS: dict[str, tuple[float, float, float]] = {
+    "building": (0.3, 0.0, 0.0),
+    "wall": (0.35, 0.0, 0.0),
+    "guardrail": (0.55, 0.0, 0.0),
+    "pole": (0.4, 0.0, 0.0),
+    "vegetation": (0.2, 0.12, 0.4),
+    "sidewalk": (0.18, 0.0, 0.0),
+    "sign": (0.97, 0.0, 0.0),  # retroreflective sheeting
+    "sign_post": (0.4, 0.0, 0.0),
+    "fence": (0.3, 0.0, 0.3),  # slats or mesh: some rays pass between them
 }
 
 
@@ -254,6 +258,11 @@ class SceneSpec:
     rules: list[RuleZone] = field(default_factory=list)
     lane_marks: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (origin, direction) of marked lines
     location: str = "ehope-synthetic"
+    # The ground (``ehope.sim.terrain``): the builder's terrain, else one derived from the
+    # roads (``roads``: the builder's, else read off the kerbs and guard rails) when the
+    # data set's scenery has terrain. Roads run along the scene's x (or y) axis.
+    roads: list[Road] = field(default_factory=list)
+    terrain: Terrain | None = None
 
     def __post_init__(self) -> None:
         if self.weather_intensity is None:
