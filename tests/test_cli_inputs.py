@@ -327,6 +327,23 @@ def test_simulate_force_replaces_only_its_own_earlier_files(tmp_path):
     assert manifest["seed"] == 3 and manifest["scenes"] == ["longtail-0000"] and manifest["complete"]
 
 
+@pytest.mark.parametrize("name", ["../../victim-0000", "/tmp/victim-0000", "longtail-0000/../../x-0000", "longtail-7"])
+def test_simulate_force_refuses_a_crafted_manifest_scene_name(tmp_path, name):
+    """A manifest's scene names become file names to delete: a name the simulator never
+    writes (leaving ``--out``, or not its own pattern) is refused and nothing is deleted."""
+    victim = tmp_path / "victim-0000.json"
+    victim.write_text("precious")
+    root = generate_dataset(tmp_path / "d" / "e", "longtail", scenes=1, frames=2, lidar=SPECK, progress=False)
+    manifest_path = root / ".ehope_sim" / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["scenes"] = [name]
+    manifest_path.write_text(json.dumps(manifest))
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="scene name"):
+        generate_dataset(root, "longtail", frames=2, lidar=SPECK, progress=False, scenarios=[SCENARIO], force=True)
+    assert victim.read_text() == "precious" and _files(tmp_path) == before
+
+
 # --- / 6. conflicting or repeated scene choices ----------------------------------------------
 
 def test_simulate_rejects_a_repeated_scenario(tmp_path, capsys):

@@ -259,7 +259,7 @@ def render_scene(spec: SceneSpec, lidar: LidarConfig, caster: RayCaster, rng: np
     terrain = spec.terrain
     n_agents = len(agents)
     # Part boxes (shapes) of every agent, in its own frame (``ehope.sim.shapes.agent_parts``).
-    shapes = [agent_parts(a, spec.frames) for a in agents]
+    shapes = [agent_parts(a, spec.frames, spec.dt) for a in agents]
     owner = np.concatenate([np.full(len(p.size), i, np.int64) for i, p in enumerate(shapes)]) if shapes \
         else np.zeros(0, np.int64)
     p_size = np.concatenate([p.size for p in shapes]).reshape(len(owner), 3) if shapes else np.zeros((0, 3))
@@ -765,6 +765,13 @@ def _written_files(out: Path, old: dict) -> list[Path]:
     except (KeyError, TypeError, ValueError, IndexError):
         raise DataError(f"simulator manifest {path} is not in a format this version reads; "
                         f"remove {out} yourself if it is no longer needed") from None
+    # Scene names become file names to delete: only the names the simulator itself writes
+    # ("longtail-0007", "synth-0012") are accepted, so a crafted manifest cannot reach
+    # outside ``out`` (an absolute name, "../..", a separator).
+    for n, i in zip(names, indices):
+        if not isinstance(n, str) or n not in (f"longtail-{i:04d}", f"synth-{i:04d}"):
+            raise DataError(f"simulator manifest {path}: scene name {n!r} is not one the simulator writes; "
+                            f"nothing was deleted (remove {out} yourself if it is no longer needed)")
     files = [out / MANIFEST] + [out / ".ehope_sim" / "scenes" / f"{n}.json" for n in names]
     files += [out / VERSION / f"{t}.json" for t in TABLES] + [out / VERSION / "splits.json"]
     files += [out / "splits.json", out / "side_table.json", out / "maps" / f"{token('map', suite, seed)}.png"]
