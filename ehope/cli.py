@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from ehope import __version__
@@ -24,6 +25,7 @@ COMMANDS: list[tuple[str, str, str]] = [
     ("demo", "ehope.commands.demo", "the main job on the embedded world: small data set, summary table, BEV pictures"),
     ("train", "ehope.commands.train", "train a model (one process or torchrun DDP; exact --resume)"),
     ("diagnose", "ehope.commands.diagnose", "where the detection accuracy goes: per-class AP, confusion, heading flips, velocity by speed, recall by range and points, size"),
+    ("gt-database", "ehope.commands.gt_database", "ground-truth database (.npz) of a split's labelled objects, for 'ehope train --gt-database'"),
     ("eval", "ehope.commands.eval", "run a checkpoint over a split: devkit mAP/NDS, LT-mAP, Occ-Track, GFLOPs, latency"),
     ("detect", "ehope.commands.detect", "detections and tracks (JSON) for your own dataroot or folder of .pcd.bin/.npy frames"),
     ("reproduce", "ehope.commands.reproduce", "train and evaluate the rows of the paper's Tables 1-3 on the embedded world"),
@@ -52,8 +54,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# OpenMP's worker threads spin while they wait for work unless told not to; where other
+# processes hold the cores that spinning turns a frame's milliseconds into seconds
+# (docs/results.md, "Threads on a shared machine"). Set before torch loads; a value the
+# user exported wins.
+THREAD_WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    os.environ.setdefault(*THREAD_WAIT_POLICY)
     parser = build_parser()
     # Find the chosen command, then let its module add its own arguments.
     names = {name: (module, purpose) for name, module, purpose in COMMANDS}

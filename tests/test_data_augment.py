@@ -1,6 +1,8 @@
 """Transfer augmentations and ground-truth database sampling (ehope.data.augment)."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,9 +15,11 @@ from ehope.data.augment import (
     build_gt_database,
     drop_points,
     drop_rings,
+    frame_ground,
     gt_paste,
     gt_paste_frame,
     load_gt_database,
+    local_ground,
     rigid_jitter,
     ring_index,
     save_gt_database,
@@ -203,13 +207,15 @@ def test_build_database_cuts_points_with_margin_and_round_trips(tmp_path):
         load_gt_database(tmp_path / "bad.npz")
 
 
+@pytest.mark.parametrize("snap", [False, True], ids=["source height", "snapped to ground"])
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.integers(0, 6))
-def test_pasted_boxes_never_overlap_and_fill_the_quota(seed, quota):
+def test_pasted_boxes_never_overlap_and_fill_the_quota(snap, seed, quota):
     db = build_gt_database([_frame(s, n_boxes=6, token=f"src{s}") for s in range(6)])
     rng = np.random.default_rng(seed)
     frame = _frame(seed % 7 + 10, n_boxes=int(rng.integers(0, 6)), token="target")
-    cfg = GTSampleConfig(quota=(quota,) * len(DETECTION_CLASSES), min_points=5)
+    cfg = GTSampleConfig(quota=(quota,) * len(DETECTION_CLASSES), min_points=5, snap_to_ground=snap)
+    same = (lambda a, b: np.array_equal(a[:2], b[:2])) if snap else np.array_equal  # snapping moves z only
     pts, boxes = gt_paste(frame.points, frame.boxes, db, cfg, np.random.default_rng(seed), "target")
     n0 = len(frame.boxes)
     assert np.array_equal(boxes.center[:n0], frame.boxes.center)
@@ -225,7 +231,7 @@ def test_pasted_boxes_never_overlap_and_fill_the_quota(seed, quota):
         kept_frame = ~_inside(frame, pasted).any(axis=1)
         assert len(pts) == kept_frame.sum() + sum(
             len(db.object_points(i)) for i in range(len(db))
-            if any(np.array_equal(db.boxes.center[i], c) for c in pasted.center))
+            if any(same(db.boxes.center[i], c) for c in pasted.center))
         assert (_inside(pts, pasted).sum(axis=0) >= 5).all()
 
 
@@ -240,3 +246,124 @@ def test_gt_paste_is_deterministic_skips_own_frame_and_counts():
     assert a.meta["gt_pasted"] == len(a.boxes) > 0
     own = {tuple(c) for c in src.boxes.center}
     assert not any(tuple(c) in own for c in a.boxes.center)  # never its own objects
+
+
+# ---------------------------------------------------------------- clips, ground, per-box notes
+def test_one_generator_state_gives_every_frame_of_a_clip_the_same_frame_level_draws():
+    """The rigid map, gain, gamma and dead beams do not depend on the frame's point count."""
+    cfg = TransferAugmentConfig(intensity_gain=0.5, intensity_gamma=0.3, point_dropout=0.3, ring_dropout=0.3,
+                                tilt=0.03, height=0.2, translation=(0.5, 0.5, 0.1))
+    small, large = _frame(1), _frame(2, n_boxes=6)
+    assert len(small.points) != len(large.points)
+    a = transfer_augment(small, cfg, np.random.default_rng(11))
+    b = transfer_augment(large, cfg, np.random.default_rng(11))
+    da, db_ = a.meta["transfer_augment"], b.meta["transfer_augment"]
+    assert np.array_equal(da["rigid"], db_["rigid"]) and not np.array_equal(da["rigid"], np.eye(4))
+    assert (da["gain"], da["gamma"], da["point_dropout"]) == (db_["gain"], db_["gamma"], db_["point_dropout"])
+    rings = np.arange(32).repeat(10)
+    pts = np.zeros((len(rings), 5), np.float32)
+    pts[:, 0] = np.arange(len(rings))
+    kept_a = drop_rings(pts, rings, 0.3, np.random.default_rng(5), beams=32)
+    kept_b = drop_rings(pts[: len(pts) // 2], rings[: len(pts) // 2], 0.3, np.random.default_rng(5), beams=32)
+    dead_a = set(range(32)) - set(rings[kept_a[:, 0].astype(int)])
+    dead_b = set(range(16)) - set(rings[kept_b[:, 0].astype(int)])
+    assert dead_b == {r for r in dead_a if r < 16} and 0 < len(dead_a) < 32
+
+
+def _ground_frame(z0: float, slope: float = 0.0, n: int = 40_000, token: str = "t", seed: int = 0) -> Frame:
+    """Flat or sloped ground z = z0 + slope * x (1 cm roughness) over ±45 m, nothing else."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-45, 45, (n, 2))
+    z = z0 + slope * xy[:, 0] + rng.normal(0, 0.01, n)
+    pts = np.c_[xy, z, rng.uniform(0, 255, n), np.zeros(n)].astype(np.float32)
+    return Frame(points=pts, timestamp=0, ego_to_global=np.eye(4), lidar_to_ego=np.eye(4), sample_token=token,
+                 boxes=Boxes.empty())
+
+
+def test_local_ground_reads_the_ground_beside_the_box_not_the_object():
+    boxes = Boxes([[10.0, 5.0, 1.5], [-20.0, 0.0, 0.0]], [[1.9, 4.6, 1.7]] * 2, [0.4, 0.0], [0, 0])
+    frame = _ground_frame(0.7, slope=0.02)
+    # A car's points on top of the ground inside the first box must not lift the estimate.
+    car = np.c_[np.random.default_rng(1).uniform([9, 4], [11, 6], (3000, 2)),
+                np.random.default_rng(2).uniform(0.9, 2.4, 3000), np.zeros((3000, 2))].astype(np.float32)
+    pts = np.concatenate([frame.points, car])
+    ground = local_ground(pts, boxes)
+    assert ground[0] == pytest.approx(0.7 + 0.02 * 10.0, abs=0.05)
+    assert ground[1] == pytest.approx(0.7 - 0.02 * 20.0, abs=0.05)
+    # Where the ring holds no ground, the frame's ground surface (a quadric: exact on this plane).
+    sparse = pts[np.hypot(pts[:, 0] - 10, pts[:, 1] - 5) > 8]
+    assert local_ground(sparse, boxes.subset([0]))[0] == pytest.approx(0.9, abs=0.03)
+    assert frame_ground(sparse) @ [1, 10, 5, 100, 50, 25] == pytest.approx(0.9, abs=0.03)
+    # A ring of walls and roofs only (1-3 m up): the surface, not the wall.
+    walls = np.c_[np.random.default_rng(3).uniform([7, 2], [13, 8], (800, 2)),
+                  np.random.default_rng(4).uniform(1.0, 3.0, 800), np.zeros((800, 2))].astype(np.float32)
+    assert local_ground(np.concatenate([sparse, walls]), boxes.subset([0]))[0] == pytest.approx(0.9, abs=0.05)
+    # No ground to read at all: NaN (the caller keeps the source height).
+    assert np.isnan(local_ground(pts[:5], boxes)).all()
+
+
+def test_pasted_objects_sit_on_the_target_frames_ground():
+    """Cut from a frame whose ground is at 0, pasted into one whose ground is at +0.6 m."""
+    src = _frame(30, n_boxes=6, token="src")  # boxes' bottoms at 0, clutter |z| <= 0.2
+    db = build_gt_database([src])
+    target = _ground_frame(0.6, token="target")
+    cfg = GTSampleConfig(quota=(6,) * len(DETECTION_CLASSES))
+    pts, boxes = gt_paste(target.points, target.boxes, db, cfg, np.random.default_rng(0), "target")
+    assert len(boxes) > 0
+    bottoms = boxes.center[:, 2] - boxes.size[:, 2] / 2
+    assert np.abs(bottoms - 0.6).max() < 0.05  # not 0: the source height
+    # The objects' points moved with their boxes: each box holds all of its object's points.
+    for k, c in enumerate(boxes.center):
+        i = next(i for i in range(len(db)) if np.array_equal(db.boxes.center[i, :2], c[:2]))
+        own = _inside(db.object_points(i), db.boxes.subset([i])).sum()  # (the database cuts with a margin)
+        assert _inside(pts, boxes.subset([k])).sum() >= own > 100
+    # Where the rings hold no ground (here: none within 5 m of any box), the frame's ground surface.
+    hole = np.ones(len(target.points), bool)
+    for c in db.boxes.center:
+        hole &= np.hypot(*(target.points[:, :2] - c[:2]).T) > 5
+    sparse = replace(target, points=target.points[hole])
+    _, surface = gt_paste(sparse.points, sparse.boxes, db, cfg, np.random.default_rng(0), "target")
+    assert np.abs(surface.center[:, 2] - surface.size[:, 2] / 2 - 0.6).max() < 0.05
+    # Off, with no ground to read (a handful of points), or beyond ground_max_shift: the source height.
+    off = GTSampleConfig(quota=cfg.quota, snap_to_ground=False)
+    _, raw = gt_paste(target.points, target.boxes, db, off, np.random.default_rng(0), "target")
+    _, kept = gt_paste(target.points[:5], target.boxes, db, cfg, np.random.default_rng(0), "target")
+    high = _ground_frame(1.6, token="target")
+    _, capped = gt_paste(high.points, high.boxes, db, cfg, np.random.default_rng(0), "target")
+    for b in (raw, kept, capped):
+        assert len(b) > 0 and np.allclose(b.center[:, 2] - b.size[:, 2] / 2, 0.0, atol=1e-9)
+
+
+def test_pasting_extends_the_per_box_notes_and_the_database_keeps_them(tmp_path):
+    src = _frame(40, n_boxes=6, token="src")
+    n = len(src.boxes)
+    src.meta.update(velocity_valid=np.array([True, False] * (n // 2)), attributes=[f"a{j}" for j in range(n)],
+                    categories=[f"c{j}" for j in range(n)])
+    db = build_gt_database([src])
+    assert db.box_meta["attributes"] == [f"a{j}" for j in range(n)]
+    save_gt_database(db, tmp_path / "db.npz")
+    back = load_gt_database(tmp_path / "db.npz")
+    assert back.box_meta == {k: list(v) for k, v in db.box_meta.items()}
+    target = _frame(41, n_boxes=2, token="target")
+    target.meta.update(velocity_valid=np.array([True, True]), attributes=["x", "y"])  # no categories
+    out = gt_paste_frame(target, back, GTSampleConfig(quota=(4,) * len(DETECTION_CLASSES)), np.random.default_rng(1))
+    k = out.meta["gt_pasted"]
+    assert k > 0 and len(out.boxes) == 2 + k
+    assert len(out.meta["velocity_valid"]) == len(out.meta["attributes"]) == len(out.boxes)
+    assert out.meta["velocity_valid"].dtype == bool and "categories" not in out.meta
+    for j in range(2, 2 + k):  # each pasted box carries its source object's notes
+        i = next(i for i in range(len(db)) if np.array_equal(db.boxes.center[i, :2], out.boxes.center[j, :2]))
+        assert out.meta["attributes"][j] == f"a{i}" and out.meta["velocity_valid"][j] == bool(i % 2 == 0)
+    assert out.meta["attributes"][:2] == ["x", "y"]
+
+
+def test_a_database_without_notes_loads_and_pastes_defaults(tmp_path):
+    db = build_gt_database([_frame(50, n_boxes=5, token="src")])  # frames without per-box notes
+    assert db.box_meta == {}
+    save_gt_database(db, tmp_path / "db.npz")
+    back = load_gt_database(tmp_path / "db.npz")
+    target = _frame(51, n_boxes=1, token="target")
+    target.meta.update(velocity_valid=np.array([False]), attributes=["z"])
+    out = gt_paste_frame(target, back, GTSampleConfig(quota=(5,) * len(DETECTION_CLASSES)), np.random.default_rng(0))
+    assert out.meta["velocity_valid"].tolist() == [False] + [True] * out.meta["gt_pasted"]
+    assert out.meta["attributes"] == ["z"] + [""] * out.meta["gt_pasted"]

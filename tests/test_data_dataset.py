@@ -1,5 +1,6 @@
 """FrameDataset, collate_frames and the global augmentation."""
 import numpy as np
+import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -12,6 +13,8 @@ from ehope.data import (
     augment_frame,
     collate_frames,
 )
+from ehope.data.augment import GTSampleConfig, TransferAugmentConfig, build_gt_database
+from ehope.errors import ConfigError
 from ehope.geometry import (
     invert_transform,
     make_transform,
@@ -120,3 +123,64 @@ def test_unaugmented_frames_keep_their_poses():
     frames, _ = _clip_frames()
     out = FrameDataset(frames, AugmentConfig(), seed=0)[1]
     assert out is frames[1]
+
+
+# --- transfer augmentations and ground-truth pasting in the dataset ----------------------
+TRANSFER = TransferAugmentConfig(intensity_gain=0.5, intensity_gamma=0.3, point_dropout=0.3, ring_dropout=0.2,
+                                 tilt=0.03, height=0.2, translation=(0.3, 0.3, 0.1))
+
+
+def _gt_setup():
+    frames = [make_frame(i, n_points=2000, n_boxes=3) for i in range(4)]
+    db = build_gt_database([make_frame(100 + i, n_points=2000, n_boxes=4) for i in range(4)], min_points=3)
+    return frames, db, GTSampleConfig(quota=(3,) * 10, min_points=3, snap_to_ground=False)
+
+
+def test_new_augmentations_leave_the_global_draw_as_it_was():
+    """Pasting and the transfer augmentations draw from generators of their own."""
+    frames, db, gt = _gt_setup()
+    cfg = AugmentConfig(flip_y=True, rotation=np.pi / 4, scale=(0.95, 1.05))
+    plain = FrameDataset(frames, cfg, seed=3)
+    full = FrameDataset(frames, cfg, seed=3, transfer=TRANSFER, gt_db=db, gt_sample=gt)
+    for ds in (plain, full):
+        ds.set_epoch(2)
+    for i in range(len(frames)):
+        a, b = plain[i], full[i]
+        assert np.array_equal(a.meta["augment"], b.meta["augment"])
+        assert b.meta["gt_pasted"] > 0 and "rigid" in b.meta["transfer_augment"]
+        assert np.array_equal(b.points, full[i].points)  # reproducible
+    again = FrameDataset(frames, cfg, seed=3, transfer=TRANSFER, gt_db=db, gt_sample=gt)
+    again.set_epoch(3)
+    assert not np.array_equal(again[0].points, full[0].points)
+
+
+def test_pasted_objects_move_with_the_frame():
+    """Pasting comes first, so the global and rigid maps carry pasted boxes with their points."""
+    frames, db, gt = _gt_setup()
+    cfg = AugmentConfig(flip_x=True, flip_y=True, rotation=np.pi, scale=(0.9, 1.1))
+    transfer = TransferAugmentConfig(height=0.3, translation=(0.5, 0.5, 0.1))  # rigid, no tilt: containment exact
+    pasted_only = FrameDataset(frames, seed=1, gt_db=db, gt_sample=gt)
+    full = FrameDataset(frames, cfg, seed=1, transfer=transfer, gt_db=db, gt_sample=gt)
+    for i in range(len(frames)):
+        p, f = pasted_only[i], full[i]
+        assert len(p.boxes) == len(f.boxes) > len(frames[i].boxes)
+        before = points_in_boxes(p.points[:, :3], p.boxes.center, p.boxes.size, p.boxes.yaw)
+        after = points_in_boxes(f.points[:, :3].astype(np.float64), f.boxes.center, f.boxes.size, f.boxes.yaw)
+        assert (before != after).sum() <= 2
+
+
+def test_a_clip_gets_one_rigid_jitter_and_refuses_pasting():
+    frames, _ = _clip_frames()
+    for seed in range(4):
+        clip = ClipDataset(FrameDataset(frames, AugmentConfig(flip_y=True), seed=seed, transfer=TRANSFER),
+                           [[0, 1, 2]], length=3)[0]
+        m = clip[0].meta["transfer_augment"]["rigid"]
+        assert all(np.array_equal(f.meta["transfer_augment"]["rigid"], m) for f in clip)
+        glob = [transform_points(f.ego_to_global, f.boxes.center)[0] for f in clip]
+        for g in glob[1:]:  # the parked car stays put in the jittered world
+            np.testing.assert_allclose(g, glob[0], atol=1e-6)
+    _, db, gt = _gt_setup()
+    with pytest.raises(ConfigError, match="ground-truth sampling"):
+        ClipDataset(FrameDataset(frames, gt_db=db, gt_sample=gt), [[0, 1, 2]], length=3)
+    with pytest.raises(ConfigError, match="both gt_db and gt_sample"):
+        FrameDataset(frames, gt_db=db)

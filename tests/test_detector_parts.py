@@ -76,6 +76,7 @@ def test_memory_section_absent_or_null_means_no_memory(tmp_path):
     ("interaction: {kind: gnn}", "kind must be one of"),
     ("routing: {mode: always}", "mode must be one of"),
     ("decode: {nms_radius: [1, 2]}", "nms_radius"),
+    ("decode: {physical_bounds: 1}", "physical_bounds"),
     ("head: {velocity: 1}", "true/false"),
     ("memory: {horizn: 5}", "unknown key"),
     ("memory: {heads: 0}", "heads must be >= 1"),
@@ -406,9 +407,7 @@ def test_bounds_change_nothing_inside_them_and_keep_nms(small_config):
 
 
 @pytest.mark.parametrize("num_points", [0, 1, 100])
-def test_untrained_head_on_tiny_frames_gives_only_bounded_boxes(small_config, num_points, monkeypatch):
-    import functools
-
+def test_untrained_head_on_tiny_frames_gives_only_bounded_boxes(small_config, num_points):
     from ehope.model import detector
 
     torch.manual_seed(0)
@@ -428,8 +427,10 @@ def test_untrained_head_on_tiny_frames_gives_only_bounded_boxes(small_config, nu
     assert len(boxes) > 0
     assert (boxes.size <= b.high[boxes.label] + 1e-6).all() and (boxes.size >= b.low[boxes.label] - 1e-6).all()
     assert not _holds_ego(boxes).any() and np.isfinite(boxes.center).all()
-    # The same model without the bounds decodes oversized boxes and boxes on the ego (so this test can fail).
-    monkeypatch.setattr(detector, "boxes_from_tensors", functools.partial(boxes_from_tensors, bounded=False))
+    # The same model without the bounds (decode.physical_bounds off) decodes oversized boxes and
+    # boxes on the ego (so this test can fail).
+    model.config.decode.physical_bounds = False
     model.reset()
     raw = model.predict([frame])[0].boxes
     assert (raw.size > b.high[raw.label]).any() and _holds_ego(raw).any()
+

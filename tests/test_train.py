@@ -9,6 +9,7 @@ a changed data set / model config resumed silently; Ctrl-C could save a half-app
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -342,3 +343,124 @@ def test_a_pickled_training_state_is_never_loaded(tmp_path):
     with pytest.raises(CheckpointError, match="last.state.pt is a pickle.*not loaded"):
         train(_fresh_model(), ToyDataset(), _cfg(tmp_path, steps=8), collate_fn=toy_collate, resume=res.checkpoint)
     assert not marker.exists()
+
+
+# ---------------------------------------------------------------- augmentation and GT sampling, real model
+
+
+def _gt_database(dataroot, out):
+    import argparse
+
+    from ehope.commands import gt_database
+
+    p = argparse.ArgumentParser()
+    gt_database.add_arguments(p)
+    return gt_database.run(p.parse_args(["--dataroot", str(dataroot), "--split", "synth_train", "--out", str(out),
+                                         "--every", "2", "--no-progress"]))
+
+
+def test_v2_augmentation_with_gt_sampling_trains_end_to_end(tiny_dataroot, tmp_path, capsys):
+    from ehope.cli import main
+    from ehope.data.augment import load_gt_database
+    from ehope.io import OutputExistsError
+    from ehope.resources import TINY_CONFIG
+
+    db_path = tmp_path / "gt.npz"
+    assert _gt_database(tiny_dataroot, db_path) == 0
+    assert "objects from" in capsys.readouterr().out
+    db = load_gt_database(db_path)
+    assert len(db) > 20 and set(db.box_meta) == {"velocity_valid", "attributes", "categories"}
+    with pytest.raises(OutputExistsError, match="--force"):
+        _gt_database(tiny_dataroot, db_path)
+    out = tmp_path / "run"
+    n = torch.get_num_threads()
+    try:
+        assert main(["train", "--config", str(TINY_CONFIG), "--dataroot", str(tiny_dataroot), "--max-frames", "6",
+                     "--batch-size", "2", "--steps", "3", "--router-warmup", "0", "--augment-preset", "v2",
+                     "--gt-database", str(db_path), "--threads", "1", "--no-progress", "--log-every", "1",
+                     "--out", str(out)]) == 0
+    finally:
+        torch.set_num_threads(n)
+    meta = json.loads((out / "final.json").read_text())
+    assert math.isfinite(meta["metrics"]["loss"]) and (out / "final.safetensors").is_file()
+    record = meta["extra"]["data"]["augment"]
+    assert record["point_dropout"] == 0.5 and record["gt_quota"]["bus"] == 4 and len(record["gt_database_sha256"]) == 64
+    losses = [json.loads(ln)["loss"] for ln in (out / "log.jsonl").read_text().splitlines()]
+    assert len(losses) == 3 and all(math.isfinite(v) for v in losses)
+
+
+def test_resume_is_exact_with_augmentation_and_gt_sampling(tiny_dataroot, tmp_path):
+    """The real model on augmented frames with pasted objects: stopped and resumed = uninterrupted."""
+    from ehope.engine.train_config import TrainAugment
+    from ehope.engine.training import build_dataset, build_model
+    from ehope.resources import TINY_CONFIG
+
+    db_path = tmp_path / "gt.npz"
+    assert _gt_database(tiny_dataroot, db_path) == 0
+    aug = TrainAugment(preset="v2", gt_database=str(db_path))
+
+    def run(out, stop_after=None, resume=None, model_seed=0):
+        torch.manual_seed(model_seed)
+        model = build_model(TINY_CONFIG)
+        dataset = build_dataset(tiny_dataroot, "v1.0-ehope", "synth_train", max_frames=6, augment=aug, seed=0)
+        cfg = _cfg(out, steps=5, batch_size=2, router_warmup=0.0, threads=1, stop_after=stop_after)
+        return model, train(model, dataset, cfg, model_config=model.config, resume=resume)
+
+    n = torch.get_num_threads()
+    try:
+        full, _ = run(tmp_path / "full")
+        _, cut = run(tmp_path / "cut", stop_after=2)
+        assert not cut.finished and cut.step == 2
+        torch.rand(100)  # another process state must not matter
+        resumed, res = run(tmp_path / "cut", resume=cut.checkpoint, model_seed=99)
+    finally:
+        torch.set_num_threads(n)
+    assert res.finished and res.step == 5  # 3 batches per epoch: the resumed run crosses into the next epoch
+    for k, v in full.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), f"resumed run differs on {k}"
+
+
+def test_resume_compares_a_config_field_added_since_at_its_default():
+    """A checkpoint written before a model-config field existed (e.g. decode.physical_bounds)
+    resumes when the run uses that field's default, and is refused when it does not."""
+    import dataclasses as dc
+
+    from ehope.engine.checkpoint import CheckpointMeta, TrainingState
+    from ehope.engine.train_config import TrainConfig
+    from ehope.engine.train_resume import resume_differences
+    from ehope.engine.checkpoint import config_to_dict
+    from ehope.model.config import load_config
+
+    config = load_config("ehope_tiny")
+    old = config_to_dict(config)
+    del old["decode"]["physical_bounds"]
+    meta = CheckpointMeta(config=old)
+    state = TrainingState(step=1, epoch=1, batch_in_epoch=0, optimizer={}, scheduler=None, scaler=None, rng={})
+    assert resume_differences(meta, state, TrainConfig(), config) == []
+    other = dc.replace(config, decode=dc.replace(config.decode, physical_bounds=False))
+    assert resume_differences(meta, state, TrainConfig(), other) == ["model config decode: differs from the checkpoint's"]
+
+
+def test_data_workers_read_ahead_without_changing_the_run(tiny_dataroot, tmp_path):
+    """``num_workers`` > 0 prefetches batches in worker processes; augmentation is seeded per
+    item, so the weights after a few steps equal those of the in-process run, across an epoch end."""
+    from ehope.engine.train_config import TrainAugment
+    from ehope.engine.training import build_dataset, build_model
+    from ehope.resources import TINY_CONFIG
+
+    def run(out, workers):
+        torch.manual_seed(0)
+        model = build_model(TINY_CONFIG)
+        dataset = build_dataset(tiny_dataroot, "v1.0-ehope", "synth_train", max_frames=6,
+                                augment=TrainAugment(preset="v2"), seed=0)
+        cfg = _cfg(out, steps=4, batch_size=2, router_warmup=0.0, threads=1, num_workers=workers)
+        train(model, dataset, cfg, model_config=model.config)
+        return model
+
+    n = torch.get_num_threads()
+    try:
+        inline, ahead = run(tmp_path / "w0", 0), run(tmp_path / "w1", 1)
+    finally:
+        torch.set_num_threads(n)
+    for k, v in inline.state_dict().items():
+        assert torch.equal(v, ahead.state_dict()[k]), f"prefetching changed {k}"

@@ -233,6 +233,13 @@ def test_recipe_values_are_defaults_and_flags_override_them(dataroot, tmp_path):
     ("trian: {steps: 3}", "unknown section"),
     ("train: {stpes: 3}", "train.stpes"),
     ("train: {steps: 0}", "steps (--steps) must be an integer >= 1"),
+    ("augment: {rotaton: 1}", "augment.rotaton"),
+    ("augment: {rotation: -1}", "augment.rotation must be in [0, 3.14159]"),
+    ("augment: {scale: [1.1, 0.9]}", "augment.scale must be a list of 2"),
+    ("augment: {point_dropout: 1.0}", "augment.point_dropout must be in [0, 1)"),
+    ("augment: {gt_quota: {buss: 2}}", "augment.gt_quota must be a mapping of class names"),
+    ("augment: {preset: v3}", "preset (--augment-preset) must be 'none' or 'flip' or 'v2'"),
+    ("augment: [1, 2]", "augment must be a mapping"),
 ])
 def test_bad_recipe_is_one_clear_error(dataroot, tmp_path, capsys, text, message):
     recipe = tmp_path / "bad.yaml"
@@ -266,3 +273,53 @@ def test_options_come_from_the_dataclass_fields(capsys):
     with pytest.raises(SystemExit):
         e.parse_args(["--dataroot", "d", "--out", "o"])  # --checkpoint is required
     assert "--checkpoint" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- augmentation options
+
+
+def test_augment_presets_resolve_and_a_recipe_overrides_single_strengths():
+    import math
+
+    from ehope.engine.train_config import AUGMENT_PRESETS, GT_QUOTA, TrainAugment
+    from ehope.engine.train_data import global_config, gt_sample_config, transfer_config
+
+    none, flip = TrainAugment(), TrainAugment(preset="flip")
+    assert global_config(none) is None and transfer_config(none) is None
+    assert (flip.flip_y, flip.rotation, flip.point_dropout) == (True, math.pi / 8, 0.0)
+    assert transfer_config(flip) is None
+    v2 = TrainAugment(preset="v2", point_dropout=0.2, gt_quota={"bus": 9})
+    assert v2.point_dropout == 0.2 and v2.tilt == AUGMENT_PRESETS["v2"]["tilt"] and v2.flip_x is True
+    assert transfer_config(v2).point_dropout == 0.2 and global_config(v2).scale == (0.95, 1.05)
+    # A recipe's quota counts only the classes it names; the preset's default is mmdetection3d's.
+    assert gt_sample_config(v2).quota == (0, 0, 9, 0, 0, 0, 0, 0, 0, 0)
+    assert TrainAugment(preset="v2").gt_quota == GT_QUOTA
+    # What a checkpoint records (and a resume compares): as before for none and flip.
+    assert none.record() is False and flip.record() is True
+    assert TrainAugment(preset="flip", rotation=0.1).record()["rotation"] == 0.1
+    assert "gt_quota" not in v2.record() and TrainAugment(preset="none", gt_database="x").record("h")[
+        "gt_database_sha256"] == "h"
+
+
+def test_augment_options_on_the_command_line(dataroot, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit):
+        main(_args(dataroot, out, "--augment-preset", "v3"))
+    assert "--augment-preset" in capsys.readouterr().err
+    assert main(_args(dataroot, out, "--gt-database", str(tmp_path / "missing.npz"))) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--gt-database" in err and "missing.npz" in err and len(err.splitlines()) == 1, err
+    (tmp_path / "db.npz").write_bytes(b"x")
+    assert main(_args(dataroot, out, "--gt-database", str(tmp_path / "db.npz"), "--clip-length", "2")) == 2
+    assert "--clip-length 2" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_data_augment_true_is_the_flip_preset_and_a_named_preset_wins(dataroot, tmp_path):
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text("data: {augment: true}\n")
+    for extra, expected in (((), True), (("--augment-preset", "v2"), "dict"), (("--augment-preset", "none"), False)):
+        out = tmp_path / f"run{len(extra)}{expected}"
+        assert main(_args(dataroot, out, "--recipe", str(recipe), "--steps", "1", *extra)) == 0
+        record = json.loads((out / "final.json").read_text())["extra"]["data"]["augment"]
+        assert (isinstance(record, dict) and record["point_dropout"] == 0.5) if expected == "dict" else record is expected

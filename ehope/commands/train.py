@@ -1,7 +1,9 @@
 """``ehope train``: train a model, one process or many under ``torchrun``, with exact ``--resume``.
 
 The options are the fields of ``TrainModel`` (the model config and starting weights),
-``TrainData`` (the split) and ``TrainConfig`` (the loop) of ``ehope.engine.train_config``.
+``TrainData`` (the split), ``TrainAugment`` (``--augment-preset``, ``--gt-database``; a
+recipe's ``augment:`` section sets single strengths) and ``TrainConfig`` (the loop) of
+``ehope.engine.train_config``.
 ``--recipe NAME_OR_PATH`` (a shipped ``ehope/resources/configs/train/NAME.yaml`` or a file)
 gives their values as defaults; options given on the command line override them. The loop
 itself is ``ehope.engine.training.train``; docs/training.md describes it.
@@ -18,6 +20,7 @@ from ehope.commands import argtypes
 from ehope.commands.options import add_options, from_args
 from ehope.engine.distributed import is_main_process, shutdown
 from ehope.engine.train_config import (
+    TrainAugment,
     TrainConfig,
     TrainData,
     TrainModel,
@@ -37,6 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "or a YAML path; its values are the defaults, options given here override them")
     add_options(p, TrainModel)
     add_options(p, TrainData)
+    add_options(p, TrainAugment)
     add_options(p, TrainConfig)
     p.add_argument("--resume", default=None, help="resume from a checkpoint (out/last.safetensors); 'auto' = OUT/last if present")
     p.add_argument("--force", action="store_true",
@@ -58,6 +62,12 @@ def run(args: argparse.Namespace) -> int:
     model_opts = from_args(TrainModel, args, recipe and recipe.model)
     data = from_args(TrainData, args, recipe and recipe.data)
     cfg = from_args(TrainConfig, args, recipe and recipe.train)
+    # --augment (data.augment) is the flip preset, unless a preset is named (option, then recipe).
+    augment = from_args(TrainAugment, args, {**({"preset": "flip"} if data.augment else {}),
+                                             **((recipe and recipe.augment) or {})})
+    if augment.gt_database is not None and cfg.clip_length > 1:
+        raise ConfigError(f"--gt-database cannot be used with --clip-length {cfg.clip_length}: objects pasted into "
+                          "a clip would move with the ego; paste in single-frame stages only")
     argtypes.check_run_numbers(cfg.seed, cfg.threads)
     check_device(cfg.device)
     config = _model_config(model_opts.config)
@@ -76,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             parts = ", ".join(sorted({k.split(".")[0] for k in init_info["fresh"]})) or "none"
             print(f"init from {model_opts.init}: {init_info['loaded']} tensors loaded, {len(init_info['fresh'])} "
                   f"fresh ({parts})")
-    dataset, data_info = dataset_of(data, cfg.seed)
+    dataset, data_info = dataset_of(data, cfg.seed, augment)
     data_info.update(config_path=str(config), init=init_info and {k: v for k, v in init_info.items() if k != "fresh"})
     extra = {"command": " ".join(sys.argv)}
     if recipe is not None:

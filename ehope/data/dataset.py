@@ -1,4 +1,5 @@
-"""Torch-side access to frames: a Dataset, a collate function and global augmentation.
+"""Torch-side access to frames: a Dataset, a collate function and global augmentation
+(the transfer augmentations and ground-truth pasting are ``ehope.data.augment``).
 
 The model consumes point clouds of different sizes, so a batch is a list of (N_i, 5)
 tensors rather than one padded tensor; the pillar encoder scatters each on its own grid.
@@ -11,6 +12,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from ehope.data.augment import (
+    GTDatabase,
+    GTSampleConfig,
+    TransferAugmentConfig,
+    gt_paste_frame,
+    transfer_augment,
+)
+from ehope.errors import ConfigError
 from ehope.structures import Boxes, Frame, wrap_angle
 
 
@@ -28,7 +37,7 @@ class FrameBatch:
     def __len__(self) -> int:
         return len(self.frames)
 
-    def to(self, device) -> "FrameBatch":
+    def to(self, device) -> FrameBatch:
         return replace(self, points=[p.to(device) for p in self.points])
 
 
@@ -96,16 +105,30 @@ def augment_frame(frame: Frame, config: AugmentConfig, rng: np.random.Generator)
 class FrameDataset(torch.utils.data.Dataset):
     """A torch Dataset over any sequence of frames (usually ``NuScenesFrames``).
 
-    ``transform`` (a callable Frame → Frame) runs after loading; ``augment`` with a seed
-    applies ``augment_frame`` with a per-item generator, so an epoch is reproducible.
+    Each item runs, in this order, with generators seeded by (seed, epoch, draw key):
+
+    1. ``gt_db`` with ``gt_sample``: ground-truth objects pasted (``gt_paste_frame``), before
+       any global transform so that they move with the frame; key (seed, epoch, key, 1);
+    2. ``augment``: ``augment_frame`` (flip, rotation, scale), key (seed, epoch, key), the
+       draw it has always had, so adding 1 and 3 leaves it unchanged;
+    3. ``transfer``: ``transfer_augment`` (intensity, dropout, mount jitter), key
+       (seed, epoch, key, 2);
+    4. ``transform`` (a callable Frame → Frame), unseeded.
+
+    An epoch is reproducible, and ``set_epoch`` changes every draw.
     """
 
     def __init__(self, frames: Sequence[Frame], augment: AugmentConfig | None = None, seed: int = 0,
-                 transform: Callable[[Frame], Frame] | None = None):
+                 transform: Callable[[Frame], Frame] | None = None, transfer: TransferAugmentConfig | None = None,
+                 gt_db: GTDatabase | None = None, gt_sample: GTSampleConfig | None = None):
+        if (gt_db is None) != (gt_sample is None):
+            raise ConfigError("FrameDataset: ground-truth sampling needs both gt_db and gt_sample")
         self.frames = frames
         self.augment = augment
         self.seed = seed
         self.transform = transform
+        self.transfer = transfer
+        self.gt_db, self.gt_sample = gt_db, gt_sample
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -121,9 +144,13 @@ class FrameDataset(torch.utils.data.Dataset):
     def get(self, i: int, draw: int | None = None) -> Frame:
         """Frame ``i``; ``draw`` picks the augmentation draw (default ``i``; a clip shares one)."""
         frame = self.frames[i]
+        key = i if draw is None else draw
+        if self.gt_db is not None:
+            frame = gt_paste_frame(frame, self.gt_db, self.gt_sample, np.random.default_rng((self.seed, self.epoch, key, 1)))
         if self.augment is not None:
-            key = i if draw is None else draw
             frame = augment_frame(frame, self.augment, np.random.default_rng((self.seed, self.epoch, key)))
+        if self.transfer is not None:
+            frame = transfer_augment(frame, self.transfer, np.random.default_rng((self.seed, self.epoch, key, 2)))
         if self.transform is not None:
             frame = self.transform(frame)
         return frame
@@ -137,7 +164,9 @@ class ClipDataset(torch.utils.data.Dataset):
     training signal (paper §3.4): the model resets its memory at every clip start and runs
     it through the clip, so the losses of later frames reach the memory's parameters
     through what earlier frames wrote. One augmentation draw per clip (a clip is one
-    drive, seen in one mirror), keyed by the clip's first frame.
+    drive, seen in one mirror, through one jittered mount), keyed by the clip's first frame.
+    Ground-truth pasting is refused: a pasted object sits at a fixed ego-relative position,
+    so over a clip it would ride along with the ego, unlike anything in the world.
 
     ``groups``: the dataset indices of each scene in time order (e.g. from
     :func:`scene_groups`). Clips start at every frame that leaves room for the clip
@@ -147,6 +176,9 @@ class ClipDataset(torch.utils.data.Dataset):
     def __init__(self, frames: FrameDataset, groups: Sequence[Sequence[int]], length: int, stride: int = 1):
         if length < 1 or stride < 1:
             raise ValueError(f"clip length and stride must be >= 1, got {length}, {stride}")
+        if getattr(frames, "gt_db", None) is not None:
+            raise ConfigError("clips (clip_length > 1) cannot use ground-truth sampling: pasted objects would move "
+                              "with the ego; train clips without --gt-database")
         self.frames, self.length, self.stride = frames, length, stride
         span = (length - 1) * stride
         self.clips = [[int(g[s + j * stride]) for j in range(length)]

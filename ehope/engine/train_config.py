@@ -1,6 +1,7 @@
 """What a training run is made of, each option defined once: the loop (``TrainConfig``), the
-data it reads (``TrainData``), the model it starts from (``TrainModel``), and recipes that
-hold all three in one file (``ehope/resources/configs/train/*.yaml``).
+data it reads (``TrainData``) and how it is augmented (``TrainAugment``), the model it starts
+from (``TrainModel``), and recipes that hold them all in one file
+(``ehope/resources/configs/train/*.yaml``).
 
 Every field carries its help text and its check in ``field(metadata=...)``; ``ehope train``
 builds its options from these fields (``ehope.commands.options``), and the checks run in
@@ -11,6 +12,7 @@ A bool that defaults to True is the option ``--no-NAME``; its help text describe
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,14 +79,39 @@ def one_of(*choices):
     return check
 
 
-def check_fields(obj) -> None:
-    """Run every field's ``metadata["check"]``; the first failure is a ConfigError naming the option."""
+def boolean(value):
+    return None if isinstance(value, bool) else "true or false"
+
+
+def numbers(count: int, low: float, low_open: bool = False, ordered: bool = False):
+    """A list of ``count`` finite numbers, each ``>= low`` (``> low``), optionally non-decreasing."""
+    each = number(low, low_open=low_open)
+
+    def check(value):
+        ok = isinstance(value, (list, tuple)) and len(value) == count and all(each(v) is None for v in value)
+        ok = ok and (not ordered or all(a <= b for a, b in itertools.pairwise(value)))
+        what = f"{'> ' if low_open else '>= '}{low:g}{', non-decreasing' if ordered else ''}"
+        return None if ok else f"a list of {count} finite numbers {what}"
+
+    return check
+
+
+def _label(f: dataclasses.Field, section: str | None) -> str:
+    """How an error names a field: ``lr (--lr)``; a recipe-only field as ``section.name``."""
+    if not f.metadata.get("cli", True):
+        return f"{section}.{f.name}" if section else f.name
+    return f"{f.name} ({f.metadata.get('flag') or '--' + f.name.replace('_', '-')})"
+
+
+def check_fields(obj, section: str | None = None) -> None:
+    """Run every field's ``metadata["check"]``; the first failure is a ConfigError naming the option
+    (or ``section.field`` for a field that is a recipe key only)."""
     for f in dataclasses.fields(obj):
         check = f.metadata.get("check")
         value = getattr(obj, f.name)
         wanted = check(value) if check is not None else None
         if wanted is not None:
-            raise ConfigError(f"{_opt(f.name)} must be {wanted}, got {value!r}")
+            raise ConfigError(f"{_label(f, section)} must be {wanted}, got {value!r}")
 
 
 def _field(default, help: str, check=None, **meta):
@@ -121,7 +148,7 @@ class TrainConfig:
     seed: int = _field(0, "random seed", integer())
     device: str = _field("cpu", "torch device, e.g. cpu or cuda")
     amp: bool = _field(True, "disable mixed precision on CUDA (it is never used on CPU)")
-    num_workers: int = _field(0, "DataLoader workers; 0 keeps resume bit-exact", integer(0))
+    num_workers: int = _field(0, "data worker processes reading and augmenting batches ahead of the step (0: in the training process); resume stays exact either way", integer(0))
     shuffle: bool = _field(True, "read the frames in order instead of a seeded shuffle per epoch")
     threads: int | None = _field(None, "torch CPU threads (default: torch's choice)", integer(1, optional=True))
     log_every: int = _field(10, "steps between log lines", integer(1))
@@ -160,10 +187,133 @@ class TrainData:
     sweeps: int = _field(1, "LiDAR sweeps stacked per frame (time-lag column)", integer(1))
     max_frames: int | None = _field(None, "use only the first N >= 1 frames of the split (smoke runs)",
                                     integer(1, optional=True))
-    augment: bool = _field(False, "global augmentation: random left/right flip and yaw rotation within ±22.5°")
+    augment: bool = _field(False, "shorthand for --augment-preset flip (random left/right flip and yaw rotation "
+                                  "within ±22.5°, the augmentation of the shipped ehope_tiny)")
 
     def __post_init__(self) -> None:
         check_fields(self)
+
+
+# ---------------------------------------------------------------------------------------
+# Augmentation and ground-truth sampling
+
+# Per-class fill-up counts of ground-truth sampling: mmdetection3d's nuScenes recipe
+# (db_sampler sample_groups), a frame holding fewer boxes of a class gets pasted ones up to this.
+GT_QUOTA = {"car": 2, "truck": 3, "bus": 4, "trailer": 6, "construction_vehicle": 7, "pedestrian": 2,
+            "motorcycle": 6, "bicycle": 6, "traffic_cone": 2, "barrier": 2}
+
+# The strengths every preset starts from: all off.
+_AUGMENT_OFF = {
+    "flip_x": False, "flip_y": False, "rotation": 0.0, "scale": (1.0, 1.0),
+    "intensity_gain": 0.0, "intensity_gamma": 0.0, "point_dropout": 0.0, "ring_dropout": 0.0, "ring_beams": 32,
+    "tilt": 0.0, "height": 0.0, "translation": (0.0, 0.0, 0.0),
+    "gt_quota": GT_QUOTA, "gt_min_points": 5, "gt_snap_to_ground": True,
+}
+# ``--augment-preset``: the strengths each preset sets (the rest stay off).
+AUGMENT_PRESETS: dict[str, dict] = {
+    "none": {},
+    # The global augmentation of the shipped ehope_tiny (stages 2 and 3).
+    "flip": {"flip_y": True, "rotation": math.pi / 8},
+    # CenterPoint's nuScenes globals (both flips, ±45° yaw, ×0.95–1.05), plus the transfer
+    # augmentations against the simulator's sensor (docs/detector.md, "What the model assumes
+    # of its input"): gain 0.5×–2×, gamma, up to half the points, a quarter of the beams, 2° of
+    # mount pitch and roll, ±0.2 m of mount height, a 0.2 m global shift.
+    "v2": {"flip_x": True, "flip_y": True, "rotation": math.pi / 4, "scale": (0.95, 1.05),
+           "intensity_gain": 0.7, "intensity_gamma": 0.3, "point_dropout": 0.5, "ring_dropout": 0.25,
+           "tilt": 0.035, "height": 0.2, "translation": (0.2, 0.2, 0.1)},
+}
+
+
+def _strength(help: str, check, **meta):
+    """A recipe-only field of ``TrainAugment`` (``augment.NAME``); None takes the preset's value."""
+    def check_set(value):
+        return None if value is None else check(value)
+
+    return field(default=None, metadata={"help": help, "check": check_set, "cli": False, **meta})
+
+
+def quota(value):
+    from ehope.structures import CLASS_INDEX
+
+    ok = isinstance(value, dict) and all(k in CLASS_INDEX for k in value) and all(integer(0)(v) is None
+                                                                                  for v in value.values())
+    return None if ok else f"a mapping of class names ({', '.join(CLASS_INDEX)}) to integers >= 0"
+
+
+@dataclass
+class TrainAugment:
+    """Augmentation and ground-truth sampling of a run: ``--augment-preset``, ``--gt-database``
+    and a recipe's ``augment:`` section.
+
+    ``preset`` gives every strength its value; a strength set in the section (a key below)
+    overrides the preset's. The strengths are those of ``ehope.data.dataset.AugmentConfig``
+    (global flip, rotation, scale), ``ehope.data.augment.TransferAugmentConfig`` (intensity,
+    dropout, mount jitter) and ``GTSampleConfig`` (``gt_*``); ``ehope.engine.train_data``
+    builds them. Ground-truth sampling runs when ``gt_database`` is given.
+    """
+
+    preset: str = _field("none", "augmentation preset: none; flip (left/right, ±22.5° yaw); v2 (both flips, "
+                                 "±45° yaw, scale, and the transfer augmentations: intensity, point and beam dropout, "
+                                 "mount tilt and height, shift; docs/training.md); a recipe's augment: section "
+                                 "overrides single strengths", one_of(*AUGMENT_PRESETS),
+                         choices=tuple(AUGMENT_PRESETS), flag="--augment-preset")
+    gt_database: str | None = _field(None, "ground-truth database (.npz written by 'ehope gt-database'): paste its "
+                                           "objects into each frame up to the per-class quotas (augment.gt_quota); "
+                                           "not with --clip-length > 1")
+    flip_x: bool | None = _strength("mirror front/back with probability 0.5", boolean)
+    flip_y: bool | None = _strength("mirror left/right with probability 0.5", boolean)
+    rotation: float | None = _strength("yaw rotation ~ U(-r, r), radians", number(0, math.pi))
+    scale: tuple[float, float] | None = _strength("global scale ~ U(low, high)", numbers(2, 0, low_open=True,
+                                                                                         ordered=True))
+    intensity_gain: float | None = _strength("intensity gain exp(U(-a, a))", number(0))
+    intensity_gamma: float | None = _strength("intensity gamma exp(U(-b, b))", number(0))
+    point_dropout: float | None = _strength("a fraction ~ U(0, p) of the points dropped", number(0, 1, high_open=True))
+    ring_dropout: float | None = _strength("each beam dropped with this probability", number(0, 1, high_open=True))
+    ring_beams: int | None = _strength("beams of the sensor, for ring dropout", integer(1))
+    tilt: float | None = _strength("mount pitch and roll ~ U(-t, t), radians", number(0, 0.5))
+    height: float | None = _strength("mount height shift ~ U(-h, h), metres", number(0))
+    translation: tuple[float, float, float] | None = _strength("global shift, std per axis, metres", numbers(3, 0))
+    gt_quota: dict | None = _strength("ground-truth sampling: boxes per class a frame is filled up to",  # noqa: RUF009
+                                      quota)  # (the default is None; the preset's mapping is filled in after)
+    gt_min_points: int | None = _strength("ground-truth sampling: objects with fewer points are never pasted",
+                                          integer(1))
+    gt_snap_to_ground: bool | None = _strength("ground-truth sampling: set pasted objects on the frame's own ground",
+                                               boolean)
+
+    def __post_init__(self) -> None:
+        check_fields(self, "augment")
+        values = {**_AUGMENT_OFF, **AUGMENT_PRESETS[self.preset]}
+        for name, value in values.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
+        self.scale, self.translation = tuple(self.scale), tuple(self.translation)
+        # Every class named; a quota given in a recipe counts only the classes it names.
+        self.gt_quota = {name: int(self.gt_quota.get(name, 0)) for name in GT_QUOTA}
+
+    def strengths(self) -> dict:
+        """Every strength by name (the preset resolved)."""
+        return {name: getattr(self, name) for name in _AUGMENT_OFF}
+
+    def record(self, gt_database_sha256: str | None = None):
+        """What a checkpoint stores as ``data.augment`` (a resume compares it): False for none, True
+        for the ``flip`` preset alone (as checkpoints wrote before the presets), else the
+        strengths, with the database's content hash (its path may move) when sampling runs."""
+        plain = self.strengths()
+        if self.gt_database is None:
+            if plain == self._preset_strengths("none"):
+                return False
+            if plain == self._preset_strengths("flip"):
+                return True
+        out = {k: list(v) if isinstance(v, tuple) else v for k, v in plain.items()}
+        if self.gt_database is None:
+            out = {k: v for k, v in out.items() if not k.startswith("gt_")}
+        else:
+            out["gt_database_sha256"] = gt_database_sha256
+        return out
+
+    @staticmethod
+    def _preset_strengths(name: str) -> dict:
+        return TrainAugment(preset=name).strengths()
 
 
 @dataclass
@@ -188,9 +338,9 @@ class TrainModel:
 
 @dataclass
 class Recipe:
-    """A training recipe file: values of ``TrainModel`` (``model:``), ``TrainData`` (``data:``)
-    and ``TrainConfig`` (``train:``), plus the ``ehope simulate`` options of the world it
-    trains on (``simulate:``). Sections hold plain values; ``ehope train --recipe`` takes
+    """A training recipe file: values of ``TrainModel`` (``model:``), ``TrainData`` (``data:``),
+    ``TrainConfig`` (``train:``) and ``TrainAugment`` (``augment:``), plus the ``ehope simulate``
+    options of the world it trains on (``simulate:``). Sections hold plain values; ``ehope train --recipe`` takes
     them as defaults that explicit options override."""
 
     path: Path
@@ -198,6 +348,7 @@ class Recipe:
     model: dict = field(default_factory=dict)
     data: dict = field(default_factory=dict)
     train: dict = field(default_factory=dict)
+    augment: dict = field(default_factory=dict)
     simulate: dict = field(default_factory=dict)
 
     def simulate_command(self, out: str | Path) -> str:
@@ -206,7 +357,7 @@ class Recipe:
         return " ".join(["ehope simulate", *opts, f"--out {out}"])
 
 
-_SECTIONS = {"model": TrainModel, "data": TrainData, "train": TrainConfig}
+_SECTIONS = {"model": TrainModel, "data": TrainData, "train": TrainConfig, "augment": TrainAugment}
 _SIMULATE_KEYS = ("suite", "scenes", "frames", "seed", "beams", "azimuth_steps", "range")
 
 
@@ -241,4 +392,4 @@ def load_recipe(spec: str | Path) -> Recipe:
         if bad:
             raise ConfigError(f"recipe {path}: unknown key(s) {name}.{bad[0]} …; expected some of {sorted(keys)}")
     return Recipe(path=path, about=str(data.get("about") or ""),
-                  **{name: dict(data.get(name) or {}) for name in ("model", "data", "train", "simulate")})
+                  **{name: dict(data.get(name) or {}) for name in ("model", "data", "train", "augment", "simulate")})

@@ -1,4 +1,5 @@
-"""What the training loop reads: a split as a dataset, clips of one scene, and each rank's batches.
+"""What the training loop reads: a split as a dataset (augmented and with ground-truth objects
+pasted as ``TrainAugment`` says), clips of one scene, and each rank's batches.
 
 A ``DistributedSampler`` splits every epoch's (seeded) order over the ranks, so N ranks and
 one process see the same frames per step; ``EpochBatches.epoch(e, skip)`` replays an
@@ -7,21 +8,30 @@ epoch's order and drops the batches a resumed run has already consumed.
 from __future__ import annotations
 
 import dataclasses
-import math
+import hashlib
+from pathlib import Path
 
 import torch
 from torch.utils.data import BatchSampler, Dataset, DistributedSampler
 
 from ehope.data import AugmentConfig, FrameDataset, NuScenesFrames, collate_frames
+from ehope.data.augment import (
+    GTDatabase,
+    GTSampleConfig,
+    TransferAugmentConfig,
+    load_gt_database,
+)
 from ehope.data.dataset import ClipDataset, collate_clips, scene_groups
 from ehope.engine.distributed import DistInfo
-from ehope.engine.train_config import TrainConfig, TrainData
+from ehope.engine.train_config import TrainAugment, TrainConfig, TrainData
 from ehope.errors import ConfigError
+from ehope.structures import DETECTION_CLASSES
 
 
 def build_dataset(dataroot, version: str, split: str, sweeps: int = 1, max_frames: int | None = None,
-                  augment: bool = False, seed: int = 0):
-    """``FrameDataset`` over a split (optionally its first ``max_frames`` frames)."""
+                  augment: bool | TrainAugment = False, seed: int = 0):
+    """``FrameDataset`` over a split (optionally its first ``max_frames`` frames), augmented as
+    ``augment`` says (a ``TrainAugment``; True is its ``flip`` preset, False none)."""
 
     frames = NuScenesFrames(dataroot, version=version, split=split, sweeps=sweeps, with_annotations=True)
     if len(frames) == 0:
@@ -30,15 +40,51 @@ def build_dataset(dataroot, version: str, split: str, sweeps: int = 1, max_frame
         if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
             raise ConfigError(f"max_frames (--max-frames) must be an integer >= 1, got {max_frames!r}")
         frames = _Prefix(frames, max_frames)
-    aug = AugmentConfig(flip_y=True, rotation=math.pi / 8) if augment else None
-    return FrameDataset(frames, augment=aug, seed=seed)
+    aug = augment if isinstance(augment, TrainAugment) else TrainAugment(preset="flip" if augment else "none")
+    gt_db = gt_sample = None
+    if aug.gt_database is not None:
+        gt_db, gt_sample = read_gt_database(aug.gt_database), gt_sample_config(aug)
+    return FrameDataset(frames, augment=global_config(aug), seed=seed, transfer=transfer_config(aug),
+                        gt_db=gt_db, gt_sample=gt_sample)
 
 
-def dataset_of(data: TrainData, seed: int):
-    """``build_dataset`` for a run's ``TrainData``, and the record of it stored with the checkpoints."""
-    dataset = build_dataset(data.dataroot, data.version, data.split, data.sweeps, data.max_frames, data.augment, seed)
+def global_config(aug: TrainAugment) -> AugmentConfig | None:
+    """The global flip / rotation / scale of ``aug`` (None when all are off)."""
+    cfg = AugmentConfig(flip_y=aug.flip_y, flip_x=aug.flip_x, rotation=aug.rotation, scale=aug.scale)
+    return None if cfg == AugmentConfig() else cfg
+
+
+def transfer_config(aug: TrainAugment) -> TransferAugmentConfig | None:
+    """The transfer augmentations of ``aug`` (None when all are off)."""
+    cfg = TransferAugmentConfig(intensity_gain=aug.intensity_gain, intensity_gamma=aug.intensity_gamma,
+                                point_dropout=aug.point_dropout, ring_dropout=aug.ring_dropout, beams=aug.ring_beams,
+                                tilt=aug.tilt, height=aug.height, translation=aug.translation)
+    return None if cfg == TransferAugmentConfig(beams=aug.ring_beams) else cfg
+
+
+def gt_sample_config(aug: TrainAugment) -> GTSampleConfig:
+    return GTSampleConfig(quota=tuple(aug.gt_quota[name] for name in DETECTION_CLASSES),
+                          min_points=aug.gt_min_points, snap_to_ground=aug.gt_snap_to_ground)
+
+
+def read_gt_database(path) -> GTDatabase:
+    """``load_gt_database``, with a missing file named as the option that gave it."""
+    if not Path(path).is_file():
+        raise ConfigError(f"gt_database (--gt-database) {path}: no such file (build one with 'ehope gt-database')")
+    return load_gt_database(path)
+
+
+def dataset_of(data: TrainData, seed: int, augment: TrainAugment | None = None):
+    """``build_dataset`` for a run's ``TrainData`` and ``TrainAugment`` (default: ``data.augment``'s
+    preset), and the record of it stored with the checkpoints."""
+    if augment is None:
+        augment = TrainAugment(preset="flip" if data.augment else "none")
+    dataset = build_dataset(data.dataroot, data.version, data.split, data.sweeps, data.max_frames, augment, seed)
+    sha = None if augment.gt_database is None else hashlib.sha256(Path(augment.gt_database).read_bytes()).hexdigest()
     info = {"dataroot": str(data.dataroot), "version": data.version, "split": data.split, "sweeps": data.sweeps,
-            "frames": len(dataset), "augment": bool(data.augment)}
+            "frames": len(dataset), "augment": augment.record(sha)}
+    if augment.gt_database is not None:
+        info["gt_database"] = str(augment.gt_database)
     return dataset, info
 
 

@@ -29,7 +29,7 @@ from ehope.engine.checkpoint import (
 from ehope.engine.distributed import DistInfo
 from ehope.engine.train_config import TrainConfig
 from ehope.errors import CheckpointError, ConfigError
-from ehope.model.config import stored_config_dict
+from ehope.model.config import config_from_dict, stored_config_dict
 
 # What of the data record must match for a resume to continue the same run (not the dataroot's
 # path, which may move; not ``init``, which a resumed run does not re-apply).
@@ -55,6 +55,11 @@ def resume_differences(meta: CheckpointMeta, state: TrainingState, cfg: TrainCon
     saved_model = stored_config_dict(meta.config, meta.extra)
     if model_config is not None and saved_model:
         now = _plain(model_config)
+        try:  # a field added since the checkpoint was written compares at its default
+            saved_model = _plain(config_from_dict(saved_model, "checkpoint")) | {
+                k: v for k, v in saved_model.items() if k not in now}
+        except ConfigError:
+            pass  # an unreadable stored config is compared as written (and so differs)
         for k in sorted(set(now) | set(saved_model)):
             if k != "name" and now.get(k) != saved_model.get(k):
                 diff.append("memory config: differs from the checkpoint's (--no-memory?)" if k == "memory"

@@ -14,8 +14,8 @@ What the loop owns (the losses themselves are the model's, ``EnhancedHOPE.traini
   global batch ``batch_size`` is split over the ranks (``ehope.engine.train_data``), so N
   ranks and one process see the same frames per step; only rank 0 writes.
 - Exact resume (``ehope.engine.train_resume``): a resumed run reproduces the uninterrupted one
-  (with ``num_workers=0``; worker processes draw their own seeds, so with workers the data
-  order is exact but augmentation randomness is not).
+  (every item's augmentation is seeded by seed, epoch and item, so ``num_workers`` data
+  worker processes, which read ahead, do not change it).
 - A tqdm bar with loss and frames/s; scalars to ``log.jsonl`` always and to TensorBoard
   when the ``tensorboard`` package is installed (``ehope.engine.train_log``).
 
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset
 
 from ehope.engine.checkpoint import (
     TrainingState,
@@ -176,13 +176,27 @@ class _Run:
     checkpoint: Path | None = None
     history: list[dict] = field(default_factory=list)
 
+    workers: int = 0
+    _prefetch: object = None  # iterator over the rest of the epoch's batches, built in worker processes
+
     def next_batch(self):
-        """The next batch of this rank (a new epoch's order when this one is used up), on the device."""
+        """The next batch of this rank (a new epoch's order when this one is used up), on the device.
+
+        With ``workers`` > 0 the rest of the epoch's batches are read and augmented ahead in
+        worker processes (a ``DataLoader`` over the same batch list). Every item's augmentation
+        is seeded by (seed, epoch, item), so workers change when a batch is made, not what it
+        holds: resume stays exact."""
         if not self.epoch_batches:
             self.epoch, self.consumed = self.epoch + 1, 0
             self.epoch_batches = self.batches.epoch(self.epoch)
+            self._prefetch = None
+        if self.workers and self._prefetch is None:
+            self._prefetch = iter(DataLoader(self.dataset, batch_sampler=list(self.epoch_batches),
+                                             num_workers=self.workers, collate_fn=self.collate_fn,
+                                             prefetch_factor=2, persistent_workers=False))
         index = self.epoch_batches.pop(0)
-        return to_device(self.collate_fn([self.dataset[i] for i in index]), self.device), len(index)
+        batch = next(self._prefetch) if self.workers else self.collate_fn([self.dataset[i] for i in index])
+        return to_device(batch, self.device), len(index)
 
 
 class _LossModule(nn.Module):
@@ -229,7 +243,8 @@ def _set_up(model, dataset, cfg: TrainConfig, collate_fn, model_config, resume, 
     log = TrainLog(out, info.is_main, cfg.tensorboard, keep)
     return _Run(cfg, info, device, out, model, loss_module, optimizer, scheduler, scaler, use_amp, amp_dtype,
                 dataset, collate_fn, batches, log, model_config, data_info or {}, extra or {},
-                step=step, epoch=epoch, consumed=skip, epoch_batches=batches.epoch(epoch, skip))
+                step=step, epoch=epoch, consumed=skip, epoch_batches=batches.epoch(epoch, skip),
+                workers=cfg.num_workers)
 
 
 def _optimisation_step(run: _Run, batch_and_size) -> tuple[dict, torch.Tensor, dict]:

@@ -208,10 +208,15 @@ class DecodeConfig:
     # true detections in adjacent lanes and parked rows.
     nms_radius: list[float] = field(default_factory=lambda: [2.0, 3.46, 3.16, 3.16, 3.46, 0.42, 0.92, 0.92, 0.42, 1.0])
     max_detections: int = 200
+    # Decoded boxes bounded by class statistics (``ehope.model.decode.bound_boxes``: sizes
+    # clamped, absurd boxes and the ego's own body dropped); False keeps the raw head boxes.
+    physical_bounds: bool = True
 
     def validate(self, where: str) -> None:
         if not 0 <= self.score_threshold < 1:
             raise ConfigError(f"{where}.score_threshold must lie in [0, 1)")
+        if not isinstance(self.physical_bounds, bool):
+            raise ConfigError(f"{where}.physical_bounds must be true or false, got {self.physical_bounds!r}")
         if len(self.nms_radius) != len(DETECTION_CLASSES) or min(self.nms_radius) < 0:
             raise ConfigError(f"{where}.nms_radius: expected {len(DETECTION_CLASSES)} radii >= 0")
         _positive(self.max_detections, f"{where}.max_detections", MAX_COUNT)

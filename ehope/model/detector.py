@@ -408,7 +408,8 @@ class EnhancedHOPE(nn.Module):
         results = []
         for i in range(len(frames)):
             mask = fwd.agents.mask[i] if bool(occupied[i]) else torch.zeros_like(fwd.agents.mask[i])
-            boxes, idx = boxes_from_tensors(fwd.out.boxes[i], score[i], label[i], self.config, mask)
+            boxes, idx = boxes_from_tensors(fwd.out.boxes[i], score[i], label[i], self.config, mask,
+                                            bounded=self.config.decode.physical_bounds)
             results.append((boxes, fwd.refined[i, idx].detach().cpu()))
         t_decode = (time.perf_counter() - t) / len(frames)
         b = len(frames)
