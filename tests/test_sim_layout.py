@@ -8,29 +8,47 @@ itself, not the safety net.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import shapely
 
-from ehope.sim.scenarios import BUILDERS, LANE_W, LONGTAIL_SCENARIOS, SceneBuilder, build_scene, lane_y, train_scenario
+from ehope.sim.scenarios import (
+    BUILDERS,
+    CLEAR_HEIGHT,
+    LANE_W,
+    LONGTAIL_SCENARIOS,
+    SceneBuilder,
+    build_scene,
+    lane_y,
+    scene_frames,
+    train_scenario,
+)
 from ehope.sim.world import build_path, static_track, track_on_path, trailer_behind
 
 FRAMES, DT = 100, 0.1
 SIDEWALK_TOP = 0.15
 # What an agent's body must not enter (a sidewalk is ground: pedestrians stand on it).
-OBSTACLES = ("building", "wall", "guardrail", "pole", "vegetation", "sign", "sign_post")
+OBSTACLES = ("building", "wall", "guardrail", "pole", "vegetation", "sign", "sign_post", "fence")
 BY_NAME = {sc.name: (i, sc) for i, sc in enumerate(LONGTAIL_SCENARIOS)}
 
 
 def _layout(scenario, rng):
     """The builder of a scene: its agents before the structure check, the ego, structures."""
-    return BUILDERS[scenario.family](rng, FRAMES, DT, **scenario.params)
+    return BUILDERS[scenario.family](rng, scene_frames(scenario, FRAMES), DT, **scenario.params)
 
 
 def longtail_layout(name: str, seed: int = 0):
     """The long-tail scene ``name`` as the suite builds it (same random stream as the writer)."""
     i, sc = BY_NAME[name]
     return _layout(sc, np.random.default_rng([seed, 1, i]))
+
+
+@functools.cache
+def shared_layout(name: str):
+    """``longtail_layout(name)``, built once for the tests that only read it."""
+    return longtail_layout(name)
 
 
 def train_layout(index: int, seed: int = 0):
@@ -100,12 +118,20 @@ MEDIAN_SCENES = [sc.name for sc in LONGTAIL_SCENARIOS if sc.family == "highway"
                  or (sc.family == "weather" and sc.params.get("layout", "highway") == "highway")]
 
 
+def _bottom(st) -> float:
+    return st.center[2] - st.size[2] / 2
+
+
 @pytest.mark.parametrize("name", MEDIAN_SCENES)
 def test_median_poles_stand_on_the_median_wall(name):
+    """Every pole standing on the ground between the inner lanes stands on the median wall
+    (a lamp's cross-bar over the lanes is held above every vehicle)."""
     b = longtail_layout(name)
     walls = [st for st in b.structures if st.kind == "wall"]
-    median_poles = [st for st in b.structures if st.kind == "pole" and abs(st.center[1]) < LANE_W]
+    median = [st for st in b.structures if st.kind == "pole" and abs(st.center[1]) < LANE_W]
+    median_poles = [st for st in median if _bottom(st) < 1e-6]
     assert median_poles and walls
+    assert all(_bottom(st) >= CLEAR_HEIGHT for st in median if _bottom(st) >= 1e-6)
     wall_area = shapely.union_all([_rects(w.center[:2], w.yaw, w.size[0], w.size[1])[0] for w in walls])
     for p in median_poles:
         assert wall_area.contains(_rects(p.center[:2], p.yaw, p.size[0], p.size[1])[0]), p.center
@@ -170,6 +196,115 @@ def test_buildings_stay_behind_the_sidewalks(family):
                 poly = _rects(st.center[:2], st.yaw, st.size[0], st.size[1])[0]
                 assert poly.intersection(walk_area).area < 1e-6, (name, st.center, st.size)
         assert not [e for e in entries(b, ("building",))], name
+
+
+# --- scenery: tall buildings with relief, trees, hedges, fences, lamps, gantries -----------
+
+STREETS = [sc.name for sc in LONGTAIL_SCENARIOS if sc.family in ("urban", "intersection")
+           or (sc.family == "occlusion" and sc.params.get("case") == "roadside")]
+
+
+def _top(st) -> float:
+    return st.center[2] + st.size[2] / 2
+
+
+def _along(st) -> tuple[float, float, float, float]:
+    """A box's extent (lo, hi) along the street it stands by and across it (x for yaw 0)."""
+    (x, y), (w, l) = st.center[:2], st.size[:2]
+    if np.isclose(np.sin(st.yaw), 0.0):
+        return x - l / 2, x + l / 2, y - w / 2, y + w / 2
+    return y - l / 2, y + l / 2, x - w / 2, x + w / 2
+
+
+def test_street_buildings_are_tall_varied_and_have_relief():
+    """Over the street scenes: buildings (the boxes within one stretch of a row) mostly 6-25 m
+    tall, some taller but none above 31 m, of varied widths; and facades have relief, boxes
+    of one building whose street faces stand 0.3-0.8 m apart (recessed ground floors, bays,
+    balcony stacks, columns)."""
+    heights, widths, relief = [], [], 0
+    for name in STREETS:
+        blds = [st for st in shared_layout(name).structures if st.kind == "building"]
+        ext = np.array([_along(st) for st in blds])
+        side = np.sign(ext[:, 2] + ext[:, 3])
+        face = np.minimum(np.abs(ext[:, 2]), np.abs(ext[:, 3]))
+        tops = np.array([_top(st) for st in blds])
+        # A building's boxes lie within its stretch along the row, on its side of the street.
+        inside = ((ext[:, None, 0] >= ext[None, :, 0] - 1e-6) & (ext[:, None, 1] <= ext[None, :, 1] + 1e-6)
+                  & (side[:, None] == side[None, :]))  # [i, j]: box i within box j's stretch
+        for j in np.flatnonzero(inside.sum(axis=1) == 1):  # boxes within no other's: buildings
+            parts = inside[:, j]
+            heights.append(tops[parts].max())
+            widths.append(ext[j, 1] - ext[j, 0])
+            step = np.abs(face[parts][:, None] - face[parts][None, :])
+            relief += bool(np.any((step > 0.29) & (step < 0.81)))
+    heights = np.array(heights)
+    assert np.mean((heights >= 6) & (heights <= 25)) > 0.75
+    assert np.any(heights > 25) and heights.max() <= 31
+    assert np.percentile(widths, 90) > 2.5 * np.percentile(widths, 10)
+    assert relief > 0.5 * len(heights)
+
+
+def test_trees_have_trunks_and_crowns_above_pedestrians():
+    """Every crown (vegetation up in the air) starts 2.5-4 m up, ends 6-12 m up, is at most
+    7 m across and stands over a trunk that reaches into it; hedges and fences line some
+    plots of the urban streets, 0.8-1.8 m and 1-2 m tall."""
+    hedges = fences = 0
+    for name in STREETS + MEDIAN_SCENES[:2]:
+        sts = shared_layout(name).structures
+        trunks = [st for st in sts if st.kind == "pole" and st.size[0] <= 0.35]
+        crowns = [st for st in sts if st.kind == "vegetation" and _bottom(st) > 1.0]
+        assert crowns, name
+        for c in crowns:
+            assert 2.5 <= _bottom(c) <= 4.0 and 6.0 <= _top(c) <= 12.0 and max(c.size[:2]) <= 7.0 + 1e-6, c
+            crown = _rects(c.center[:2], c.yaw, c.size[0], c.size[1])[0]
+            assert any(crown.contains(shapely.Point(t.center[:2])) and _bottom(c) < _top(t) < _top(c)
+                       for t in trunks), (name, c.center)
+        hedges += sum(st.kind == "vegetation" and _bottom(st) < 1e-6 and 0.8 <= _top(st) <= 1.8 for st in sts)
+        fences += sum(st.kind == "fence" and 1.0 <= _top(st) <= 2.0 for st in sts)
+    assert hedges and fences
+
+
+def test_overhead_scenery_clears_every_vehicle():
+    """What hangs over a road (lamp arms, a gantry's beam and plates, signal mast arms)
+    starts above every vehicle; lamp posts are 6-9 m; some highways have a sign gantry."""
+    gantries = 0
+    for name in STREETS + MEDIAN_SCENES:
+        sts = shared_layout(name).structures
+        up = [st for st in sts if st.kind in ("pole", "sign", "sign_post") and _bottom(st) > 1e-6]
+        assert all(_bottom(st) >= CLEAR_HEIGHT for st in up if st.kind != "sign" or not st.name), name
+        gantries += any(st.kind == "sign" and not st.name for st in sts)
+    assert 0 < gantries < len(MEDIAN_SCENES)
+
+
+def test_the_scenery_never_moves_an_agent(monkeypatch):
+    """Scenery draws from a stream of its own: with other scenery draws every agent (and the
+    ego) is the same, while the scenery differs."""
+    import ehope.sim.scenarios as scenarios
+
+    names = ["urban_busy_sidewalks", "highway_light_traffic", "occlusion_roadside_bus"]
+    base = {n: longtail_layout(n) for n in names}
+    init = scenarios.SceneBuilder.__init__
+
+    def other_scenery(self, rng, frames, dt):
+        init(self, rng, frames, dt)
+        self.scenery = np.random.default_rng(12345)
+
+    monkeypatch.setattr(scenarios.SceneBuilder, "__init__", other_scenery)
+    for n in names:
+        b = longtail_layout(n)
+        assert np.array_equal(b.ego.xy, base[n].ego.xy) and len(b.agents) == len(base[n].agents)
+        assert all(np.array_equal(a.xy, c.xy) and np.array_equal(a.size, c.size)
+                   for a, c in zip(b.agents, base[n].agents))
+        assert [st.center.tolist() for st in b.structures] != [st.center.tolist() for st in base[n].structures]
+
+
+def test_roadside_occluders_drive_at_their_scenarios_speed():
+    """Each roadside occluder moves at its scenario's ``occluder_speed`` (away from a stop)."""
+    for name in [n for n in STREETS if BY_NAME[n][1].params.get("case") == "roadside"]:
+        _, sc = BY_NAME[name]
+        (occ,) = [a for a in shared_layout(name).agents if a.role == "occluder"]
+        speed = np.hypot(*np.diff(occ.xy[:10], axis=0).T) / DT
+        assert np.allclose(speed, sc.params["occluder_speed"], atol=1e-6), name
 
 
 # --- boxes are their geometry ----------------------------------------------------------------

@@ -13,8 +13,9 @@ frame). Families differ on purpose in agent count, motion diversity and clutter:
 - ``construction``: a lane closure marked by cones and barriers, a construction vehicle
   and workers, a retroreflective sign announcing a temporary speed limit.
 - ``weather``: a highway or urban layout under rain, fog or snow.
-- ``occlusion``: a parked car or a sign hidden by a passing truck for 5-10 s, or a car
-  hidden behind a bus.
+- ``occlusion``: a parked car or a sign hidden by a passing truck, a car hidden behind a
+  bus, roadside targets hidden by a passing, crawling or stopping bus: hidden 5-12 s (the
+  longest in scenes of their own, longer length: ``Scenario.frames``).
 
 ``LONGTAIL_SCENARIOS`` lists the 50 scripted scenarios of the long-tail suite;
 ``EXTRA_SCENARIOS`` named scripted scenes rendered only on request (the Figure-6 work zone).
@@ -22,6 +23,7 @@ frame). Families differ on purpose in agent count, motion diversity and clutter:
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from itertools import pairwise
 
 import numpy as np
 
@@ -35,6 +37,29 @@ FAMILIES: tuple[str, ...] = ("highway", "urban", "intersection", "construction",
 LANE_W = 3.5
 MEDIAN_W = 0.3  # the median wall of divided roads (on the centre line, inside both inner lanes)
 
+# Scenery: street facades, trees, lamps (docs/simulator.md, "The world"). Buildings have
+# ``STOREY``-high floors over a taller ground floor; ``RELIEF`` is how far recesses, bays
+# and balconies stand in or out of a facade. A row's plots: open with this probability, else a
+# building, behind a front yard with this probability; a gap or alley after a plot with this
+# probability; a building of 8-9 storeys (up to 30 m) with this probability.
+STOREY = 3.1
+GROUND_FLOOR = (3.6, 4.6)
+RELIEF = (0.3, 0.8)
+OPEN_PLOT, FRONT_YARD, GAP, TALL_BUILDING = 0.08, 0.15, 0.25, 0.1
+FORECOURT = 6.0  # a row's building line stands up to this far behind the sidewalk
+# A tree's crown starts above any pedestrian (<= 2 m tall, on a 0.15 m sidewalk).
+CANOPY_BASE, CANOPY_TOP, CANOPY_WIDTH = (2.5, 4.0), (6.0, 12.0), (3.0, 7.0)
+LAMP_HEIGHT = (6.0, 9.0)
+HEDGE_HEIGHT, FENCE_HEIGHT = (0.8, 1.8), (1.0, 2.0)
+# What hangs over a road (lamp arms, gantry plates) stays above every vehicle (<= 4.5 m tall).
+CLEAR_HEIGHT = 5.2
+SCENERY_REACH = 140.0  # scenery beyond this distance of every ego position is never cast
+
+
+def _span(y: float, side: int) -> tuple[float, float]:
+    """The half-line beyond ``y`` towards ``side`` (+1: y up, -1: y down), as (lo, hi)."""
+    return (y, np.inf) if side > 0 else (-np.inf, y)
+
 
 class SceneBuilder:
     """Collects agents and structures, rejecting agents whose boxes would ever overlap.
@@ -47,6 +72,7 @@ class SceneBuilder:
 
     def __init__(self, rng: np.random.Generator, frames: int, dt: float):
         self.rng = rng
+        self.scenery = rng.spawn(1)[0]
         self.frames = frames
         self.dt = dt
         self.agents: list[AgentTrack] = []
@@ -93,6 +119,8 @@ class SceneBuilder:
         return self.static("movable_object.barrier", xy, yaw, size=size)
 
     # -- structures -------------------------------------------------------------------
+    # Scenery draws from ``self.scenery``, agents from ``self.rng``: more or other clutter
+    # never moves an agent.
     def box(self, kind: str, center, size, yaw: float = 0.0, name: str = "") -> None:
         self.structures.append(Structure(kind, np.asarray(center, float), np.asarray(size, float), float(yaw), name))
 
@@ -104,39 +132,173 @@ class SceneBuilder:
         for a, b in zip(edges[:-1], edges[1:]):
             self.box(kind, ((a + b) / 2, y, height / 2), (width, b - a, height))
 
-    def facades(self, x0: float, x1: float, y_edge: float, side: int, tall: tuple = (6, 25)) -> None:
-        """Buildings along one side of a street (``side`` +1 left, -1 right of +x)."""
-        x = x0
-        while x < x1:
-            length = self.rng.uniform(10, 30)
-            depth = self.rng.uniform(8, 18)
-            if self.rng.random() < 0.85:
-                h = self.rng.uniform(*tall)
-                self.box("building", (x + length / 2, y_edge + side * (depth / 2 + self.rng.uniform(0, 1.5)), h / 2),
-                         (depth, length, h))
-            x += length + self.rng.uniform(0, 6)
+    def behind(self, kind: str, x0: float, x1: float, y_face: float, side: int, d0: float, d1: float,
+               z0: float, z1: float) -> None:
+        """A box from ``x0`` to ``x1`` along a street, ``d0``-``d1`` m behind the line ``y_face``
+        (towards ``side``), from height ``z0`` to ``z1``."""
+        self.box(kind, ((x0 + x1) / 2, y_face + side * (d0 + d1) / 2, (z0 + z1) / 2), (d1 - d0, x1 - x0, z1 - z0))
 
-    def tree(self, x: float, y: float, reach: float | None = None) -> None:
-        """A trunk and a crown; the crown starts above head height (a pedestrian on a
-        sidewalk passes under it) and stays within ``reach`` of the trunk (off the road)."""
-        trunk_h = self.rng.uniform(2.4, 3.6)
-        crown = self.rng.uniform(2.0, 4.5)
-        aspect = self.rng.uniform(0.8, 1.2)
-        if reach is not None:
-            crown = min(crown, 2 * reach / np.hypot(1.0, aspect))  # any yaw stays within reach
-        self.box("pole", (x, y, trunk_h / 2), (0.35, 0.35, trunk_h))
-        self.box("vegetation", (x, y, trunk_h + crown / 2), (crown, crown * aspect, crown),
-                 yaw=self.rng.uniform(0, np.pi))
+    def building(self, x0: float, x1: float, y_face: float, side: int, depth: float, height: float) -> None:
+        """A building whose street face stands at ``y_face`` (nothing of it nearer the street),
+        with the relief a LiDAR sees on real facades: a recessed ground floor (shop fronts, an
+        arcade on columns), or bays and balcony stacks standing out of the upper floors; a
+        set-back top storey on some tall ones."""
+        rng = self.scenery
+        g = min(rng.uniform(*GROUND_FLOOR), height - 1.0)
+        relief = rng.uniform(*RELIEF)
+        style = rng.random()
+        if style < 0.35:  # recessed ground floor; an arcade has columns on the face line
+            self.behind("building", x0, x1, y_face, side, relief, depth, 0.0, g)
+            self.behind("building", x0, x1, y_face, side, 0.0, depth, g, height)
+            if x1 - x0 > 12 and rng.random() < 0.4:
+                for xc in np.linspace(x0 + 0.3, x1 - 0.3, 4)[1:-1]:
+                    self.behind("building", xc - 0.25, xc + 0.25, y_face, side, 0.0, relief, 0.0, g)
+        elif style < 0.75:  # bays or balcony stacks over the ground floor
+            self.behind("building", x0, x1, y_face, side, relief, depth, 0.0, height)
+            n = int(min(rng.integers(1, 4), (x1 - x0) // 6))
+            for k in range(n):
+                w = rng.uniform(2.0, 4.5)
+                xc = x0 + (x1 - x0) * (k + 0.5) / n
+                top = height - rng.uniform(0.0, STOREY)
+                if top > g + 1.0:
+                    self.behind("building", xc - w / 2, xc + w / 2, y_face, side, 0.0, relief, g, top)
+        else:  # a plain face
+            self.behind("building", x0, x1, y_face, side, 0.0, depth, 0.0, height)
+            relief = 0.0
+        if 12 < height < 24 and x1 - x0 > 8 and rng.random() < 0.35:
+            inset = rng.uniform(1.5, 3.0)
+            self.behind("building", x0 + inset, x1 - inset, y_face, side, relief + inset, depth - inset,
+                        height, height + rng.uniform(2.5, STOREY + 0.5))
+
+    def facades(self, x0: float, x1: float, y_edge: float, side: int, storeys: tuple = (2, 7),
+                along_y: bool = False) -> None:
+        """A row of buildings along one side of a street (``side`` +1 left, -1 right of +x), none
+        nearer the street than ``y_edge`` (the back of the sidewalk): ``storeys`` (a few of 8-9,
+        up to 30 m); varied widths; mostly adjoining, with gaps and alleys; some behind a front yard
+        with a hedge or fence, some plots open (a fence or hedge, trees). ``along_y``: the same
+        row for a street along y (``y_edge`` then an x), built along x and mirrored about x = y.
+        The row stays between ``x0`` and ``x1``."""
+        rng = self.scenery
+        first = len(self.structures)
+        forecourt = rng.uniform(0.0, FORECOURT)  # this row's building line
+        x = x0
+        while x1 - x > 4.0:
+            length = min(rng.uniform(8, 30), x1 - x)
+            if rng.random() < OPEN_PLOT:
+                self.boundary(x, x + length, y_edge, side)
+                for xt in np.arange(x + 3.5, x + length - 3.0, rng.uniform(6, 9)):
+                    d = rng.uniform(3.0, 7.0)
+                    self.tree(xt, y_edge + side * d, y_span=_span(y_edge + side * 1.2, side), x_span=(x, x + length))
+            else:
+                setback = forecourt + rng.uniform(0.0, 1.5)
+                if rng.random() < FRONT_YARD:
+                    setback = rng.uniform(2.5, 4.5)
+                    self.boundary(x, x + length, y_edge, side)
+                n = rng.integers(storeys[0], storeys[1] + 1) if rng.random() > TALL_BUILDING else rng.integers(8, 10)
+                height = n * STOREY + rng.uniform(1.0, 1.8)  # a taller ground floor, a parapet
+                self.building(x, x + length, y_edge + side * setback, side, rng.uniform(8, 18), height)
+            x += length + (rng.uniform(1.5, 6.0) if rng.random() < GAP else 0.0)
+        if along_y:
+            self.mirror(first)
+
+    def mirror(self, first: int) -> None:
+        """Mirror the structures from index ``first`` on about the line x = y: what was built
+        along a street on x then stands along the street on y."""
+        for st in self.structures[first:]:
+            st.center = st.center[[1, 0, 2]]
+            st.yaw = np.pi / 2 - st.yaw
+
+    def boundary(self, x0: float, x1: float, y_edge: float, side: int) -> None:
+        """A hedge (0.8-1.8 m) or a fence (1-2 m, slats or mesh some rays pass) just behind
+        ``y_edge``."""
+        rng = self.scenery
+        if rng.random() < 0.5:
+            t = rng.uniform(0.6, 1.2)
+            self.behind("vegetation", x0, x1, y_edge, side, 0.1, 0.1 + t, 0.0, rng.uniform(*HEDGE_HEIGHT))
+        else:
+            self.behind("fence", x0, x1, y_edge, side, 0.1, 0.16, 0.0, rng.uniform(*FENCE_HEIGHT))
+
+    def tree(self, x: float, y: float, y_span=None, x_span=None) -> None:
+        """A trunk ("pole") and a crown ("vegetation", which rays partly pass through): the
+        crown from 2.5-4 m (above any pedestrian) to 6-12 m, 3-7 m across, cut to ``y_span``
+        / ``x_span`` ((lo, hi)) so it stays over the sidewalk or verge, off the road."""
+        rng = self.scenery
+        base = rng.uniform(*CANOPY_BASE)
+        top = rng.uniform(max(CANOPY_TOP[0], base + 3.0), CANOPY_TOP[1])
+        d = rng.uniform(*CANOPY_WIDTH)
+        dy = min(d * rng.uniform(0.8, 1.2), CANOPY_WIDTH[1])
+        xa, xb, ya, yb = x - d / 2, x + d / 2, y - dy / 2, y + dy / 2
+        if x_span is not None:
+            xa, xb = max(xa, x_span[0]), min(xb, x_span[1])
+        if y_span is not None:
+            ya, yb = max(ya, y_span[0]), min(yb, y_span[1])
+        trunk = rng.uniform(0.25, 0.35)
+        self.box("pole", (x, y, (base + 0.5) / 2), (trunk, trunk, base + 0.5))
+        self.box("vegetation", ((xa + xb) / 2, (ya + yb) / 2, (base + top) / 2), (yb - ya, xb - xa, top - base))
+
+    def street_trees(self, poles_x, y: float, y_span) -> None:
+        """Street trees in the gaps between a sidewalk's lamp posts (none, one or two a gap),
+        their crowns clear of the posts."""
+        rng = self.scenery
+        xs = np.sort(np.asarray(poles_x, float))
+        for a, b in pairwise(xs):
+            n = int(rng.choice(3, p=[0.2, 0.4, 0.4]))
+            for k in range(n):
+                xt = a + (b - a) * (k + 1) / (n + 1) + rng.uniform(-1.0, 1.0)
+                self.tree(xt, y, y_span=y_span, x_span=(a + 0.5, b - 0.5))
 
     def pole(self, x: float, y: float, h: float = 8.0, width: float = 0.3) -> None:
         self.box("pole", (x, y, h / 2), (width, width, h))
 
+    def lamp(self, x: float, y: float, toward: int) -> None:
+        """A street lamp: a 6-9 m post and an arm reaching over the road (``toward`` +1 / -1
+        in y), above every vehicle."""
+        rng = self.scenery
+        h, arm = rng.uniform(*LAMP_HEIGHT), rng.uniform(1.2, 2.2)
+        self.pole(x, y, h, 0.25)
+        self.box("pole", (x, y + toward * arm / 2, h - 0.1), (arm, 0.15, 0.2))
+
+    def gantry(self, x: float, y_lo: float, y_hi: float, lanes_y) -> None:
+        """A sign gantry across the road at ``x``: posts beyond both edges, a beam over the
+        lanes and retroreflective plates (unnamed: not tracked as signs) over ``lanes_y``,
+        facing traffic along +x, their bottoms above every vehicle."""
+        rng = self.scenery
+        z_beam = rng.uniform(CLEAR_HEIGHT + 1.8, CLEAR_HEIGHT + 2.6)
+        for y in (y_lo, y_hi):
+            self.box("sign_post", (x, y, (z_beam + 0.5) / 2), (0.4, 0.4, z_beam + 0.5))
+        self.box("sign_post", (x, (y_lo + y_hi) / 2, z_beam), (y_hi - y_lo, 0.5, 0.6))
+        for yc in lanes_y:
+            w, h = rng.uniform(2.5, 4.0), rng.uniform(1.4, 2.0)
+            bottom = max(CLEAR_HEIGHT, z_beam + 0.3 - h)
+            self.box("sign", (x - 0.35, yc, bottom + h / 2), (w, 0.06, h))
+
+    def roadside_trees(self, x0: float, x1: float, y_from: float, side: int, every: float = 40.0) -> None:
+        """Trees beyond ``y_from`` (to ``side``, crowns too): rows along the road and clumps,
+        one group about every ``every`` m."""
+        rng = self.scenery
+        span = _span(y_from, side)
+        x = x0 + rng.exponential(every)
+        while x < x1:
+            if rng.random() < 0.4:  # a row
+                gap, d = rng.uniform(7, 12), rng.uniform(4, 9)
+                n = int(rng.integers(4, 10))
+                for k in range(n):
+                    y = y_from + side * (d + rng.uniform(-0.5, 0.5))
+                    self.tree(x + k * gap + rng.uniform(-1, 1), y, y_span=span)
+                x += n * gap
+            else:  # a clump
+                d = rng.uniform(5, 22)
+                for _ in range(int(rng.integers(1, 5))):
+                    self.tree(x + rng.uniform(-6, 6), y_from + side * max(d + rng.uniform(-3, 3), 3.0), y_span=span)
+            x += rng.exponential(every)
+
     def bushes(self, x0, x1, y, side, n) -> None:
         """Bushes beyond ``y`` (to ``side``): no part of one reaches back over ``y``."""
+        rng = self.scenery
         for _ in range(n):
-            w = self.rng.uniform(0.8, 2.5)
-            l = w * self.rng.uniform(1, 2.5)
-            x, off, yaw = self.rng.uniform(x0, x1), self.rng.uniform(0, 4), self.rng.uniform(0, np.pi)
+            w = rng.uniform(0.8, 2.5)
+            l = w * rng.uniform(1, 2.5)
+            x, off, yaw = rng.uniform(x0, x1), rng.uniform(0, 4), rng.uniform(0, np.pi)
             self.box("vegetation", (x, y + side * (0.5 * np.hypot(w, l) + off), w / 2 * 0.8), (w, l, w * 0.8), yaw=yaw)
 
     def sign(self, x: float, y: float, facing_yaw: float, name: str, plate: float = 0.9) -> None:
@@ -268,16 +430,38 @@ def highway(rng, frames, dt, lanes: int = 3, ego_speed: float = 27.0, density: f
     b.wall_along_x("wall", x0, x1, 0.0, MEDIAN_W, 0.9)
     b.wall_along_x("guardrail", x0, x1, -half - 3.2, 0.3, 0.8)  # beyond a 3 m hard shoulder
     b.wall_along_x("guardrail", x0, x1, half + 3.2, 0.3, 0.8)
-    for x in np.arange(x0 + 5.0, x1 - 5.0, 60.0):
-        b.pole(x + rng.uniform(-3, 3), 0.0, 10.0, width=MEDIAN_W)  # lamp posts standing on the median wall
+    _median_lamps(b, x0, x1)
+    seen = min(x1, travel + SCENERY_REACH)
     for side in (-1, 1):
-        for x in np.arange(x0, x1, rng.uniform(20, 45)):
-            if rng.random() < 0.5:
-                d = rng.uniform(5, 14)
-                b.tree(x + rng.uniform(-5, 5), side * (half + d), reach=d - 3.5)  # crown beyond the rail
+        b.roadside_trees(x0, seen, side * (half + 3.6), side)  # crowns beyond the rail
         b.bushes(x0, x1, side * (half + 3.5), side, int((x1 - x0) / 40))
+    if b.scenery.random() < 0.5:  # a sign gantry ahead, across the whole road
+        b.gantry(b.scenery.uniform(40, travel + 60), -half - 3.8, half + 3.8,
+                 [lane_y(k) for k in range(lanes) if b.scenery.random() < 0.6] or [lane_y(0)])
     b.lane_marks = [("x", side * k * LANE_W, k not in (0, lanes)) for side in (-1, 1) for k in range(1, lanes + 1)]
     return b
+
+
+def _median_lamps(b: SceneBuilder, x0: float, x1: float) -> None:
+    """Lamp posts standing on the median wall, 10 m tall, a cross-bar over both inner lanes."""
+    for x in np.arange(x0 + 5.0, x1 - 5.0, 60.0):
+        x += b.scenery.uniform(-3, 3)
+        b.pole(x, 0.0, 10.0, width=MEDIAN_W)
+        b.box("pole", (x, 0.0, 9.8), (4.0, 0.15, 0.2))
+
+
+def _kerb_furniture(b: SceneBuilder, lamps_x, y_kerb: float, side: int, walk: float, trees: bool = True,
+                    trunk_at: float | None = None, trees_from: float | None = None) -> None:
+    """A sidewalk's furniture (the road along x, the kerb at ``y_kerb``, the sidewalk ``walk``
+    wide towards ``side``): lamp posts 0.3 m from the kerb, arms over the road; street
+    trees between them (and from ``trees_from``), trunks ``trunk_at`` from the kerb (by the
+    buildings, clear of the walking band), crowns over the sidewalk only."""
+    for x in lamps_x:
+        b.lamp(x, y_kerb + side * 0.3, -side)
+    if trees:
+        poles = list(lamps_x) + ([trees_from] if trees_from is not None else [])
+        b.street_trees(poles, y_kerb + side * (walk - 0.5 if trunk_at is None else trunk_at),
+                       sorted((y_kerb + side * 0.1, y_kerb + side * walk)))
 
 
 def urban(rng, frames, dt, lanes: int = 1, ego_speed: float = 10.0, peds: int = 24, parked: float = 0.6,
@@ -373,16 +557,14 @@ def urban(rng, frames, dt, lanes: int = 1, ego_speed: float = 10.0, peds: int = 
             xb = x0 + POLE_SPACING * (rng.integers(0, n_gaps) + 0.5) + rng.uniform(-3, 3)
             b.static("vehicle.bicycle", (xb, side * (road_half + 0.55)), 0.0, ridden=False, z_ground=0.15)
         b.facades(x0, x1, side * (road_half + walk), side)
+        lamps = []
         for x in np.arange(x0, x1, POLE_SPACING):
-            xp = x + rng.uniform(-2, 2)
+            xp = x + b.scenery.uniform(-2, 2)
             for xj, _ in jay_x:  # out of the jaywalkers' way
                 if abs(xp - xj) < 1.2:
                     xp = xj + (1.2 if xp >= xj else -1.2)
-            b.pole(xp, side * (road_half + 0.3), 7.0)
-        if trees:
-            for x in np.arange(x0 + 10, x1, rng.uniform(9, 16)):
-                if rng.random() < 0.7:
-                    b.tree(x + rng.uniform(-2, 2), side * (road_half + walk - 0.5), reach=walk - 0.7)
+            lamps.append(xp)
+        _kerb_furniture(b, lamps, side * road_half, side, walk, trees=trees)
     b.lane_marks = [("x", 0.0, False)] + [("x", s_ * k * LANE_W, True) for s_ in (-1, 1) for k in range(1, lanes)]
     return b
 
@@ -496,23 +678,24 @@ def intersection(rng, frames, dt, ego_turn: str = "straight", ego_speed: float =
                 hd = -np.pi / 2 if p0[1] > 0 else np.pi / 2
             path = build_path(p0, hd, [("straight", 60)])
             b.add(track_on_path(cat, path, drive(frames, dt, v, s0=0.0), rng, z_ground=0.15))
-    # Corners: sidewalks, buildings (1 m behind the sidewalks), poles, signal masts, a few
-    # trees by the buildings.
+    # Corners: sidewalks; rows of buildings behind them along both streets (the cross street's
+    # beyond the main street's deepest); signal masts on the corners; lamp posts along the
+    # kerbs, trees by the buildings between them (the cross street's built along x, mirrored).
+    edge = half + walk
     for sx in (-1, 1):
         for sy in (-1, 1):
             b.box("sidewalk", (sx * (half + 40), sy * (half + walk / 2), 0.075), (walk, 80, 0.15))
             b.box("sidewalk", (sx * (half + walk / 2), sy * (half + walk + 40), 0.075), (walk, 80, 0.15), yaw=np.pi / 2)
-            bx, by = sx * (half + walk + 1.0), sy * (half + walk + 1.0)
-            for k in range(3):
-                w = rng.uniform(12, 25)
-                h = rng.uniform(8, 30)
-                l = w * rng.uniform(0.8, 1.3)  # along x (yaw 0)
-                b.box("building", (bx + sx * (l / 2 + 28 * k), by + sy * (w / 2), h / 2), (w, l, h))
-                b.box("building", (bx + sx * (w / 2), by + sy * (w / 2 + 30 * (k + 1)), h / 2), (w, w, h * 0.8))
+            b.facades(*sorted((sx * (edge + 0.5), sx * (edge + 90.0))), sy * edge, sy)
+            b.facades(*sorted((sy * (edge + 20.0), sy * (edge + 90.0))), sx * edge, sx, along_y=True)
             b.pole(sx * (half + 0.6), sy * (half + 0.6), 6.5)
-            for k in range(4):
-                if rng.random() < 0.6:
-                    b.tree(sx * (half + 15 + 12 * k), sy * (half + walk - 0.3), reach=walk - 0.5)
+            b.box("pole", (sx * (half + 0.6 - 2.0), sy * (half + 0.6), 6.1), (0.15, 4.0, 0.25))  # the mast's arm
+            lamps = [sx * (half + 22 + 25 * k) for k in range(3)]
+            for along_y in (False, True):
+                first = len(b.structures)
+                _kerb_furniture(b, lamps, sy * half, sy, walk, trunk_at=walk - 0.3, trees_from=sx * (edge + 1.0))
+                if along_y:
+                    b.mirror(first)
     b.lane_marks = [("x", 0.0, False), ("y", 0.0, False), ("x", LANE_W, True), ("x", -LANE_W, True),
                     ("y", LANE_W, True), ("y", -LANE_W, True)]
     return b
@@ -602,12 +785,15 @@ def _closure(b: SceneBuilder, closed_lane: int, zs: float, taper: float, ze: flo
 
 
 def _divided_road(b: SceneBuilder, lanes: int, x0: float, x1: float) -> None:
-    """Guard rails both sides, a median wall, bushes beyond the rails, lane markings."""
+    """Guard rails both sides, a median wall with lamp posts, bushes and trees beyond the
+    rails, lane markings."""
     b.wall_along_x("guardrail", x0, x1, -lanes * LANE_W - 1.5, 0.3, 0.8)
     b.wall_along_x("guardrail", x0, x1, lanes * LANE_W + 1.5, 0.3, 0.8)
     b.wall_along_x("wall", x0, x1, 0.0, MEDIAN_W, 0.8)
+    _median_lamps(b, x0, x1)
     for side_ in (-1, 1):
         b.bushes(x0, x1, side_ * (lanes * LANE_W + 3), side_, int((x1 - x0) / 25))
+        b.roadside_trees(x0, x1, side_ * (lanes * LANE_W + 2.0), side_, every=60.0)
     b.lane_marks = [("x", -LANE_W, True), ("x", LANE_W, True), ("x", -2 * LANE_W, False), ("x", 2 * LANE_W, False)]
 
 
@@ -686,8 +872,10 @@ def weather(rng, frames, dt, kind: str = "rain", intensity: float = 0.7, layout:
 
 
 def occlusion(rng, frames, dt, case: str = "parked_car_behind_truck", occluder_speed: float = 3.0,
-              trailer: bool = True, hide_for: float = 4.5, **kw):
-    """Scripted occlusion cases; the interval itself is measured from the ray hits."""
+              trailer: bool | None = None, hide_for: float = 4.5, **kw):
+    """Scripted occlusion cases; the interval itself is measured from the ray hits.
+    ``trailer``: behind the occluder (None: the case's own, a trailer behind the truck cases'
+    truck, none behind the roadside occluder)."""
     b = SceneBuilder(rng, frames, dt)
     T = frames * dt
     if case in ("parked_car_behind_truck", "sign_behind_truck"):
@@ -717,7 +905,7 @@ def occlusion(rng, frames, dt, case: str = "parked_car_behind_truck", occluder_s
         x_start = shadow_hi + v * 1.0 + 7.5 / 2
         path = build_path((x_start + 300, y_truck), np.pi, [("straight", 2400)])
         s = drive(frames, dt, v, s0=300.0)
-        b.vehicle("vehicle.truck", path, s, trailer=trailer, role="occluder", size=(2.6, 7.5, 3.6))
+        b.vehicle("vehicle.truck", path, s, trailer=trailer is not False, role="occluder", size=(2.6, 7.5, 3.6))
         _occlusion_street(b, pedestrians=6)
     elif case == "car_behind_bus":
         # The ego drives in lane 0; a bus keeps pace beside it in lane 1; a car in lane 2 drifts
@@ -739,8 +927,10 @@ def occlusion(rng, frames, dt, case: str = "parked_car_behind_truck", occluder_s
         for side in (-1, 1):
             b.wall_along_x("sidewalk", -80, v * T + 120, side * (3 * LANE_W + 2.0), 4.0, 0.15)
             b.facades(-80, v * T + 120, side * (3 * LANE_W + 4.0), side)
+            lamps = np.arange(-75.0, v * T + 120, POLE_SPACING)
+            _kerb_furniture(b, lamps + b.scenery.uniform(-2, 2, len(lamps)), side * 3 * LANE_W, side, 4.0)
     elif case == "roadside":
-        _roadside(b, T, **kw)
+        _roadside(b, T, occluder_speed=occluder_speed, trailer=bool(trailer), **kw)
     else:
         raise ValueError(f"unknown occlusion case {case!r}")
     b.lane_marks = [("x", 0.0, False), ("x", -LANE_W, True), ("x", -2 * LANE_W, True)]
@@ -757,7 +947,8 @@ SENSOR_AHEAD = 0.94  # the LiDAR's mount ahead of the ego origin (the shadow geo
 
 
 def _roadside(b: SceneBuilder, T: float, targets: tuple = (), occluder: str = "vehicle.bus.rigid",
-              occluder_speed: float = 2.0, trailer: bool = False, t_in: float = 1.0, **_) -> None:
+              occluder_speed: float = 2.0, trailer: bool = False, t_in: float = 1.0, stop_for: float = 0.0,
+              **_) -> None:
     """Several far-side targets hidden, one after another, by one vehicle in the near oncoming lane.
 
     The ego waits at a red light in lane 0. ``targets`` are (category, x, place, speed): a
@@ -767,6 +958,8 @@ def _roadside(b: SceneBuilder, T: float, targets: tuple = (), occluder: str = "v
     shadow at ``t_in`` seconds. Seen from the sensor, the far lines are the occluder's
     lane scaled by the ratio of lateral distances, so every target stays hidden for about the
     occluder's length over its speed, shifted in time by its position along the street.
+    ``stop_for``: the occluder stops that many seconds with its centre abreast of the
+    targets' shadows (a bus at the stop they wait at), hiding them all that much longer.
     The intervals themselves are measured from the ray hits. A bus is the occluder that works:
     the gaps of a truck's cab, cargo body and trailer let rays through and split the hidden
     intervals below 5 s.
@@ -796,7 +989,11 @@ def _roadside(b: SceneBuilder, T: float, targets: tuple = (), occluder: str = "v
         x_then = x + speed * t_in
         shadow_hi.append(SENSOR_AHEAD + frac * (x_then + a.size[1] / 2 - SENSOR_AHEAD))
     x_c = max(shadow_hi) + v * t_in + size[1] / 2
-    s = drive(frames, dt, v, s0=300.0)
+    stops = ()
+    if stop_for > 0:
+        ahead = x_c - float(np.mean(shadow_hi))  # its centre's way to the shadows' middle
+        stops = ((300.0 + ahead, ahead / v + stop_for),)
+    s = drive(frames, dt, v, s0=300.0, stops=stops)
     path = build_path((x_c + 300.0, y_o), np.pi, [("straight", 2400)])
     b.vehicle(occluder, path, s, trailer=trailer, role="occluder", size=size)
     _occlusion_street(b, pedestrians=4)
@@ -815,20 +1012,42 @@ def _occlusion_street(b: SceneBuilder, pedestrians: int) -> None:
     b.facades(-80, 100, -2 * LANE_W - 6.5, -1)
     b.wall_along_x("sidewalk", -80, 100, 2 * LANE_W + 4.5, 4.0, 0.15)
     b.wall_along_x("sidewalk", -80, 100, -2 * LANE_W - 4.5, 4.0, 0.15)
+    # Lamp posts only on the ego's side (never between the sensor and a far-side target);
+    # trees by the facades on both, the far ones behind every far-side target.
+    kerb = 2 * LANE_W + 2.5
+    lamps = np.arange(-75.0, 100.0, POLE_SPACING)
+    lamps += b.scenery.uniform(-2, 2, len(lamps))
+    _kerb_furniture(b, lamps, -kerb, -1, 4.0, trunk_at=3.8)
+    b.street_trees(lamps, kerb + 3.8, (kerb + 0.1, kerb + 4.0))
 
 
 BUILDERS = {"highway": highway, "urban": urban, "intersection": intersection, "construction": construction,
             "weather": weather, "occlusion": occlusion}
 
 
+SUITE_FRAMES = 100  # a suite's standard scene length (10 s at 10 Hz)
+
+
 @dataclass(frozen=True)
 class Scenario:
-    """A named, scripted scene: family builder + its parameters."""
+    """A named, scripted scene: family builder + its parameters. ``frames``: the scene's
+    length where its set-up needs a longer one than the suite's (a target hidden 9-12 s must
+    be seen before and after); None: the suite's frames."""
 
     name: str
     family: str
     description: str
     params: dict = field(default_factory=dict)
+    frames: int | None = None
+
+
+def scene_frames(scenario: Scenario, frames: int) -> int:
+    """Frames to render ``scenario`` with when the suite's scenes have ``frames``: its own
+    ``frames`` at the standard ``SUITE_FRAMES``, in proportion at another length (a short
+    test render stays short), never fewer than the suite's."""
+    if scenario.frames is None:
+        return int(frames)
+    return max(int(frames), round(frames * scenario.frames / SUITE_FRAMES))
 
 
 def build_scene(scenario: Scenario, scene_name: str, rng: np.random.Generator, frames: int, dt: float) -> SceneSpec:
@@ -841,7 +1060,7 @@ def build_scene(scenario: Scenario, scene_name: str, rng: np.random.Generator, f
 
 def _longtail() -> tuple[Scenario, ...]:
     s = []
-    add = lambda name, fam, desc, **p: s.append(Scenario(name, fam, desc, p))
+    add = lambda name, fam, desc, frames=None, **p: s.append(Scenario(name, fam, desc, p, frames))
     # Highway (8)
     add("highway_light_traffic", "highway", "Sparse three-lane highway traffic at speed.", density=0.01)
     add("highway_dense_lane_changes", "highway", "Dense traffic with frequent lane changes.", density=0.035, lane_change=0.5)
@@ -869,7 +1088,7 @@ def _longtail() -> tuple[Scenario, ...]:
     add("urban_quiet_street", "urban", "A quiet residential street with small roadworks.", peds=8, parked=0.3,
         jaywalkers=0, cyclists=1, roadworks=True)
     add("occlusion_roadside_bus_walkers", "occlusion", "A bus hides a parked car, walkers and a parked motorcycle.",
-        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=1.8,
+        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0,
         targets=(("vehicle.car", 12.0, "parking", 0.0), ("human.pedestrian.adult", 4.0, "sidewalk", -1.3),
                  ("human.pedestrian.child", -2.0, "sidewalk_far", 1.1), ("vehicle.motorcycle", 0.0, "parking", 0.0)))
     add("urban_fully_parked", "urban", "Every curb spot taken.", parked=0.95, peds=16)
@@ -880,16 +1099,16 @@ def _longtail() -> tuple[Scenario, ...]:
     add("intersection_busy_crosswalks", "intersection", "Many pedestrians on the crosswalks.", peds=70)
     add("intersection_dense_cross_traffic", "intersection", "Dense cross traffic.", cross_density=0.1)
     add("intersection_long_red", "intersection", "A long red phase.", red_for=6.0)
-    add("occlusion_bus_stop", "occlusion", "A bus passes the people waiting at a bus stop.",
-        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.2,
+    add("occlusion_bus_stop", "occlusion", "A bus stops in front of the people waiting at a bus stop.",
+        frames=150, case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0, stop_for=4.5,
         targets=(("human.pedestrian.adult", 0.5, "sidewalk_far", 0.0), ("human.pedestrian.adult", 3.0, "sidewalk_far", 0.0),
                  ("human.pedestrian.child", 5.0, "sidewalk", 0.0), ("vehicle.bicycle", 1.5, "parking", 0.0)))
     add("occlusion_roadside_crawling_bus", "occlusion", "A crawling bus hides a row of parked vehicles.",
-        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=1.7, t_in=0.5,
+        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0, t_in=0.5,
         targets=(("vehicle.car", 8.0, "parking", 0.0), ("vehicle.motorcycle", 2.0, "parking", 0.0),
                  ("human.pedestrian.adult", -3.0, "sidewalk", 0.0), ("vehicle.car", 14.0, "parking", 0.0)))
-    add("occlusion_roadside_slow_bus", "occlusion", "A slow bus hides a parked car and a pedestrian for long.",
-        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=1.5, t_in=0.8,
+    add("occlusion_roadside_slow_bus", "occlusion", "A bus crawling in a queue hides a car, cycles and a pedestrian.",
+        frames=150, case="roadside", occluder="vehicle.bus.rigid", occluder_speed=1.25, t_in=0.8,
         targets=(("vehicle.car", 5.0, "parking", 0.0), ("human.pedestrian.adult", 3.0, "sidewalk_far", 0.0),
                  ("vehicle.motorcycle", 0.5, "parking", 0.0), ("vehicle.bicycle", -2.5, "parking", 0.0)))
     # Construction (8)
@@ -901,7 +1120,7 @@ def _longtail() -> tuple[Scenario, ...]:
     add("construction_many_workers", "construction", "Six workers on site.", workers=6)
     add("construction_fast_approach", "construction", "Fast approach, 60 km/h limit.", ego_speed=22.0, limit_kmh=60)
     add("occlusion_roadside_quick_bus", "occlusion", "A bus hides two parked cars, a parked bicycle and a walker.",
-        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.1,
+        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0,
         targets=(("vehicle.car", 16.0, "parking", 0.0), ("vehicle.car", 6.0, "parking", 0.0),
                  ("vehicle.bicycle", 2.0, "sidewalk", 0.0), ("human.pedestrian.adult", 10.0, "sidewalk_far", -1.4)))
     # Weather (8)
@@ -913,7 +1132,7 @@ def _longtail() -> tuple[Scenario, ...]:
     add("weather_snow_highway", "weather", "Snowfall on the highway.", kind="snow", intensity=0.8)
     add("weather_snow_urban", "weather", "Heavy snow in town.", kind="snow", intensity=1.0, layout="urban")
     add("occlusion_roadside_cyclist", "occlusion", "A cyclist rides on in the far lane behind a passing bus.",
-        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=1.9, t_in=0.5,
+        case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0, t_in=0.5,
         targets=(("vehicle.bicycle", 4.0, "lane", -1.2), ("vehicle.car", 2.0, "parking", 0.0),
                  ("human.pedestrian.adult", -2.0, "sidewalk", 0.0)))
     # Occlusion (8)
@@ -929,8 +1148,8 @@ def _longtail() -> tuple[Scenario, ...]:
         case="sign_behind_truck", occluder_speed=3.2)
     add("occlusion_car_behind_bus", "occlusion", "A car hidden behind a bus that keeps pace with the ego.",
         case="car_behind_bus")
-    add("occlusion_car_behind_bus_long", "occlusion", "A car hidden behind a bus for longer.", case="car_behind_bus",
-        hide_for=5.5)
+    add("occlusion_car_behind_bus_long", "occlusion", "A car hidden behind a bus for about 10 s.", frames=150,
+        case="car_behind_bus", hide_for=9.5)
     add("occlusion_parked_car_truck_fast", "occlusion", "A parked car briefly hidden by a faster truck.",
         case="parked_car_behind_truck", occluder_speed=4.0)
     assert len(s) == 50, len(s)
