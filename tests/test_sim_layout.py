@@ -279,17 +279,15 @@ def test_overhead_scenery_clears_every_vehicle():
 def test_the_scenery_never_moves_an_agent(monkeypatch):
     """Scenery draws from a stream of its own: with other scenery draws every agent (and the
     ego) is the same, while the scenery differs."""
-    import ehope.sim.scenarios as scenarios
-
     names = ["urban_busy_sidewalks", "highway_light_traffic", "occlusion_roadside_bus"]
     base = {n: longtail_layout(n) for n in names}
-    init = scenarios.SceneBuilder.__init__
+    init = SceneBuilder.__init__
 
     def other_scenery(self, rng, frames, dt):
         init(self, rng, frames, dt)
         self.scenery = np.random.default_rng(12345)
 
-    monkeypatch.setattr(scenarios.SceneBuilder, "__init__", other_scenery)
+    monkeypatch.setattr(SceneBuilder, "__init__", other_scenery)
     for n in names:
         b = longtail_layout(n)
         assert np.array_equal(b.ego.xy, base[n].ego.xy) and len(b.agents) == len(base[n].agents)
