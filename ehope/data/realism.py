@@ -29,8 +29,9 @@ Definitions (sensor frame unless stated; r = horizontal range, ρ = 3-D range):
 - azimuth steps per turn: 360° over the median difference of consecutive sorted azimuths
   within a ring (median over rings); the spacing std excludes gaps wider than 3 × that
   median (missing returns), so a perfect grid has std 0.
-- ground mode: the most common z of 3 ≤ r ≤ 30 m points (2 cm histogram peak, refined as
-  the median of the z values within ±2 cm of it). "Tall" counts all points > 4 m above it.
+- ground mode: the most common z of 3 ≤ r ≤ 30 m points lying more than 0.5 m below the
+  sensor (2 cm histogram peak, refined as the median of the z values within ±2 cm of it);
+  the shares around it count all 3–30 m points. "Tall" counts all points > 4 m above it.
 - mounting: from ``calibrated_sensor`` (LiDAR → ego): yaw = heading of the sensor's x axis
   in the ego ground plane; pitch / roll = how far the sensor's up axis leans towards the
   ego's front (+x) / left (+y), in degrees (positive pitch: the sensor looks down ahead).
@@ -129,6 +130,10 @@ STATISTICS: tuple[Statistic, ...] = (
 GROUND_RANGE = (3.0, 30.0)  # metres, horizontal
 MODE_BIN = 0.02  # metres: histogram bin of the ground mode, and the "within ±2 cm" band
 GROUND_BAND = 0.3  # metres: the ground's std band, and "below the ground"
+# The ground's mode is taken among points this far below the sensor: a beam at 0° elevation
+# (the HDL-32E has one) puts every return it gets, on walls and cars alike, at exactly the
+# sensor's height, a spike that outvotes a ground spread over slopes and crowns.
+GROUND_BELOW = 0.5
 TALL = 4.0  # metres above the ground mode
 NEAR = 1.0  # metres: "records within 1 m of the sensor"
 BEAM_MIN_RANGE = 2.0  # metres: elevations nearer than this are too parallax-prone to cluster
@@ -226,7 +231,8 @@ def sweep_statistics(points_sensor: np.ndarray, lidar_to_ego: np.ndarray | None 
     ground = (r >= GROUND_RANGE[0]) & (r <= GROUND_RANGE[1])
     if ground.any():
         zg = z[ground]
-        mode = _mode(zg)
+        below = zg < -GROUND_BELOW
+        mode = _mode(zg[below] if below.any() else zg)
         near = np.abs(zg - mode) <= GROUND_BAND
         s.ground_mode_z = mode
         s.ground_within_2cm_pct = 100.0 * float(np.mean(np.abs(zg - mode) <= MODE_BIN))
@@ -250,6 +256,7 @@ def sweep_statistics(points_sensor: np.ndarray, lidar_to_ego: np.ndarray | None 
         ego = pts[:, :3] @ t[:3, :3].T + t[:3, 3]
         re = np.hypot(ego[:, 0], ego[:, 1])
         g = (re >= GROUND_RANGE[0]) & (re <= GROUND_RANGE[1])
+        g &= ego[:, 2] < t[2, 3] - GROUND_BELOW
         left, right = g & (ego[:, 1] > 0), g & (ego[:, 1] < 0)
         s.ground_left_ego = _mode(ego[left, 2]) if left.any() else None
         s.ground_right_ego = _mode(ego[right, 2]) if right.any() else None
