@@ -429,3 +429,144 @@ def test_vehicle_shapes_and_visibility():
     assert abs(int(counts[0]) - int(on_car.sum())) <= 0.01 * counts[0]  # a few hits at z = 0 look like ground
     assert vis[0] == 4 and counts[1] == 0 and vis[1] == 1
     assert [int((point_agent == k).sum()) for k in range(3)] == [int(c) for c in counts]  # per-point owner of the hits
+
+
+# ----------------------------------------------------------------------------------------
+# Scenes with a length of their own (Scenario.frames)
+# ----------------------------------------------------------------------------------------
+
+LONG = "occlusion_bus_stop"  # long-tail slot 23: 150 frames at the standard 100
+SHORT = "weather_snow_urban"  # slot 40: the suite's length
+
+
+def _manifest_of(root: Path) -> dict:
+    return json.loads((root / ".ehope_sim" / "manifest.json").read_text())
+
+
+def _samples_on_disk(root: Path) -> set[str]:
+    return {f"samples/LIDAR_TOP/{p.name}" for p in (root / "samples" / "LIDAR_TOP").iterdir()}
+
+
+def test_a_long_scenario_renders_its_own_length(tmp_path, monkeypatch):
+    import ehope.sim.dataset as ds
+    from ehope.data.loader import NuScenesFrames
+    from ehope.data.summary import summarize_dataset
+    from ehope.sim.scenarios import LONGTAIL_SCENARIOS, scene_frames
+
+    long_sc = next(s for s in LONGTAIL_SCENARIOS if s.name == LONG)
+    assert long_sc.frames == 150 and scene_frames(long_sc, 10) == 15
+    totals, real_bar = [], ds.tqdm
+
+    def bar(*a, total, **k):
+        totals.append(total)
+        return real_bar(*a, total=total, **k)
+
+    monkeypatch.setattr(ds, "tqdm", bar)
+    root = generate_dataset(tmp_path / "d", "longtail", frames=10, lidar=TINY, progress=False,
+                            scenarios=[LONG, SHORT])
+    scenes = {s["name"]: s for s in json.loads((root / VERSION / "scene.json").read_text())}
+    assert {n: s["nbr_samples"] for n, s in scenes.items()} == {"longtail-0023": 15, "longtail-0040": 10}
+    samples = json.loads((root / VERSION / "sample.json").read_text())
+    per_scene = {n: sum(s["scene_token"] == sc["token"] for s in samples) for n, sc in scenes.items()}
+    assert per_scene == {"longtail-0023": 15, "longtail-0040": 10}
+    sd = json.loads((root / VERSION / "sample_data.json").read_text())
+    assert _samples_on_disk(root) == {r["filename"] for r in sd} and len(sd) == 25 and totals == [25]
+    manifest = _manifest_of(root)
+    assert manifest["frames"] == 10 and manifest["scene_frames"] == {"longtail-0023": 15} and manifest["complete"]
+    side = {sc.scene_name: sc for sc in load_side_table(root).scenes}
+    assert len(side["longtail-0023"].timestamps) == 15 and side["longtail-0023"].points_matrix().shape[0] == 15
+    assert load_side_table(root).generator["scene_frames"] == {"longtail-0023": 15}
+    # The loader and the summary read the tables: each scene keeps its own length.
+    frames = NuScenesFrames(root, split="longtail", with_annotations=False)
+    assert len(frames) == 25 and len(frames.frames_of_scene("longtail-0023")) == 15
+    groups = {g.name: g for g in summarize_dataset(root).groups}
+    assert groups["all"].frames == 25 and groups["occlusion"].frames == 15 and groups["weather"].frames == 10
+    # A suite of scenes all of its own length records none (its manifest reads as before).
+    short = generate_dataset(tmp_path / "s", "longtail", frames=10, lidar=TINY, progress=False, scenarios=[SHORT])
+    assert "scene_frames" not in _manifest_of(short)
+
+
+def test_a_changed_scene_length_refuses_resume(tmp_path):
+    from ehope.sim.dataset import dataset_manifest, manifest_differences
+
+    kw = {"frames": 10, "lidar": TINY, "progress": False, "scenarios": [LONG]}
+    root = generate_dataset(tmp_path / "d", "longtail", **kw)
+    path = root / ".ehope_sim" / "manifest.json"
+    # As if an earlier version had rendered the scene at the suite's length and been cut off:
+    # its manifest lists no length of its own.
+    old = {k: v for k, v in _manifest_of(root).items() if k != "scene_frames"}
+    path.write_text(json.dumps(dict(old, complete=False)))
+    with pytest.raises(OutputExistsError, match=r"scene_frames longtail-0023 10 \(wanted 15\).*--force") as err:
+        generate_dataset(root, "longtail", **kw)
+    assert "\n" not in str(err.value)
+    path.write_text(json.dumps(dict(old, scene_frames={"longtail-0023": 12}, complete=False)))
+    with pytest.raises(OutputExistsError, match=r"scene_frames longtail-0023 12 \(wanted 15\)"):
+        generate_dataset(root, "longtail", **kw)
+    wanted = dataset_manifest("longtail", frames=10, lidar=TINY, scenarios=[LONG])
+    assert manifest_differences(wanted, wanted) == []
+    assert manifest_differences(dataset_manifest("longtail", frames=20, lidar=TINY, scenarios=[LONG]), wanted) == [
+        "frames 20 (wanted 10)", "scene_frames longtail-0023 30 (wanted 15)"]
+    # A scene of the suite's length on both sides is no difference, listed or not.
+    short = dataset_manifest("longtail", frames=10, lidar=TINY, scenarios=[SHORT])
+    assert manifest_differences(dict(short, scene_frames={"longtail-0040": 10}), short) == []
+
+
+def test_force_over_a_long_scene_leaves_none_of_its_frames(tmp_path):
+    from ehope.errors import DataError
+    from ehope.sim.dataset import remove_previous_run
+
+    root = generate_dataset(tmp_path / "d", "longtail", frames=10, lidar=TINY, progress=False, scenarios=[LONG])
+    mine = root / "samples" / "LIDAR_TOP" / "mine.txt"
+    mine.write_text("mine")
+    assert len(_samples_on_disk(root)) == 16
+    # Shorter now (4 -> 6 frames): none of the 15 old sweeps may stay behind.
+    generate_dataset(root, "longtail", frames=4, force=True, lidar=TINY, progress=False, scenarios=[LONG])
+    sd = json.loads((root / VERSION / "sample_data.json").read_text())
+    assert len(sd) == 6 and _samples_on_disk(root) == {r["filename"] for r in sd} | {"samples/LIDAR_TOP/mine.txt"}
+    # A crafted scene length (a scene the manifest does not hold, or not a count) deletes nothing.
+    path = root / ".ehope_sim" / "manifest.json"
+    good = _manifest_of(root)
+    for bad in ({"longtail-0099": 6}, {"longtail-0023": "6"}, {"longtail-0023": True}, ["longtail-0023"]):
+        path.write_text(json.dumps(dict(good, scene_frames=bad)))
+        with pytest.raises(DataError, match="not in a format this version reads") as err:
+            remove_previous_run(root)
+        assert "\n" not in str(err.value) and len(_samples_on_disk(root)) == 7
+    path.write_text(json.dumps(good))
+    assert remove_previous_run(root) > 6
+    assert sorted(p.name for p in root.rglob("*") if p.is_file()) == ["mine.txt"]
+
+
+def test_resume_inside_a_long_scene(tmp_path, monkeypatch):
+    """Cut off after the long scene has written more frames than the suite's length: the
+    resumed run gives the bytes of an uninterrupted one."""
+    import ehope.sim.dataset as ds
+
+    kw = {"frames": 4, "lidar": TINY, "progress": False, "scenarios": [LONG, SHORT]}  # the long scene: 6 frames
+    ref = generate_dataset(tmp_path / "ref", "longtail", **kw)
+    real = ds.write_scene
+    calls, crash = [], [True]
+
+    class Cut:
+        def __init__(self, after):
+            self.left = after
+
+        def update(self, n):
+            self.left -= n
+            if self.left == 0:
+                raise RuntimeError("simulated crash")
+
+    def flaky(out, plan, suite, seed, lidar, caster, calib_token, pbar=None, terrain=False):
+        calls.append((plan.name, plan.frames))
+        cut = Cut(5) if crash[0] and plan.name == "longtail-0023" else None
+        return real(out, plan, suite, seed, lidar, caster, calib_token, cut or pbar, terrain)
+
+    monkeypatch.setattr(ds, "write_scene", flaky)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        generate_dataset(tmp_path / "run", "longtail", **kw)
+    assert calls == [("longtail-0023", 6)]
+    assert len(_samples_on_disk(tmp_path / "run")) == 5 and not (tmp_path / "run" / VERSION / "scene.json").exists()
+    calls.clear()
+    crash[0] = False
+    generate_dataset(tmp_path / "run", "longtail", **kw)
+    assert calls == [("longtail-0023", 6), ("longtail-0040", 4)]
+    assert _digest(tmp_path / "run") == _digest(ref)

@@ -42,7 +42,8 @@ from ehope.geometry import quaternion_to_rotation, yaw_to_quaternion
 from ehope.io import OutputExistsError, atomic_write_bytes, atomic_write_json, check_writable, read_json
 from ehope.sim.lidar import V1_DEFAULTS, BoxSet, LidarConfig, RayCaster, Weather, lidar_settings
 from ehope.sim.scenarios import (
-    EXTRA_SCENARIOS, FIGURE6_FRAMES, LONGTAIL_SCENARIOS, Scenario, build_scene, train_scenario,
+    EXTRA_SCENARIOS, FIGURE6_FRAMES, LONGTAIL_SCENARIOS, SUITE_FRAMES, Scenario, build_scene, scene_frames,
+    train_scenario,
 )
 from ehope.sim.shapes import CATEGORY_SPECS, agent_parts
 from ehope.sim.terrain import GroundView, Terrain, scene_terrain
@@ -104,18 +105,24 @@ def token(*parts) -> str:
 
 @dataclass(frozen=True)
 class ScenePlan:
+    """One scene of a suite: its index and name, split, scenario, and the frames it renders."""
+
     index: int
     name: str
     split: str
     scenario: Scenario
+    frames: int
 
 
-def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None) -> list[ScenePlan]:
+def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None,
+               frames: int = SUITE_FRAMES) -> list[ScenePlan]:
     """Which scenes a suite holds, with their scenario and split (deterministic in ``seed``).
 
     ``scenarios`` (long-tail suite only) picks scripted scenarios by name; scene names
     keep the scenario's index in the full suite, so a subset renders the same scenes. The
     names may include ``EXTRA_SCENARIOS`` (indices from 50 on), which only a pick renders.
+    ``frames``: the suite's scene length; a long-tail scenario with a length of its own
+    renders ``scene_frames(scenario, frames)``, every other scene ``frames``.
     """
     if scenarios is not None and suite != "longtail":
         raise ConfigError("--scenario (scenarios=) picks long-tail scenarios; it needs --suite longtail")
@@ -140,7 +147,8 @@ def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None) -> lis
             picked = [index[n] for n in scenarios]
         else:
             picked = list(range(len(LONGTAIL_SCENARIOS) if scenes is None else scenes))
-        return [ScenePlan(i, f"longtail-{i:04d}", "longtail", named[i]) for i in picked]
+        return [ScenePlan(i, f"longtail-{i:04d}", "longtail", named[i], scene_frames(named[i], frames))
+                for i in picked]
     if suite == "train":
         n = 60 if scenes is None else scenes
         n_val = 0 if n < 2 else max(1, n // 5)
@@ -149,11 +157,11 @@ def plan_suite(suite: str, scenes: int | None, seed: int, scenarios=None) -> lis
             # Other seeds than the long-tail suite: the stream is keyed by suite name.
             rng = np.random.default_rng([seed, 7_000_001, i])
             split = "synth_val" if (n_val and i % 5 == 4 and sum(p.split == "synth_val" for p in plans) < n_val) else "synth_train"
-            plans.append(ScenePlan(i, f"synth-{i:04d}", split, train_scenario(i, rng)))
+            plans.append(ScenePlan(i, f"synth-{i:04d}", split, train_scenario(i, rng), int(frames)))
         # Small suites: make sure the val split is not empty.
         if n_val and not any(p.split == "synth_val" for p in plans):
             p = plans[-1]
-            plans[-1] = ScenePlan(p.index, p.name, "synth_val", p.scenario)
+            plans[-1] = ScenePlan(p.index, p.name, "synth_val", p.scenario, p.frames)
         return plans
     raise ConfigError(f"unknown suite {suite!r}; choose one of {', '.join(SUITES)}")
 
@@ -475,14 +483,15 @@ def count_points_in_boxes(xyz, centre, rot, half, cell: float = 1.0) -> np.ndarr
     return np.bincount(m[inside], minlength=len(centre)).astype(np.int64)
 
 
-def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, frames: int, lidar: LidarConfig,
+def write_scene(out: Path, plan: ScenePlan, suite: str, seed: int, lidar: LidarConfig,
                 caster: RayCaster, calib_token: str, pbar=None, terrain: bool = False) -> dict:
-    """Render one scene: write its point clouds and return its table rows and side-table part.
+    """Render one scene, ``plan.frames`` long: write its point clouds and return its table
+    rows and side-table part.
     ``terrain``: the world-3 scenery (the builder's terrain or ``scene_terrain``'s, porous
     foliage); off, the ground is flat and nothing a builder set as terrain is used."""
     rng = np.random.default_rng([seed, 1 if suite == "longtail" else 2, plan.index])
     dt = 1.0 / lidar.frequency_hz
-    spec = build_scene(plan.scenario, plan.name, rng, frames, dt)
+    spec = build_scene(plan.scenario, plan.name, rng, plan.frames, dt)
     if not terrain:
         spec.terrain = None
     elif spec.terrain is None:
@@ -656,9 +665,16 @@ def _png_placeholder() -> bytes:
             + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
 
 
-def _manifest(suite, scenes, frames, seed, lidar: LidarConfig, terrain: bool) -> dict:
-    return {"generator": "ehope.sim", "format": 1, "world": WORLD_VERSION, "suite": suite, "scenes": scenes,
-            "frames": frames, "seed": seed, "lidar": lidar_settings(lidar), "terrain": bool(terrain)}
+def _manifest(suite, plans: list[ScenePlan], frames, seed, lidar: LidarConfig, terrain: bool) -> dict:
+    """The run's settings. ``"scene_frames"`` maps each scene whose length is not the suite's
+    ``frames`` (``scene_frames``) to its own; it is left out when there is none, so a manifest
+    of scenes all of the suite's length reads as before scenes had lengths of their own."""
+    manifest = {"generator": "ehope.sim", "format": 1, "world": WORLD_VERSION, "suite": suite,
+                "scenes": [p.name for p in plans], "frames": frames}
+    own = {p.name: p.frames for p in plans if p.frames != frames}
+    if own:
+        manifest["scene_frames"] = own
+    return dict(manifest, seed=seed, lidar=lidar_settings(lidar), terrain=bool(terrain))
 
 
 # Top-level paths a simulator run writes (its files inside them are listed by ``_written_files``).
@@ -672,15 +688,15 @@ def dataset_manifest(suite: str, scenes: int | None = None, frames: int | None =
     arguments (checked as ``generate_dataset`` checks them), without the ``complete`` flag."""
     lidar = lidar or LidarConfig()
     terrain = default_terrain(lidar) if terrain is None else bool(terrain)
-    frames = 100 if frames is None else int(frames)
+    frames = SUITE_FRAMES if frames is None else int(frames)
     if frames < 2:
         raise ConfigError(f"--frames must be at least 2, got {frames}")
     if scenes is not None and scenes < 1:
         raise ConfigError(f"--scenes must be at least 1, got {scenes}")
     if suite == "longtail" and scenes is not None and scenes > len(LONGTAIL_SCENARIOS):
         raise ConfigError(f"the longtail suite has {len(LONGTAIL_SCENARIOS)} scenarios; --scenes {scenes} is too many")
-    plans = plan_suite(suite, scenes, seed, scenarios)
-    return _manifest(suite, [p.name for p in plans], frames, seed, lidar, terrain)
+    plans = plan_suite(suite, scenes, seed, scenarios, frames)
+    return _manifest(suite, plans, frames, seed, lidar, terrain)
 
 
 class WorldVersionError(OutputExistsError, DataError):
@@ -732,14 +748,24 @@ def _scene_span(names) -> str:
 
 def manifest_differences(found: dict, wanted: dict) -> list[str]:
     """Each setting that differs between two simulator manifests, as 'NAME FOUND (wanted WANTED)'.
-    The ``complete`` flag is not a setting and is ignored."""
+    The ``complete`` flag is not a setting and is ignored. A scene's length is compared per
+    scene ('scene_frames SCENE FOUND (wanted WANTED)'); one a manifest does not list in
+    ``scene_frames`` has its suite's ``frames``."""
     found, wanted = dict(found, world=_world_of(found)), dict(wanted, world=_world_of(wanted))
     diffs = []
-    for key in sorted((set(found) | set(wanted)) - {"complete", "lidar", "scenes"}):
+    for key in sorted((set(found) | set(wanted)) - {"complete", "lidar", "scenes", "scene_frames"}):
         if found.get(key) != wanted.get(key):
             diffs.append(f"{key} {found.get(key)!r} (wanted {wanted.get(key)!r})")
     if found.get("scenes") != wanted.get("scenes"):
         diffs.append(f"scenes {_scene_span(found.get('scenes'))} (wanted {_scene_span(wanted.get('scenes'))})")
+    f_own, w_own = found.get("scene_frames", {}), wanted.get("scene_frames", {})
+    if isinstance(f_own, dict) and isinstance(w_own, dict):
+        for name in sorted(set(f_own) | set(w_own), key=str):
+            f_len, w_len = f_own.get(name, found.get("frames")), w_own.get(name, wanted.get("frames"))
+            if f_len != w_len:
+                diffs.append(f"scene_frames {name} {f_len!r} (wanted {w_len!r})")
+    elif f_own != w_own:
+        diffs.append(f"scene_frames {f_own!r} (wanted {w_own!r})")
     f_lidar, w_lidar = found.get("lidar"), wanted.get("lidar")
     if isinstance(f_lidar, dict) and isinstance(w_lidar, dict):
         # A sensor field a manifest leaves out holds its v1 value (``lidar_settings``).
@@ -760,8 +786,13 @@ def _written_files(out: Path, old: dict) -> list[Path]:
         suite, names, frames = old["suite"], list(old["scenes"]), int(old["frames"])
         seed, freq = old["seed"], float(old["lidar"]["frequency_hz"])
         indices = [int(str(n).rsplit("-", 1)[1]) for n in names]
-        if suite not in SUITES or freq <= 0:
+        # Each scene's own length (``_manifest``): the suite's unless listed.
+        own = old.get("scene_frames", {})
+        if suite not in SUITES or freq <= 0 or not isinstance(own, dict):
             raise ValueError(suite)
+        if any(n not in names or type(k) is not int or k < 1 for n, k in own.items()):
+            raise ValueError(own)
+        lengths = [own.get(n, frames) if isinstance(n, str) else frames for n in names]
     except (KeyError, TypeError, ValueError, IndexError):
         raise DataError(f"simulator manifest {path} is not in a format this version reads; "
                         f"remove {out} yourself if it is no longer needed") from None
@@ -775,8 +806,8 @@ def _written_files(out: Path, old: dict) -> list[Path]:
     files = [out / MANIFEST] + [out / ".ehope_sim" / "scenes" / f"{n}.json" for n in names]
     files += [out / VERSION / f"{t}.json" for t in TABLES] + [out / VERSION / "splits.json"]
     files += [out / "splits.json", out / "side_table.json", out / "maps" / f"{token('map', suite, seed)}.png"]
-    for i in indices:
-        files += [out / _pcd_filename(suite, i, ts) for ts in _timestamps(suite, i, frames, freq)]
+    for i, n_frames in zip(indices, lengths):
+        files += [out / _pcd_filename(suite, i, ts) for ts in _timestamps(suite, i, n_frames, freq)]
     return files
 
 
@@ -841,7 +872,9 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     """Write a nuScenes-schema dataroot for ``suite`` ("train" or "longtail") at ``out``.
 
     ``scenes``: number of scenes (longtail: the first N of the 50 scripted scenarios; train:
-    default 60); ``frames``: frames per scene (default 100 at 10 Hz); ``seed``: same seed,
+    default 60); ``frames``: frames per scene (default ``SUITE_FRAMES`` at 10 Hz; a long-tail
+    scenario with a length of its own renders ``scene_frames(scenario, frames)``, recorded
+    in the manifest as ``"scene_frames"``); ``seed``: same seed,
     same bytes. An unfinished run with the same arguments resumes; a finished or different
     one is kept unless ``force``, which deletes only what that earlier simulator run wrote
     (``remove_previous_run``; a folder holding another dataset is refused even then).
@@ -854,7 +887,7 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     lidar = lidar or LidarConfig()
     manifest = dataset_manifest(suite, scenes, frames, seed, lidar, scenarios, terrain)
     frames = manifest["frames"]
-    plans = plan_suite(suite, scenes, seed, scenarios)
+    plans = plan_suite(suite, scenes, seed, scenarios, frames)
     work = out / ".ehope_sim"
     mpath = work / "manifest.json"
     check_writable(out, force=True, kind="dir")  # a file there is refused even with force
@@ -878,9 +911,9 @@ def generate_dataset(out, suite: str, scenes: int | None = None, frames: int | N
     calib_token = token("calibrated_sensor", CHANNEL, json.dumps(lidar_settings(lidar), sort_keys=True))
     caster = RayCaster(lidar)
     todo = [p for p in plans if not (work / "scenes" / f"{p.name}.json").is_file()]
-    pbar = tqdm(total=len(todo) * frames, desc=f"simulate {suite}", unit="frame", disable=not progress)
+    pbar = tqdm(total=sum(p.frames for p in todo), desc=f"simulate {suite}", unit="frame", disable=not progress)
     for plan in todo:
-        part = write_scene(out, plan, suite, seed, frames, lidar, caster, calib_token, pbar, manifest["terrain"])
+        part = write_scene(out, plan, suite, seed, lidar, caster, calib_token, pbar, manifest["terrain"])
         atomic_write_json(work / "scenes" / f"{plan.name}.json", part)
     pbar.close()
 
@@ -940,8 +973,8 @@ def figure6_dataroot(out, force: bool = False, progress: bool = True) -> Path:
     """
     out = Path(out)
     lidar = LidarConfig()
-    plans = plan_suite("longtail", None, 0, [FIGURE6_SCENARIO])
-    settings = _manifest("longtail", [p.name for p in plans], FIGURE6_FRAMES, 0, lidar, default_terrain(lidar))
+    plans = plan_suite("longtail", None, 0, [FIGURE6_SCENARIO], FIGURE6_FRAMES)
+    settings = _manifest("longtail", plans, FIGURE6_FRAMES, 0, lidar, default_terrain(lidar))
     finished = dict(settings, complete=True)
 
     def manifest_of(root: Path):

@@ -846,7 +846,10 @@ def figure6_work_zone(rng, frames, dt, ego_speed: float = 4.3, t_zone: float = 9
     x_sensor = ego_speed * t_hide + x_l
     front = x_sensor + frac * (sign_x - x_sensor)
     v_truck = ego_speed + overtake
-    s_start = 300.0 + front - t_size[1] / 2 - v_truck * t_hide
+    # The cab's nose is low and its windows set back, so rays still pass over its front for a
+    # moment: the front crosses the sight line this long before the sign must be hidden.
+    lead = 0.1  # s
+    s_start = 300.0 + front - t_size[1] / 2 - v_truck * (t_hide - lead)
     s_stop = 300.0 + zs - 4.0 - t_size[1] / 2  # waits before the first cone to merge
     b.vehicle("vehicle.truck", straight(-300.0, y_truck),
               drive(frames, dt, v_truck, s0=s_start, stops=((s_stop, frames * dt + 10.0),)), trailer=True,

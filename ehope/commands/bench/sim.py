@@ -3,9 +3,12 @@
 Generates long-tail scenarios end to end with ``generate_dataset`` (scene building, ray
 casting, weather, writing every ``.pcd.bin`` and table) into a temporary folder, and
 reports frames per second, seconds per 1,000 frames, MB per 1,000 frames and the
-projected time of the full 5,000-frame long-tail suite. By default it renders the first
-``--per-family`` scenarios of every family; ``--full`` renders the whole suite (50 × 100
-frames) and reports its measured time instead of a projection. A second pass times the
+projected time of the full long-tail suite at its standard length (``SUITE_FRAMES`` per
+scene, a scenario with a length of its own ``scene_frames``: 5,150 frames). By default it
+renders the first ``--per-family`` scenarios of every family; ``--full`` renders the whole
+suite (50 scenes of ``--frames``, the longer ones in proportion) and, at the standard
+length, reports its measured time instead of a projection. Every scene renders ``scene_frames(scenario, --frames)``
+frames, as ``ehope simulate`` renders it. A second pass times the
 ray casting alone (no scene building, no writing) to show where the time goes.
 Results go to ``benchmarks/results/sim.json`` and ``sim.csv``.
 
@@ -34,13 +37,22 @@ from ehope.io import OutputExistsError, atomic_write_text, check_writable
 from ehope.sim import generate_dataset
 from ehope.sim.dataset import OWNED, remove_previous_run, render_scene
 from ehope.sim.lidar import LidarConfig, RayCaster
-from ehope.sim.scenarios import FAMILIES, LONGTAIL_SCENARIOS, build_scene
+from ehope.sim.scenarios import (
+    FAMILIES,
+    LONGTAIL_SCENARIOS,
+    SUITE_FRAMES,
+    build_scene,
+    scene_frames,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--per-family", type=int, default=1, help="long-tail scenarios per family (default 1: 6 scenes)")
-    parser.add_argument("--frames", type=int, default=100, help="frames per scene (default 100)")
-    parser.add_argument("--full", action="store_true", help="render the whole long-tail suite (50 x --frames)")
+    parser.add_argument("--frames", type=int, default=SUITE_FRAMES,
+                        help=f"frames per scene (default {SUITE_FRAMES}; a scenario with a length of its own "
+                             "renders proportionally more)")
+    parser.add_argument("--full", action="store_true",
+                        help="render the whole long-tail suite (50 scenes of --frames, the longer ones in proportion)")
     parser.add_argument("--beams", type=int, default=LidarConfig.beams, help="LiDAR beams (default 32)")
     parser.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,
                         help="LiDAR azimuth steps (default 1000)")
@@ -112,8 +124,13 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if not args.workdir:
             shutil.rmtree(tmp, ignore_errors=True)
-    n_frames = len(names) * args.frames
+    scenario_of = {s.name: s for s in LONGTAIL_SCENARIOS}
+    n_frames = sum(scene_frames(scenario_of[n], args.frames) for n in names)
     fps = n_frames / wall
+    # The whole suite at its standard length, as ``ehope simulate --suite longtail`` renders it:
+    # measured when --full rendered exactly that, projected from frames/s otherwise.
+    suite_frames = sum(scene_frames(s, SUITE_FRAMES) for s in LONGTAIL_SCENARIOS)
+    measured = args.full and args.frames == SUITE_FRAMES
 
     # Where the time goes: scene building + ray casting without any writing, per family.
     caster = RayCaster(lidar)
@@ -121,10 +138,11 @@ def run(args: argparse.Namespace) -> int:
     # With --full, one scenario per family is enough to see the split.
     firsts = [next(s.name for s in LONGTAIL_SCENARIOS if s.family == fam) for fam in FAMILIES]
     for name in firsts if args.full else names:
-        sc = next(s for s in LONGTAIL_SCENARIOS if s.name == name)
+        sc = scenario_of[name]
+        frames = scene_frames(sc, args.frames)
         rng = np.random.default_rng(0)
         t = time.perf_counter()
-        spec = build_scene(sc, "bench", rng, args.frames, 1.0 / lidar.frequency_hz)
+        spec = build_scene(sc, "bench", rng, frames, 1.0 / lidar.frequency_hz)
         t_build = time.perf_counter() - t
         t = time.perf_counter()
         n_pts = 0
@@ -133,22 +151,23 @@ def run(args: argparse.Namespace) -> int:
         t_cast = time.perf_counter() - t
         cast_rows.append({"scenario": name, "family": sc.family, "agents": len(spec.agents),
                           "structures": len(spec.structures), "build_s": round(t_build, 3),
-                          "cast_ms_per_frame": round(1000 * t_cast / args.frames, 2),
-                          "points_per_frame": round(n_pts / args.frames)})
+                          "cast_ms_per_frame": round(1000 * t_cast / frames, 2),
+                          "points_per_frame": round(n_pts / frames)})
 
     result = {
         "scenes": len(names), "frames": n_frames, "beams": lidar.beams, "azimuth_steps": lidar.azimuth_steps,
         "wall_s": round(wall, 2), "frames_per_s": round(fps, 2), "s_per_1000_frames": round(1000 / fps, 1),
         "mb_per_1000_frames": round(size / 1e6 / n_frames * 1000, 1),
-        "longtail_5000_frames_min": round(5000 / fps / 60, 2) if not args.full else round(wall / 60, 2),
-        "longtail_measured": bool(args.full),
+        "longtail_suite_frames": suite_frames,
+        "longtail_suite_min": round(wall / 60, 2) if measured else round(suite_frames / fps / 60, 2),
+        "longtail_measured": bool(measured),
     }
     meta = {"machine": platform.machine(), "python": platform.python_version(), "cpus": os.cpu_count(),
             "load_avg_1min": round(os.getloadavg()[0], 2), "note": "single process, one core; CPU may be shared"}
     print(f"ehope bench sim: {n_frames} frames ({len(names)} scenes, {lidar.beams} beams x {lidar.azimuth_steps} steps)"
           f" in {wall:.1f} s -> {fps:.2f} frames/s, {result['mb_per_1000_frames']:.0f} MB per 1000 frames")
-    what = "measured" if args.full else "projected"
-    print(f"  long-tail suite (5000 frames): {result['longtail_5000_frames_min']:.1f} min ({what}); "
+    what = "measured" if measured else "projected"
+    print(f"  long-tail suite ({suite_frames} frames): {result['longtail_suite_min']:.1f} min ({what}); "
           f"target < 15 min; load average {meta['load_avg_1min']} on {meta['cpus']} CPUs")
     print(f"  {'scenario':40s} {'agents':>6s} {'structs':>7s} {'build s':>7s} {'cast ms/frame':>13s} {'points':>7s}")
     for r in cast_rows:
