@@ -27,7 +27,7 @@ settings.register_profile("ehope", deadline=None)
 settings.load_profile("ehope")
 
 TINY_LIDAR = LidarConfig(beams=16, azimuth_steps=360)
-TINY_LONGTAIL_SCENARIOS = ("occlusion_parked_car_truck", "construction_left_lane_closed", "intersection_straight")
+TINY_LONGTAIL_SCENARIOS = ("occlusion_parked_car_truck_solo", "construction_left_lane_closed", "intersection_straight")
 
 
 @pytest.fixture(scope="session")

@@ -9,6 +9,7 @@ from ehope.cli import main
 from ehope.commands.demo import DEFAULT_WEIGHTS, DemoConfig, run_demo
 from ehope.errors import CheckpointError, ConfigError
 from ehope.io import OutputExistsError
+from ehope.sim import WORLD_VERSION
 
 SMALL = dict(scenarios=("occlusion_parked_car_truck", "construction_left_lane_closed"), frames=12, beams=8,
              azimuth_steps=120, gif_frames=8, gif_stride=2, progress=False, threads=1, workers=1)
@@ -97,7 +98,7 @@ def test_demo_force_regenerates_its_data_set_of_an_older_world(tmp_path, capsys)
     capsys.readouterr()
     run_demo(DemoConfig(out=out, force=True, **small))
     log = capsys.readouterr().out
-    assert "regenerating" in log and "world 1 (wanted 2)" in log
+    assert "regenerating" in log and f"world 1 (wanted {WORLD_VERSION})" in log
     assert json.loads(manifest.read_text())["world"] == WORLD_VERSION
 
 

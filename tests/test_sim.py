@@ -267,7 +267,7 @@ def test_detection_eval_round_trip(tiny_longtail, tmp_path):
 def test_side_table_occlusion_and_rules(tiny_longtail):
     side = load_side_table(tiny_longtail)
     fam = {sc.scenario: sc.family for sc in side.scenes}
-    assert fam["occlusion_parked_car_truck"] == "occlusion"
+    assert fam["occlusion_parked_car_truck_solo"] == "occlusion"
     events = side.events(5.0)
     assert any(e.category == "car" and e.hidden_frames >= 51 and e.duration_s > 5.0 for e in events)
     occ = next(sc for sc in side.scenes if sc.family == "occlusion")
@@ -411,6 +411,7 @@ def test_cli_simulate(tmp_path, capsys):
 def test_vehicle_shapes_and_visibility():
     """A car is cast as body + cabin: high points only over the cabin; unoccluded = visibility 4."""
     from ehope.sim.dataset import render_scene
+    from ehope.sim.shapes import agent_parts
     from ehope.sim.world import SceneSpec, static_track
 
     rng = np.random.default_rng(0)
@@ -424,7 +425,12 @@ def test_vehicle_shapes_and_visibility():
     xyz = pts[:, :3] @ lidar.lidar_to_ego()[:3, :3].T + lidar.lidar_to_ego()[:3, 3]
     on_car = (np.abs(xyz[:, 0] - 9.0) < 2.35) & (np.abs(xyz[:, 1] - 6.0) < 1.0) & (xyz[:, 2] > 1e-3)  # not ground
     high = on_car & (xyz[:, 2] > 0.6 * 1.6)
-    cabin_lo, cabin_hi = 9.0 - 0.08 * 4.6 - 0.275 * 4.6, 9.0 - 0.08 * 4.6 + 0.275 * 4.6
+    # The cabin: the parts that rise above 0.6 of the height (ehope.sim.shapes), along the car's x.
+    parts = agent_parts(car, 1)
+    tall = parts.at(0)[:, 2] + parts.size[:, 2] / 2 > 0.6 * 1.6
+    cabin_lo = 9.0 + float((parts.at(0)[tall, 0] - parts.size[tall, 1] / 2).min())
+    cabin_hi = 9.0 + float((parts.at(0)[tall, 0] + parts.size[tall, 1] / 2).max())
+    assert cabin_hi - cabin_lo < 0.7 * 4.6  # bonnet and boot are lower than the cabin
     assert high.sum() > 20 and np.all((xyz[high, 0] > cabin_lo - 0.05) & (xyz[high, 0] < cabin_hi + 0.05))
     assert abs(int(counts[0]) - int(on_car.sum())) <= 0.01 * counts[0]  # a few hits at z = 0 look like ground
     assert vis[0] == 4 and counts[1] == 0 and vis[1] == 1

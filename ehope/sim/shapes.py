@@ -144,7 +144,7 @@ def _truck(mean):
         (f - 2.10, f - 0.02, 0.50, 1.55, w - 0.04, 0.0, "body"),  # cab
         (f - 2.10, f - 0.20, 1.55, 0.9 * h, w - 0.08, 0.0, "dark"),  # cab windows, set back
         (-f + 0.02, f - 2.35, 1.05, h, w, 0.0, "body"),  # cargo box
-    ] + _plates(mean, 0.45, 1.10)
+    ] + _plates(mean, 0.45, 0.75)  # rear plate low on the chassis: its top below 1.2 m even on tall trucks
     return _parts(mean, boxes)
 
 
@@ -163,13 +163,15 @@ def _bus(mean):
 
 def _trailer(mean):
     """A semi-trailer: a body on a raised floor, tandem wheels at the rear, landing gear at
-    the front (the tractor is its own truck agent), a rear plate."""
+    the front (the tractor is its own truck agent), a rear bumper panel (underrun guard and
+    lights) holding the plate, whose top stays below 1.2 m as plate rules require."""
     w, l, h = mean
     f = l / 2
     boxes = _axles(mean, 1.0, (-f + 1.2, -f + 2.5), inset=0.05) + [
         (-f + 0.02, f, 1.25, h, w, 0.0, "body"),
         (f - 2.6, f - 2.4, 0.30, 1.25, w - 0.6, 0.0, "body"),  # landing gear
-    ] + _plates(mean, None, 1.30)
+        (-f + 0.02, -f + 0.2, 0.5, 1.25, w - 0.1, 0.0, "body"),  # bumper panel
+    ] + _plates(mean, None, 0.85)
     return _parts(mean, boxes)
 
 

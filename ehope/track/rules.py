@@ -55,7 +55,9 @@ class Rule:
 class RuleConfig:
     sign_intensity: float = 200.0  # returns at or above this (0-255) count as retroreflective
     sign_min_points: int = 3
-    sign_min_height: float = 1.0  # metres above the ego's ground plane: the face stands on a post
+    # Metres above the ego's ground plane: sign faces stand on posts (bottom edges 1.5-2.2 m by
+    # road-sign rules); licence plates, as bright, stay below 1.2 m by plate rules.
+    sign_min_height: float = 1.6
     sign_max_extent: float = 3.0  # metres: a sign, not a wall of reflectors
     sign_max_range: float = 60.0
     cluster_radius: float = 1.0  # metres, single-linkage radius on the ground plane
