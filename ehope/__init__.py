@@ -23,6 +23,7 @@ _PUBLIC = {
     "Pipeline": "ehope.engine.pipeline",
     "PipelineOutput": "ehope.engine.pipeline",
     "load_model": "ehope.engine.inference",
+    "read_points": "ehope.data.frames",
     "EnhancedHOPE": "ehope.model.detector",
     "load_config": "ehope.model.config",
     "TwoNN": "ehope.lid.twonn",

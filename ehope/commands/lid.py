@@ -3,6 +3,10 @@
 The measurement is ``ehope.metrics.lid_analysis``; outputs in ``--out``: ``frames.csv``
 (one row per frame), ``separation.csv`` and ``separation.md`` (the table), ``families.png``
 (the figure).
+
+``ehope lid FOLDER`` (a folder of point files, or one file, read as ``ehope detect`` reads
+them: ``--format``, ``--lidar-to-ego``, ``--intensity-scale``) has no scene families to
+separate: it prints d̂ per frame in each ``--spaces`` feature space and writes ``frames.csv``.
 """
 from __future__ import annotations
 
@@ -10,11 +14,14 @@ import argparse
 import csv
 import io
 import math
+from pathlib import Path
 
 import numpy as np
 
 from ehope.commands import argtypes
 from ehope.commands.calibrate import add_lid_options, open_frames
+from ehope.commands.detect import add_point_file_options, folder_frames
+from ehope.data.frames import is_dataroot
 from ehope.data.side_table import load_side_table
 from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_text, check_writable
@@ -52,11 +59,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stem-checkpoint", default=None,
                         help="trained detector checkpoint (NAME.safetensors; its stored config unless --stem-config): "
                              "measure d̂ of its pillar-encoder embeddings")
+    add_point_file_options(parser)  # DATAROOT may also be a folder of point files (or one file): d̂ per frame
 
 
 def run(args: argparse.Namespace) -> int:
 
     out = check_writable(args.out, args.force, kind="dir")
+    source = Path(args.dataroot)
+    if source.exists() and not (source.is_dir() and is_dataroot(source, args.version)):
+        return _run_on_files(args, source, out)
     shares = parse_shares(args.target_shares)
     if args.sweeps is None:
         args.sweeps = 3
@@ -115,4 +126,38 @@ def run(args: argparse.Namespace) -> int:
     print(f"best LID signal: {best.signal} (AUROC {best.auroc:.3f}); best simpler signal: {top_base.signal} "
           f"(AUROC {top_base.auroc:.3f})" + (" — LID loses to a simpler signal" if top_base.auroc > best.auroc else ""))
     print(f"wrote {out}/frames.csv, separation.csv, separation.md, families.png")
+    return 0
+
+
+def _run_on_files(args: argparse.Namespace, source: Path, out) -> int:
+    """d̂ per frame of a folder of point files (or one file): no families, so no separation table."""
+    for flag, value, default in (("--split", args.split, None), ("--sweeps", args.sweeps, None),
+                                 ("--calibration", args.calibration, None),
+                                 ("--target-shares", args.target_shares, "0.4,0.35,0.25")):
+        if value != default:
+            raise ConfigError(f"{flag} applies to a nuScenes dataroot; {source} is a folder of point files "
+                              f"(no {args.version}/ table folder in it), one sweep per file")
+    if args.stride < 1:
+        raise ConfigError(f"--stride must be ≥ 1, got {args.stride}")
+    spaces = tuple(s.strip() for s in args.spaces.split(",") if s.strip())
+    if not spaces or not set(spaces) <= set(SPACES):
+        raise ConfigError(f"--spaces: choose from {','.join(SPACES)}, got {args.spaces!r}")
+    frames = folder_frames(source, args)
+    frames.files = frames.files[:: args.stride][: args.max_frames]
+    print(f"reading {frames.describe()}")
+    rows = measure_frames(frames, {}, progress=not args.no_progress, seed=args.seed, spaces=spaces,
+                          stem_fn=stem_embedder(args.stem_config, args.stem_checkpoint)
+                          if (args.stem_config or args.stem_checkpoint) else None)
+    norm = args.density_norm or LIDConfig().density_norm
+    names = [column(space, norm) for space in spaces] + (["d_stem"] if "d_stem" in rows[0] else [])
+    width = max(len(r["sample_token"]) for r in rows)
+    print(f"d̂ per frame (density_norm={norm}):")
+    print(f"  {'file':{width}s} {'points':>8s} " + " ".join(f"{n:>12s}" for n in names))
+    for r in rows:
+        print(f"  {r['sample_token']:{width}s} {r['n_points']:8d} " + " ".join(f"{r[n]:12.3f}" for n in names))
+    for r in rows:  # columns that mean nothing without a dataroot
+        del r["family"], r["n_agents"], r["random"]
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "frames.csv", frames_csv(rows))
+    print(f"wrote {out}/frames.csv")
     return 0

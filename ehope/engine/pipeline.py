@@ -1,6 +1,7 @@
 """The per-frame pipeline a robot stack calls: points in, tracked boxes out.
 
     pipe = Pipeline.from_pretrained()                 # the shipped weights
+    points = read_points("000042.bin")                # a point file -> ego-frame (N, 5) (ehope.data.frames)
     out = pipe.step(points, ego_to_global, timestamp)  # one LiDAR frame
     pipe.reset()                                      # a new episode
 
@@ -84,7 +85,8 @@ class Pipeline:
 
     @torch.no_grad()
     def step(self, points, ego_to_global=None, timestamp: float | None = None) -> PipelineOutput:
-        """One frame: ``points`` (N, 3|4|5) x, y, z[, intensity[, time lag]] in the ego frame, metres;
+        """One frame: ``points`` (N, 3|4|5) x, y, z[, intensity 0–255[, time lag]] in the ego frame, metres
+        (a KITTI / nuScenes / ``.npy`` / ``.pcd`` file: ``ehope.data.frames.read_points``);
         ``ego_to_global`` the 4x4 ego pose (identity when None: tracks then stay in the ego frame);
         ``timestamp`` in seconds (default: 0.1 s after the previous frame, a 10 Hz LiDAR)."""
         pose = np.eye(4) if ego_to_global is None else np.asarray(ego_to_global, np.float64)
