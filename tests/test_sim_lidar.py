@@ -173,3 +173,166 @@ def test_cli_sensor_flag(tmp_path, capsys):
     assert "sensor kitti" in capsys.readouterr().out
     lidar = json.loads((out / ".ehope_sim" / "manifest.json").read_text())["lidar"]
     assert (lidar["name"], lidar["beams"], lidar["azimuth_steps"], lidar["max_range"]) == ("kitti", 64, 720, 120.0)
+
+
+# -- the batched box cast against a straightforward per-box loop ------------------------------
+
+def _ref_rotation(yaw, pitch, roll):
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return rz @ ry @ rx
+
+
+def _ref_footprint(caster, c, size, yaw, limit, rot=None):
+    """One box's rows and columns, or None: the per-box footprint the batched one replaces."""
+    if rot is not None:
+        turned = np.abs(np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0],
+                                  [0.0, 0.0, 1.0]]) @ rot)
+        along, across, up = turned @ (np.asarray(size, np.float64)[[1, 0, 2]] / 2)
+        size = (2 * across, 2 * along, 2 * up)
+    hw, hl = size[0] / 2, size[1] / 2
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    ox, oy = -c[0] * cy - c[1] * sy, c[0] * sy - c[1] * cy
+    d_min = np.hypot(max(abs(ox) - hl, 0.0), max(abs(oy) - hw, 0.0))
+    if d_min > limit:
+        return None
+    corners_x = c[0] + np.array([hl, hl, -hl, -hl]) * cy - np.array([hw, -hw, -hw, hw]) * sy
+    corners_y = c[1] + np.array([hl, hl, -hl, -hl]) * sy + np.array([hw, -hw, -hw, hw]) * cy
+    d_max = float(np.hypot(corners_x, corners_y).max())
+    A = caster.config.azimuth_steps
+    if d_min <= 1e-6:
+        cols = np.arange(A)
+    else:
+        a_c = np.arctan2(c[1], c[0])
+        da = (np.arctan2(corners_y, corners_x) - a_c + np.pi) % (2 * np.pi) - np.pi
+        lo = int(np.ceil((a_c + da.min()) / caster.az_step)) - caster.pad_cols
+        hi = int(np.floor((a_c + da.max()) / caster.az_step)) + caster.pad_cols
+        if hi < lo:
+            return None
+        cols = np.arange(A) if hi - lo + 1 >= A else np.arange(lo, hi + 1) % A
+    z_lo, z_hi = c[2] - size[2] / 2, c[2] + size[2] / 2
+    d_near = max(d_min, 1e-3)
+    e_hi = np.arctan2(z_hi, d_near if z_hi > 0 else d_max)
+    e_lo = np.arctan2(z_lo, d_max if z_lo > 0 else d_near)
+    el, pad = caster.elevation, caster.pad_el
+    rows = np.flatnonzero((el >= e_lo - pad - 1e-9) & (el <= e_hi + pad + 1e-9))
+    return (rows, cols) if len(rows) else None
+
+
+def _ref_slab(caster, ix, c, size, yaw, rot=None):
+    """Entry distance (inf = miss) and |cos incidence| of the rays ``ix`` on one box."""
+    dx, dy, dz = caster.dx[ix], caster.dy[ix], caster.dz[ix]
+    if rot is None:
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        comps = (dx * cy + dy * sy, -dx * sy + dy * cy, dz)
+        origin = (-c[0] * cy - c[1] * sy, c[0] * sy - c[1] * cy, -c[2])
+    else:
+        comps = tuple(rot[0, i] * dx + rot[1, i] * dy + rot[2, i] * dz for i in range(3))
+        origin = -(rot.T @ np.asarray(c, np.float64))
+    t_near, t_far = np.full(dx.shape, -np.inf), np.full(dx.shape, np.inf)
+    face = np.zeros(dx.shape, np.int8)
+    for axis, (d, o, h) in enumerate(zip(comps, origin, (size[1] / 2, size[0] / 2, size[2] / 2))):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            inv = 1.0 / d
+            t1, t2 = (-h - o) * inv, (h - o) * inv
+        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+        par = d == 0
+        lo = np.where(par, -np.inf if abs(o) <= h else np.inf, lo)
+        hi = np.where(par, np.inf if abs(o) <= h else -np.inf, hi)
+        face = np.where(lo > t_near, axis, face)
+        t_near, t_far = np.maximum(t_near, lo), np.minimum(t_far, hi)
+    t = np.where((t_near <= t_far) & (t_near > 1e-6), t_near, np.inf)
+    return t, np.abs(np.choose(face, comps))
+
+
+def _ref_cast_boxes(caster, boxes, rng, depth, hit, cos_inc):
+    """The boxes cast one after another: what ``RayCaster._cast_boxes`` must reproduce."""
+    B, A = depth.shape
+    n = len(boxes.center)
+    box_rays = np.zeros(n, np.int64)
+    stamp = np.full(B * A, -1, np.int64)
+    for k in range(n):
+        rot = _ref_rotation(boxes.yaw[k], boxes.pitch[k], boxes.roll[k]) if (boxes.pitch[k] or boxes.roll[k]) else None
+        block = _ref_footprint(caster, boxes.center[k], boxes.size[k], boxes.yaw[k], caster.config.max_range, rot)
+        if block is None:
+            continue
+        rows, cols = block
+        ix = np.ix_(rows, cols)
+        t, cosk = _ref_slab(caster, ix, boxes.center[k], boxes.size[k], boxes.yaw[k], rot)
+        valid = np.isfinite(t)
+        if not valid.any():
+            continue
+        flat = (rows[:, None] * A + cols[None, :])[valid]
+        box_rays[k] = int((stamp[flat] != boxes.group[k]).sum())  # rays no earlier part of the group claimed
+        stamp[flat] = boxes.group[k]
+        if boxes.porosity[k] > 0:
+            t = np.where(rng.random(t.shape) < boxes.porosity[k], np.inf, t)
+        closer = t < depth[ix]  # strictly closer: a tie keeps the earlier box
+        depth[ix] = np.where(closer, t, depth[ix])
+        hit[ix] = np.where(closer, k, hit[ix])
+        cos_inc[ix] = np.where(closer, cosk, cos_inc[ix])
+    return box_rays
+
+
+def _random_boxes(rng, n=70):
+    """Agents of 1-6 parts, structures, boxes around the sensor and beyond range, pitched,
+    rolled and porous ones, and exact duplicates (ties)."""
+    center = np.column_stack([rng.uniform(-45, 45, n), rng.uniform(-45, 45, n), rng.uniform(-2.0, 3.0, n)])
+    center[:4, :2] = rng.uniform(-2, 2, (4, 2))  # around the sensor
+    center[4:6, :2] = [[130.0, 5.0], [-3.0, -140.0]]  # beyond range
+    center[6] = [0.0, 0.0, -1.0]  # the sensor inside a box's footprint
+    size = np.column_stack([rng.uniform(0.2, 4, n), rng.uniform(0.3, 15, n), rng.uniform(0.3, 6, n)])
+    group = np.repeat(np.arange(n), rng.integers(1, 7, n))[:n]
+    group[-3] = group[10]  # a group met again after others
+    tilted = rng.random(n) < 0.35
+    boxes = BoxSet(center=center, size=size, yaw=rng.uniform(-np.pi, np.pi, n), reflectivity=rng.uniform(0.05, 0.97, n),
+                   roughness=rng.uniform(0, 0.1, n), group=group,
+                   porosity=np.where(rng.random(n) < 0.25, rng.uniform(0.2, 0.8, n), 0.0),
+                   pitch=np.where(tilted, rng.normal(0, 0.05, n), 0.0), roll=np.where(tilted, rng.normal(0, 0.05, n), 0.0))
+    # Exact duplicates of three solid boxes in groups of their own: the later copy never wins a ray.
+    dup = np.flatnonzero((boxes.porosity == 0) & (np.hypot(center[:, 0], center[:, 1]) < 30))[8:11]
+    fields = ("center", "size", "yaw", "reflectivity", "roughness", "porosity", "pitch", "roll")
+    return BoxSet(**{f: np.concatenate([getattr(boxes, f), getattr(boxes, f)[dup]]) for f in fields},
+                  group=np.concatenate([group, group.max() + 1 + np.arange(len(dup))])), dup, n + np.arange(len(dup))
+
+
+@pytest.mark.parametrize("sensor", ["v1", "nuscenes"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_batched_box_cast_equals_per_box_loop(sensor, seed, monkeypatch):
+    """Hits, incidence, footprints (``box_rays``, union per group), nearest counts and the
+    porosity draws are those of casting the boxes one by one over the ground, byte for byte,
+    on a height field with the ego tilted and on the flat world."""
+    from ehope.sim.lidar import box_rotation
+    from ehope.sim.terrain import GroundView, Road, Terrain
+
+    lidar = LidarConfig.preset(sensor, beams=16, azimuth_steps=542 if sensor == "nuscenes" else 360)
+    boxes, orig, dup = _random_boxes(np.random.default_rng(seed))
+    ground = tilt = None
+    if sensor == "nuscenes":
+        terrain = Terrain(roads=(Road("x", 0.0, 10.5, "rural"),), crown=0.02, grade=0.03, wavelength=900.0, cross_grade=0.005)
+        ground = GroundView(terrain, np.array([10.0, -2.0, terrain.height(10.0, -2.0)[0] + lidar.mount_height]), 0.3)
+        tilt = box_rotation(0.0, 0.02, -0.01)
+
+    def sweep(rng):
+        return RayCaster(lidar).cast(boxes, rng, Weather("rain", 0.5), lambda x, y: np.full(x.shape, 0.1),
+                                     ground=ground, tilt=tilt)
+
+    rng_got, rng_want = np.random.default_rng(seed), np.random.default_rng(seed)
+    got = sweep(rng_got)
+    monkeypatch.setattr(RayCaster, "_cast_boxes", _ref_cast_boxes)
+    every_ground_hit = RayCaster._ground_hits  # and the ground refined on every ray it meets
+    monkeypatch.setattr(RayCaster, "_ground_hits", lambda self, ground, nearer=None: every_ground_hit(self, ground))
+    want = sweep(rng_want)
+    assert _digest(got) == _digest(want)
+    assert rng_got.bit_generator.state == rng_want.bit_generator.state  # same draws, same order
+    # The scene exercises what the batching must keep: ties, porous and tilted boxes, parts.
+    assert (want.box_rays[dup] == want.box_rays[orig]).all() and want.box_rays[dup].sum() > 0
+    assert (want.box_nearest[dup] == 0).all()
+    assert want.box_nearest[(boxes.porosity > 0) & (want.box_rays > 0)].sum() > 0
+    assert want.box_nearest[boxes.pitch != 0].sum() > 0
+    assert (want.box_rays[np.bincount(boxes.group)[boxes.group] > 1] > 0).any()
+    k = np.flatnonzero(boxes.pitch != 0)
+    assert np.array_equal(box_rotation(boxes.yaw[k], boxes.pitch[k], boxes.roll[k]),
+                          [_ref_rotation(boxes.yaw[i], boxes.pitch[i], boxes.roll[i]) for i in k])

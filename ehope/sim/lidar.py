@@ -13,7 +13,8 @@ the returns are written in the tilted sensor frame, the mount tilt goes into
 ``calibrated_sensor`` (``LidarConfig.lidar_to_ego``) and the ego's into ``ego_pose``, so the
 devkit's transforms make the world level again, as on a real car. Boxes are tested with
 the slab method on the sub-grid of rays their angular footprint covers, so the cost grows
-with what the sensor sees, not with beams × azimuth × boxes.
+with what the sensor sees, not with beams × azimuth × boxes; all boxes of a sweep are
+tested in one vectorised pass and resolved as if cast one after another.
 
 Weather (docs/conventions.md §3) acts on the returns: extinction (range and intensity loss), random
 drop-outs, and spurious near-range returns from drops / flakes / fog that replace the
@@ -33,7 +34,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ehope.errors import ConfigError
-
 
 INTENSITY_MODELS = ("v1", "calibrated")
 NO_RETURN_RANGE = 0.01  # metres: where a lost ray's record lies, along its ray (azimuth kept)
@@ -72,7 +72,7 @@ class LidarConfig:
     ego_body: bool = False  # cast the ego's own roof (``EGO_ROOF``): the low beams' records near the sensor
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> "LidarConfig":
+    def preset(cls, name: str, **overrides) -> LidarConfig:
         """The named sensor of ``SENSOR_PRESETS``, with ``overrides`` (e.g. ``beams=64``)
         replacing its fields. Overriding ``beams`` of a preset with explicit elevations
         spreads the new beams evenly over its field of view."""
@@ -241,13 +241,16 @@ class BoxSet:
         return box_rotation(self.yaw[k], self.pitch[k], self.roll[k])
 
 
-def box_rotation(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
-    """(3, 3) R_z(yaw) R_y(-pitch) R_x(roll): a box whose length axis rises by ``pitch`` and
-    whose left side rises by ``roll``, turned to ``yaw``."""
+def box_rotation(yaw, pitch=0.0, roll=0.0) -> np.ndarray:
+    """(..., 3, 3) R_z(yaw) R_y(-pitch) R_x(roll): a box whose length axis rises by ``pitch`` and
+    whose left side rises by ``roll``, turned to ``yaw``; arrays of angles give a stack."""
+    yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in (yaw, pitch, roll)))
     cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    z, o = np.zeros(yaw.shape), np.ones(yaw.shape)
+    shape = yaw.shape + (3, 3)
+    rz = np.stack([cy, -sy, z, sy, cy, z, z, z, o], -1).reshape(shape)
+    ry = np.stack([cp, z, -sp, z, o, z, sp, z, cp], -1).reshape(shape)
+    rx = np.stack([o, z, z, z, cr, -sr, z, sr, cr], -1).reshape(shape)
     return rz @ ry @ rx
 
 
@@ -367,47 +370,25 @@ class RayCaster:
         else:
             self.pad_el, self.pad_cols = self._pads0
         B, A = self.dx.shape
+        # The ego's body, then the boxes, nearest first among themselves (``near``: inf where
+        # none); the ground comes first in the order, so where one of them is no nearer than
+        # the ground, the ground's hit stays.
+        near, label, near_cos = np.full((B, A), np.inf), np.full((B, A), -1, np.int64), np.zeros((B, A))
+        if self.body is not None:
+            self._cast_body(near, label, near_cos)
+        n = len(boxes.center)
+        box_rays = self._cast_boxes(boxes, rng, near, label, near_cos)
         ground_rough = None
         if ground is None:
             depth = self.t_ground.copy()
             cos_inc = np.abs(self.dz).copy()  # ground normal is +z
         else:
-            depth, cos_inc, ground_rough = self._ground_hits(ground)
+            depth, cos_inc, ground_rough = self._ground_hits(ground, near)
         hit = np.full((B, A), -1, np.int64)
         hit[~np.isfinite(depth)] = -3  # no return
-        if self.body is not None:
-            self._cast_body(depth, hit, cos_inc)
-        n = len(boxes.center)
-        box_rays = np.zeros(n, np.int64)
-        stamp = np.full(B * A, -1, np.int64)
+        won = near < depth
+        depth[won], hit[won], cos_inc[won] = near[won], label[won], near_cos[won]
         limit = cfg.max_range
-        for k in range(n):
-            rot = boxes.rotation(k) if (boxes.pitch[k] or boxes.roll[k]) else None
-            block = self._footprint(boxes.center[k], boxes.size[k], boxes.yaw[k], limit, rot)
-            if block is None:
-                continue
-            rows, cols = block
-            ix = np.ix_(rows, cols)
-            t, cosk = self._slab(ix, boxes.center[k], boxes.size[k], boxes.yaw[k], rot=rot)
-            valid = np.isfinite(t)
-            if not valid.any():
-                continue
-            # The unoccluded footprint of an object made of parts is the union of its parts'
-            # rays: count only rays no earlier part of the same group has claimed.
-            flat = (rows[:, None] * A + cols[None, :])[valid]
-            g = boxes.group[k]
-            box_rays[k] = int((stamp[flat] != g).sum())
-            stamp[flat] = g
-            if boxes.porosity[k] > 0:
-                # Foliage: each ray passes through with the box's porosity and goes on to what
-                # lies behind (it still counts in the box's footprint above).
-                t = np.where(rng.random(t.shape) < boxes.porosity[k], np.inf, t)
-            closer = t < depth[ix]
-            if not closer.any():
-                continue
-            depth[ix] = np.where(closer, t, depth[ix])
-            hit[ix] = np.where(closer, k, hit[ix])
-            cos_inc[ix] = np.where(closer, cosk, cos_inc[ix])
 
         hits = hit.ravel()
         nearest = np.bincount(hits[hits >= 0], minlength=n)[:n] if n else np.zeros(0, np.int64)
@@ -468,9 +449,10 @@ class RayCaster:
             fade = np.exp(-2 * alpha * dfin) * (1 - 0.5 * np.clip(dfin / limit, 0, 1) ** 2)
             # Calibrated (Velodyne's convention): diffuse surfaces 0-100, saturating with the
             # returned strength; retro-reflectors 101-255, bright at any range (the real tail).
-            diffuse = 100.0 * (1 - np.exp(-refl * lamb * fade / DIFFUSE_KNEE))
-            retro = 101.0 + 154.0 * cos_inc ** 0.2 * np.exp(-2 * alpha * dfin) * (1 - 0.3 * np.clip(dfin / limit, 0, 1) ** 2)
-            inten = np.where(refl > RETRO, retro, diffuse)
+            inten = 100.0 * (1 - np.exp(-refl * lamb * fade / DIFFUSE_KNEE))
+            retro = refl > RETRO
+            c, d = cos_inc[retro], dfin[retro]
+            inten[retro] = 101.0 + 154.0 * c ** 0.2 * np.exp(-2 * alpha * d) * (1 - 0.3 * np.clip(d / limit, 0, 1) ** 2)
         if spur_rate > 0:
             particle = {"rain": 0.04, "snow": 0.25, "fog": 0.08}.get(weather.kind, 0.05)
             inten = np.where(spur, 255.0 * particle * rng.random((B, A)), inten)
@@ -501,23 +483,68 @@ class RayCaster:
         return Sweep(points=pts, hit_box=hit_sel, box_points=counts.astype(np.int64), box_rays=box_rays,
                      box_nearest=nearest.astype(np.int64))
 
+    def _cast_boxes(self, boxes: BoxSet, rng: np.random.Generator, depth, hit, cos_inc) -> np.ndarray:
+        """Cast ``boxes`` over the current hits (``depth``, ``hit``, ``cos_inc``, (B, A), in
+        place); returns each box's unoccluded footprint in rays (``Sweep.box_rays``).
+
+        Every box at once: the (box, ray) pairs of all footprints, box after box, then one
+        slab test over them all; the nearest hit of each ray wins as if the boxes were cast
+        one by one (a strictly closer hit replaces the current one, so ties keep the
+        earlier box)."""
+        n = len(boxes.center)
+        ray, per_box = self._footprints(boxes, self.config.max_range)
+        met, t, cosk = self._slab_pairs(ray, per_box, *_box_frames(boxes))
+        box = np.repeat(np.arange(n), per_box)[met]
+        box_rays = _footprint_rays(box, ray[met], np.asarray(boxes.group).astype(np.int64), n)
+        # Foliage: each ray passes through with the box's porosity and goes on to what lies
+        # behind (it still counts in the box's footprint above). A porous box that meets a ray
+        # draws one number per ray of its footprint, box after box, row after row.
+        draws = (boxes.porosity > 0) & (np.bincount(box, minlength=n)[:n] > 0)
+        if draws.any():
+            drawn = np.where(draws, per_box, 0)
+            u = rng.random(int(drawn.sum()))
+            at = np.flatnonzero(draws[box])
+            k = box[at]
+            first_pair, first_draw = np.cumsum(per_box) - per_box, np.cumsum(drawn) - drawn
+            through = np.zeros(len(met), bool)
+            through[at] = u[first_draw[k] + met[at] - first_pair[k]] < boxes.porosity[k]
+            met, t, cosk, box = met[~through], t[~through], cosk[~through], box[~through]
+        self._nearest(ray[met], t, cosk, box, depth, hit, cos_inc)
+        return box_rays
+
     def _cast_body(self, depth, hit, cos_inc) -> None:
         """The ego's own body (mount-level frame, so it tilts with the ego): nearer than any
         ground or box hit on the rays that meet it (hit -4)."""
+        A = self.config.azimuth_steps
         rows = np.flatnonzero(self.elevation < self.pad_el + 0.05)  # it lies below the sensor
         if len(rows) == 0:
             return
-        ix = np.ix_(rows, np.arange(self.config.azimuth_steps))
-        for k in range(len(self.body.center)):
-            t, cosk = self._slab(ix, self.body.center[k], self.body.size[k], self.body.yaw[k], dirs=self.mount_dirs)
-            closer = t < depth[ix]
-            depth[ix] = np.where(closer, t, depth[ix])
-            hit[ix] = np.where(closer, -4, hit[ix])
-            cos_inc[ix] = np.where(closer, cosk, cos_inc[ix])
+        k = len(self.body.center)
+        ray = np.tile((rows[:, None] * A + np.arange(A)[None]).ravel(), k)
+        met, t, cosk = self._slab_pairs(ray, np.full(k, len(rows) * A), *_box_frames(self.body), dirs=self.mount_dirs)
+        self._nearest(ray[met], t, cosk, np.full(len(met), -4), depth, hit, cos_inc)
 
-    def _ground_hits(self, ground):
+    @staticmethod
+    def _nearest(ray, t, cosk, label, depth, hit, cos_inc) -> None:
+        """Write hits (on ray ``ray``, at distance ``t``, |cos incidence| ``cosk``, ``label``
+        into ``hit``), in place: per ray the first hit (in the given order) at the least
+        distance, where strictly nearer than ``depth``."""
+        d, h, c = depth.reshape(-1), hit.reshape(-1), cos_inc.reshape(-1)
+        closer = np.flatnonzero(t < d[ray])
+        ray, t = ray[closer], t[closer]
+        best = np.full(len(d), np.inf)
+        np.minimum.at(best, ray, t)
+        ties = np.flatnonzero(t == best[ray])
+        first = np.full(len(d), len(closer))
+        np.minimum.at(first, ray[ties], ties)
+        won = np.flatnonzero(first < len(closer))
+        p = first[won]
+        d[won], h[won], c[won] = t[p], label[closer[p]], cosk[closer[p]]
+
+    def _ground_hits(self, ground, nearer=None):
         """Depth, |cos incidence| and range roughness of each ray's first crossing with the
-        height field ``ground`` (inf: none within range).
+        height field ``ground`` (inf: none within range, or a hit in ``nearer`` (B, A) is
+        nearer than the ground can be there).
 
         Per firing column the ground is sampled along the column's azimuth at geometric
         ranges and where its cross-sections bend (``ground.kinks``), so the sampled profile is
@@ -555,6 +582,11 @@ class RayCaster:
         r = np.where(jf == 0, r_s[col, 0], r_lo + frac * (r_hi - r_lo))
         lo = np.where(jf > 1, r_s[col, np.maximum(jj - 2, 0)], 0.0)
         hi = r_s[col, np.minimum(jj + 1, J - 1)]
+        if nearer is not None:
+            # Where a hit lies before the bracket's near end, the ground's own hit is not needed.
+            needed = ~(nearer[found] < lo / hn[found])
+            r, lo, hi, k = r[needed], lo[needed], hi[needed], k[needed]
+            found[found] = needed
         fx, fy = ux[found], uy[found]
         for _ in range(GROUND_NEWTON):
             z, gx, gy = ground.height(fx * r, fy * r)
@@ -571,86 +603,158 @@ class RayCaster:
         rough[found] = ground.roughness(fx * r, fy * r) / np.maximum(cos_inc[found], 0.25)
         return depth, cos_inc, rough
 
-    def _footprint(self, c, size, yaw, limit, rot=None):
-        """Rows (beams) and columns (azimuth steps) whose rays can meet this box, or None. A
-        pitched or rolled box (``rot``) is bounded by its yaw box grown by the tilt."""
-        if rot is not None:
-            # Half extents of the tilted box along the heading, across it and up.
-            turned = np.abs(np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0],
-                                      [0.0, 0.0, 1.0]]) @ rot)
-            along, across, up = turned @ (np.asarray(size, np.float64)[[1, 0, 2]] / 2)
-            size = (2 * across, 2 * along, 2 * up)
-        hw, hl = size[0] / 2, size[1] / 2
+    def _footprints(self, boxes: BoxSet, limit: float) -> tuple[np.ndarray, np.ndarray]:
+        """The (box, ray) pairs a slab test needs: per box the rows (beams) and columns (azimuth
+        steps) whose rays can meet it, box after box, row-major within one (ray = row × A +
+        column). A pitched or rolled box is bounded by its yaw box grown by the tilt."""
+        A = self.config.azimuth_steps
+        c = np.asarray(boxes.center, np.float64).reshape(-1, 3)
+        size = np.asarray(boxes.size, np.float64).reshape(-1, 3)
+        yaw = np.asarray(boxes.yaw, np.float64)
+        tilted = (boxes.pitch != 0) | (boxes.roll != 0)
+        if tilted.any():
+            # Half extents of the tilted boxes along the heading, across it and up.
+            cw, sw = np.cos(yaw[tilted]), np.sin(yaw[tilted])
+            z, o = np.zeros(len(cw)), np.ones(len(cw))
+            unturn = np.stack([cw, sw, z, -sw, cw, z, z, z, o], -1).reshape(-1, 3, 3)
+            turned = np.abs(unturn @ box_rotation(yaw[tilted], boxes.pitch[tilted], boxes.roll[tilted]))
+            along, across, up = (turned @ (size[tilted][:, [1, 0, 2], None] / 2))[..., 0].T
+            size = size.copy()
+            size[tilted] = np.stack([2 * across, 2 * along, 2 * up], -1)
+        hw, hl = size[:, 0] / 2, size[:, 1] / 2
         cy, sy = np.cos(yaw), np.sin(yaw)
         # Nearest horizontal distance from the sensor to the box footprint (in the box frame).
-        ox, oy = -c[0] * cy - c[1] * sy, c[0] * sy - c[1] * cy
-        qx, qy = max(abs(ox) - hl, 0.0), max(abs(oy) - hw, 0.0)
-        d_min = np.hypot(qx, qy)
-        if d_min > limit:
-            return None
-        corners_x = c[0] + np.array([hl, hl, -hl, -hl]) * cy - np.array([hw, -hw, -hw, hw]) * sy
-        corners_y = c[1] + np.array([hl, hl, -hl, -hl]) * sy + np.array([hw, -hw, -hw, hw]) * cy
-        d_max = float(np.hypot(corners_x, corners_y).max())
-        if d_min <= 1e-6:
-            cols = np.arange(self.config.azimuth_steps)  # the sensor stands inside the footprint
-        else:
-            a_c = np.arctan2(c[1], c[0])
-            da = (np.arctan2(corners_y, corners_x) - a_c + np.pi) % (2 * np.pi) - np.pi
-            lo = int(np.ceil((a_c + da.min()) / self.az_step)) - self.pad_cols
-            hi = int(np.floor((a_c + da.max()) / self.az_step)) + self.pad_cols
-            if hi < lo:
-                return None
-            if hi - lo + 1 >= self.config.azimuth_steps:
-                cols = np.arange(self.config.azimuth_steps)
-            else:
-                cols = np.arange(lo, hi + 1) % self.config.azimuth_steps
-        z_lo, z_hi = c[2] - size[2] / 2, c[2] + size[2] / 2
-        d_near = max(d_min, 1e-3)
-        e_hi = np.arctan2(z_hi, d_near if z_hi > 0 else d_max)
-        e_lo = np.arctan2(z_lo, d_max if z_lo > 0 else d_near)
-        rows = np.flatnonzero((self.elevation >= e_lo - self.pad_el - 1e-9) & (self.elevation <= e_hi + self.pad_el + 1e-9))
-        if len(rows) == 0:
-            return None
-        return rows, cols
+        ox, oy = -c[:, 0] * cy - c[:, 1] * sy, c[:, 0] * sy - c[:, 1] * cy
+        d_min = np.hypot(np.maximum(np.abs(ox) - hl, 0.0), np.maximum(np.abs(oy) - hw, 0.0))
+        corner_l = hl[:, None] * np.array([1.0, 1.0, -1.0, -1.0])
+        corner_w = hw[:, None] * np.array([1.0, -1.0, -1.0, 1.0])
+        corners_x = c[:, :1] + corner_l * cy[:, None] - corner_w * sy[:, None]
+        corners_y = c[:, 1:2] + corner_l * sy[:, None] + corner_w * cy[:, None]
+        d_max = np.hypot(corners_x, corners_y).max(axis=1, initial=-np.inf)
+        around = d_min <= 1e-6  # the sensor stands inside the footprint: every column
+        a_c = np.arctan2(c[:, 1], c[:, 0])
+        da = (np.arctan2(corners_y, corners_x) - a_c[:, None] + np.pi) % (2 * np.pi) - np.pi
+        with np.errstate(invalid="ignore"):
+            lo = np.ceil((a_c + da.min(axis=1, initial=np.inf)) / self.az_step).astype(np.int64) - self.pad_cols
+            hi = np.floor((a_c + da.max(axis=1, initial=-np.inf)) / self.az_step).astype(np.int64) + self.pad_cols
+        full = around | (hi - lo + 1 >= A)
+        first = np.where(full, 0, lo)
+        cols = np.where(full, A, hi - lo + 1)
+        z_lo, z_hi = c[:, 2] - size[:, 2] / 2, c[:, 2] + size[:, 2] / 2
+        d_near = np.maximum(d_min, 1e-3)
+        e_hi = np.arctan2(z_hi, np.where(z_hi > 0, d_near, d_max))
+        e_lo = np.arctan2(z_lo, np.where(z_lo > 0, d_max, d_near))
+        rows = ((self.elevation[None] >= (e_lo - self.pad_el - 1e-9)[:, None])
+                & (self.elevation[None] <= (e_hi + self.pad_el + 1e-9)[:, None]))
+        seen = ~(d_min > limit) & (around | (hi >= lo))
+        rows &= seen[:, None]
+        # Expand: one entry per (box, row), then one pair per column of the entry.
+        e_box, e_row = np.nonzero(rows)
+        per_entry = cols[e_box]
+        entry = np.repeat(np.arange(len(e_box)), per_entry)
+        col = np.arange(len(entry)) - np.repeat(np.cumsum(per_entry) - per_entry, per_entry)
+        col = (first[e_box][entry] + col) % A
+        return e_row[entry] * A + col, rows.sum(axis=1) * cols
 
-    def _slab(self, ix, c, size, yaw, rot=None, dirs=None):
-        """Entry distance (inf = miss) and |cos incidence| of the rays in ``ix`` on one box
-        (``rot``: its full box-to-frame rotation when pitched or rolled; ``dirs``: the ray
-        directions to use, default the level frame's)."""
-        dx, dy, dz = ((self.dx, self.dy, self.dz) if dirs is None else dirs)
-        dx, dy, dz = dx[ix], dy[ix], dz[ix]
-        if rot is None:
-            cy, sy = np.cos(yaw), np.sin(yaw)
-            # Ray directions and the origin in the box frame.
-            lx = dx * cy + dy * sy
-            ly = -dx * sy + dy * cy
-            ox, oy, oz = -c[0] * cy - c[1] * sy, c[0] * sy - c[1] * cy, -c[2]
-            comps = (lx, ly, dz)
-        else:
-            comps = tuple(rot[0, i] * dx + rot[1, i] * dy + rot[2, i] * dz for i in range(3))
-            ox, oy, oz = -(rot.T @ np.asarray(c, np.float64))
-        half = size[1] / 2, size[0] / 2, size[2] / 2
-        t_near = np.full(comps[0].shape, -np.inf)
-        t_far = np.full(comps[0].shape, np.inf)
-        face = np.zeros(comps[0].shape, np.int8)
-        for axis, (d, o, h) in enumerate(zip(comps, (ox, oy, oz), half)):
+    def _slab_pairs(self, ray, per_box, rot, origin, half, dirs=None):
+        """The slab method on (box, ray) pairs: ``ray`` (flat ray indices), the first
+        ``per_box[0]`` of them on box 0, the next on box 1, ... (boxes as ``_box_frames``
+        gives them). Returns the pairs whose ray meets its box (indices into ``ray``), their
+        entry distances and |cos incidence|. ``dirs``: the ray directions to use, default the
+        level frame's."""
+        n_pairs = len(ray)
+        dx, dy, dz = (d.reshape(-1)[ray] for d in ((self.dx, self.dy, self.dz) if dirs is None else dirs))
+
+        def each(v):  # a per-box value on each of its pairs
+            return np.repeat(v, per_box)
+
+        # Ray directions in the box frame: the box axes (rot's columns) against the rays; a
+        # level box's height axis is the frame's, so its rays' components take two terms.
+        comps = [each(rot[:, 0, i]) * dx + each(rot[:, 1, i]) * dy for i in range(2)] + [dz]
+        level = (rot[:, 2, :2] == 0).all(axis=1) & (rot[:, :2, 2] == 0).all(axis=1) & (rot[:, 2, 2] == 1)
+        if not level.all():
+            p = np.flatnonzero(each(~level))
+            b = np.repeat(np.flatnonzero(~level), per_box[~level])
+            px, py, pz = dx[p], dy[p], dz[p]
+            for i in range(3):
+                comps[i][p] = rot[b, 0, i] * px + rot[b, 1, i] * py + rot[b, 2, i] * pz
+        lo_face, hi_face, inside = -half - origin, half - origin, np.abs(origin) <= half
+        for axis, d in enumerate(comps):
             with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
                 inv = 1.0 / d
-                t1 = (-h - o) * inv
-                t2 = (h - o) * inv
+                t1, t2 = each(lo_face[:, axis]), each(hi_face[:, axis])
+                t1 *= inv
+                t2 *= inv
             lo = np.minimum(t1, t2)
-            hi = np.maximum(t1, t2)
+            hi = np.maximum(t1, t2, out=t2)
             # Rays parallel to this slab: inside it (any t) or never.
             par = d == 0
             if par.any():
-                inside = abs(o) <= h
-                lo = np.where(par, -np.inf if inside else np.inf, lo)
-                hi = np.where(par, np.inf if inside else -np.inf, hi)
-            better = lo > t_near
-            face = np.where(better, axis, face)
-            t_near = np.maximum(t_near, lo)
-            t_far = np.minimum(t_far, hi)
-        ok = (t_near <= t_far) & (t_near > 1e-6)
-        t = np.where(ok, t_near, np.inf)
-        cos_inc = np.abs(np.choose(face, comps))
-        return t, cos_inc
+                par = np.flatnonzero(par)
+                ins = each(inside[:, axis])[par]
+                lo[par] = np.where(ins, -np.inf, np.inf)
+                hi[par] = np.where(ins, np.inf, -np.inf)
+            if axis == 0:
+                t_near, t_far, face = lo, hi, np.zeros(n_pairs, np.int8)
+                continue
+            better = lo > t_near  # the entry face: the last slab entered
+            face = better.astype(np.int8) if axis == 1 else face + better * (axis - face)
+            np.maximum(t_near, lo, out=t_near)
+            np.minimum(t_far, hi, out=t_far)
+        met = np.flatnonzero((t_near <= t_far) & (t_near > 1e-6) & (t_near != np.inf))
+        cos_inc = np.abs(np.stack([c[met] for c in comps])[face[met], np.arange(len(met))])
+        return met, t_near[met], cos_inc
+
+    def _footprint(self, c, size, yaw, limit):
+        """Rows and columns whose rays can meet one level box, or None (``_footprints``)."""
+        ray, _ = self._footprints(BoxSet(np.array([c], np.float64), np.array([size], np.float64),
+                                         np.array([yaw], np.float64), np.zeros(1)), limit)
+        if len(ray) == 0:
+            return None
+        A = self.config.azimuth_steps
+        rows = np.unique(ray // A)
+        return rows, ray[:len(ray) // len(rows)] % A
+
+    def _slab(self, ix, c, size, yaw):
+        """Entry distance (inf = miss) and |cos incidence| of the rays ``np.ix_(rows, cols)``
+        on one level box (``_slab_pairs``)."""
+        ray = (ix[0] * self.config.azimuth_steps + ix[1]).ravel()
+        box = BoxSet(np.array([c], np.float64), np.array([size], np.float64), np.array([yaw], np.float64), np.zeros(1))
+        met, t_met, cos_met = self._slab_pairs(ray, np.array([len(ray)]), *_box_frames(box))
+        t, cos_inc = np.full(len(ray), np.inf), np.zeros(len(ray))
+        t[met], cos_inc[met] = t_met, cos_met
+        shape = np.broadcast_shapes(ix[0].shape, ix[1].shape)
+        return t.reshape(shape), cos_inc.reshape(shape)
+
+
+def _footprint_rays(box, ray, group, n) -> np.ndarray:
+    """(n,) rays each box meets (its unoccluded footprint), from the hits (``box``, ``ray``)
+    in box order. The footprint of an object made of parts is the union of its parts' rays:
+    a part counts only the rays on which the last earlier box that met them belongs to
+    another group."""
+    order = np.argsort(ray.astype(np.uint16) if len(ray) and ray.max() < 2 ** 16 else ray, kind="stable")
+    r, b = ray[order], box[order]
+    g = group[b]
+    before = np.empty_like(g)
+    before[:1] = -1  # nothing met the ray before
+    before[1:] = np.where(r[1:] == r[:-1], g[:-1], -1)
+    return np.bincount(b[g != before], minlength=n)[:n].astype(np.int64)
+
+
+def _box_frames(boxes: BoxSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per box: (N, 3, 3) box-to-frame rotation (R_z(yaw), or ``box_rotation`` when pitched or
+    rolled), (N, 3) the sensor origin in the box frame, (N, 3) half extents along the box's
+    length, width and height axes."""
+    c = np.asarray(boxes.center, np.float64).reshape(-1, 3)
+    size = np.asarray(boxes.size, np.float64).reshape(-1, 3)
+    yaw = np.asarray(boxes.yaw, np.float64)
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    z, o = np.zeros(len(yaw)), np.ones(len(yaw))
+    rot = np.stack([cy, -sy, z, sy, cy, z, z, z, o], -1).reshape(-1, 3, 3)
+    origin = np.stack([-c[:, 0] * cy - c[:, 1] * sy, c[:, 0] * sy - c[:, 1] * cy, -c[:, 2]], -1)
+    tilted = np.flatnonzero((boxes.pitch != 0) | (boxes.roll != 0))
+    if len(tilted):
+        rot[tilted] = box_rotation(yaw[tilted], boxes.pitch[tilted], boxes.roll[tilted])
+        origin[tilted] = -(np.swapaxes(rot[tilted], 1, 2) @ c[tilted, :, None])[..., 0]
+    half = np.stack([size[:, 1] / 2, size[:, 0] / 2, size[:, 2] / 2], -1)
+    return rot, origin, half
