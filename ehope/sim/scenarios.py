@@ -1105,7 +1105,8 @@ def _longtail() -> tuple[Scenario, ...]:
     add("occlusion_bus_stop", "occlusion", "A bus stops in front of the people waiting at a bus stop.",
         frames=150, case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0, stop_for=4.5,
         targets=(("human.pedestrian.adult", 0.5, "sidewalk_far", 0.0), ("human.pedestrian.adult", 3.0, "sidewalk_far", 0.0),
-                 ("human.pedestrian.child", 5.0, "sidewalk", 0.0), ("vehicle.bicycle", 1.5, "parking", 0.0)))
+                 ("human.pedestrian.child", 5.0, "sidewalk", 0.0), ("vehicle.bicycle", 1.5, "parking", 0.0),
+                 ("human.pedestrian.adult", 7.5, "sidewalk_far", 0.0)))
     add("occlusion_roadside_crawling_bus", "occlusion", "A crawling bus hides a row of parked vehicles.",
         case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0, t_in=0.5,
         targets=(("vehicle.car", 8.0, "parking", 0.0), ("vehicle.motorcycle", 2.0, "parking", 0.0),
@@ -1134,10 +1135,10 @@ def _longtail() -> tuple[Scenario, ...]:
     add("weather_fog_urban", "weather", "Fog in town.", kind="fog", intensity=0.6, layout="urban")
     add("weather_snow_highway", "weather", "Snowfall on the highway.", kind="snow", intensity=0.8)
     add("weather_snow_urban", "weather", "Heavy snow in town.", kind="snow", intensity=1.0, layout="urban")
-    add("occlusion_roadside_cyclist", "occlusion", "A cyclist rides on in the far lane behind a passing bus.",
+    add("occlusion_roadside_cyclist", "occlusion", "A cyclist rides on in the far lane behind a passing bus; a parked car and motorcycle, a pedestrian.",
         case="roadside", occluder="vehicle.bus.rigid", occluder_speed=2.0, t_in=0.5,
         targets=(("vehicle.bicycle", 4.0, "lane", -1.2), ("vehicle.car", 2.0, "parking", 0.0),
-                 ("human.pedestrian.adult", -2.0, "sidewalk", 0.0)))
+                 ("human.pedestrian.adult", -2.0, "sidewalk", 0.0), ("vehicle.motorcycle", -6.0, "parking", 0.0)))
     # Occlusion (8)
     add("occlusion_parked_car_truck_slow", "occlusion", "A parked car hidden by a slow truck and trailer.",
         case="parked_car_behind_truck", occluder_speed=2.6)
