@@ -154,10 +154,23 @@ def test_embedded_world_shift_halves_ap(tiny_dataroot, synth_gt, tmp_path):
     shifted = {t: replace(b, center=b.center + [1.5, 0.0, 0.0]) for t, b in dets.items()}
     report = evaluate_detections(tiny_dataroot, "v1.0-ehope", "synth_val", shifted, tmp_path / "ev",
                                  nusc=frames.nusc, attributes=attrs)
-    # Matches at 2 m and 4 m only; a few boxes cross the class range when shifted.
+    # Matches at 2 m and 4 m only; a few boxes cross the class range when shifted. A shifted
+    # box can match a neighbour of its class nearer than 1.5 m (pedestrians in groups), so the
+    # translation error is exactly the shift only for classes whose boxes stand > 3.5 m apart.
+    crowded = set()
+    for b in dets.values():
+        for k in np.unique(b.label):
+            xy = b.center[b.label == k, :2]
+            d = np.hypot(*(xy[:, None] - xy[None]).transpose(2, 0, 1)) + 1e9 * np.eye(len(xy))
+            if len(xy) > 1 and d.min() < 3.5:
+                crowded.add(DETECTION_CLASSES[int(k)])
     for c in report.present_classes:
         assert 0.4 <= report.per_class_ap[c] <= 0.55
-        assert report.per_class_tp[c]["trans_err"] == pytest.approx(1.5, abs=1e-3)
+        if c in crowded:
+            assert 0.0 < report.per_class_tp[c]["trans_err"] <= 1.5 + 1e-3
+        else:
+            assert report.per_class_tp[c]["trans_err"] == pytest.approx(1.5, abs=1e-3)
+    assert set(report.present_classes) - crowded  # the exact check runs on some class
     assert report.map_present == pytest.approx(0.5, abs=0.05)
     assert report.lt_map == pytest.approx(np.mean([report.per_class_ap[c] for c in report.lt_classes]))
     # Dropping every other prediction as well lowers recall and AP further.
