@@ -194,3 +194,24 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys):
     np.save(empty / "frame.npy", np.zeros((0, 4), np.float32))
     with pytest.raises(DataError, match="frame.npy holds no points"):
         realism_report(empty)
+
+
+def test_world_v3_sweeps_are_near_the_real_figures(tmp_path):
+    """The default world (v3, `nuscenes` sensor) on an urban scene: the statistics the World v2
+    issue compares land where docs/simulator.md reports them (a few frames, full resolution)."""
+    from ehope.sim import LidarConfig, generate_dataset
+
+    root = generate_dataset(tmp_path / "w", "longtail", frames=3, seed=0, lidar=LidarConfig.preset("nuscenes"),
+                            progress=False, scenarios=["intersection_busy_crosswalks", "construction_left_lane_closed"])
+    rows = {r.key: r for r in realism_report(root, max_sweeps=6).rows}
+    ours = {k: r.ours.median for k, r in rows.items()}
+    assert ours["records"] == 34_688 and ours["ring_records_median"] == 1_084  # a record per ray
+    assert ours["azimuth_steps"] == pytest.approx(1_084, rel=0.05) and ours["azimuth_spacing_std_deg"] > 0.1
+    assert ours["max_range"] > 90 and ours["beams"] == 32
+    assert 2_000 < ours["records_within_1m"] < 20_000  # lost rays and the ego's roof
+    assert -2.1 < ours["ground_mode_z"] < -1.5  # the sensor 1.84 m up, the road crowned and graded
+    assert ours["ground_within_2cm_pct"] < 15 and 0.08 < ours["ground_std_m"] < 0.2  # terrain, not a plane
+    assert ours["max_z"] > 10 and ours["z_p99"] > 4  # buildings and trees
+    assert rows["intensity_max"].ours.max > 200 and 5 <= ours["intensity_p50"] <= 25  # signs, plates: the bright tail
+    assert ours["mount_pitch_deg"] == pytest.approx(1.39, abs=0.01)
+    assert 4.3 <= ours["d_hat"] <= 5.2
