@@ -218,32 +218,26 @@ def test_labels_and_ego_stand_on_the_terrain(rendered):
 
 def test_terrain_boxes_hold_their_hits_and_count_as_the_devkit(rendered):
     from nuscenes import NuScenes
-    from nuscenes.utils.data_classes import LidarPointCloud
     from nuscenes.utils.geometry_utils import points_in_box
+
+    from tests.test_sim_labels import _key_frames
 
     root, hits, _ = rendered
     nusc = NuScenes(version=ds.VERSION, dataroot=str(root), verbose=False)
     agree = total = own_in = own_all = 0
-    for scene in nusc.scene:
-        tok, f = scene["first_sample_token"], 0
-        while tok:
-            sample = nusc.get("sample", tok)
-            sd = sample["data"]["LIDAR_TOP"]
-            _, boxes, _ = nusc.get_sample_data(sd)
-            pc = LidarPointCloud.from_file(nusc.get_sample_data_path(sd))
-            for box in boxes:
-                ann = nusc.get("sample_annotation", box.token)
-                k = next(i for i in range(10_000) if ds.token("longtail", 0, scene["name"], "instance", i) == ann["instance_token"])
-                inside = points_in_box(box, pc.points[:3])
-                own = hits[scene["name"], f] == k
-                if own.any():
-                    agree += int(inside.sum()) == ann["num_lidar_pts"]
-                    total += 1
-                else:  # hidden: 0, so the devkit's "no points" filter drops it (ground may lie in its box)
-                    assert ann["num_lidar_pts"] == 0
-                own_in += int((inside & own).sum())
-                own_all += int(own.sum())
-            tok, f = sample["next"], f + 1
+    for name, f, pc, boxes in _key_frames(nusc):
+        for box in boxes:
+            ann = nusc.get("sample_annotation", box.token)
+            k = next(i for i in range(10_000) if ds.token("longtail", 0, name, "instance", i) == ann["instance_token"])
+            inside = points_in_box(box, pc.points[:3])
+            own = hits[name, f] == k
+            if own.any():
+                agree += int(inside.sum()) == ann["num_lidar_pts"]
+                total += 1
+            else:  # hidden: 0, so the devkit's "no points" filter drops it (ground may lie in its box)
+                assert ann["num_lidar_pts"] == 0
+            own_in += int((inside & own).sum())
+            own_all += int(own.sum())
     assert total > 50 and agree == total and own_all > 500 and own_in == own_all
 
 
