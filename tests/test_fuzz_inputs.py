@@ -354,6 +354,8 @@ CASES = [
                r"sample_annotation.json: record 0 .*'attribute_tokens' refers to attribute 'nope'"),
     table_case("attribute_tokens a string", "sample_annotation", _set(0, "attribute_tokens", "attr-x"),
                r"sample_annotation.json: record 0 .*'attribute_tokens'"),
+    table_case("attribute_tokens holding a list", "sample_annotation", _set(0, "attribute_tokens", [[]]),
+               r"sample_annotation.json: record 0 .*'attribute_tokens' refers to attribute \[\]"),
     table_case("annotation negative size", "sample_annotation", _set(0, "size", [-1.0, 4.0, 1.5]),
                r"sample_annotation.json: record 0 .*'size'"),
     table_case("annotation zero size", "sample_annotation", _set(0, "size", [0, 0, 0]), r"sample_annotation.json.*'size'"),

@@ -105,8 +105,12 @@ def check_tables(nusc, table_root: str | Path) -> None:
                     raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}) field {field!r} "
                                     f"refers to {target} {value!r}, which is not in {target}.json")
             if table == "sample_annotation":
-                for value in rec["attribute_tokens"]:
-                    if value not in tokens["attribute"]:
+                values = rec["attribute_tokens"]
+                if not isinstance(values, list):
+                    raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}) field "
+                                    f"'attribute_tokens' must be a list of attribute tokens, got {values!r}")
+                for value in values:
+                    if not isinstance(value, str) or value not in tokens["attribute"]:
                         raise DataError(f"nuScenes table {where}: record {i} (token {rec['token']!r}) field "
                                         f"'attribute_tokens' refers to attribute {value!r}, which is not in attribute.json")
     for table in CHAINED:
