@@ -415,3 +415,17 @@ def test_simulate_help_shows_range_and_seed_defaults():
     add_arguments(parser)
     lines = {line.split()[0]: line for line in parser.format_help().splitlines() if line.strip().startswith("--")}
     assert "v1 80.0" in lines["--range"] and "nuscenes 100.0" in lines["--range"] and "(default: 0)" in lines["--seed"]
+
+
+def test_cli_sets_passive_thread_waiting_unless_the_user_chose(monkeypatch, capsys):
+    """OpenMP threads that spin cost a factor of three per frame beside a busy process
+    (docs/results.md): the command sets the passive policy, but an exported value wins."""
+    import os
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert main([]) == 2  # no command: prints the help
+    assert os.environ["OMP_WAIT_POLICY"] == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    main([])
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+    capsys.readouterr()
