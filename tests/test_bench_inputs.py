@@ -36,6 +36,12 @@ BAD = [
     ("memory", MEMORY + ["--dim", "6"], "--dim"),  # was MemoryConfig's message, naming no option
     ("memory", MEMORY + ["--device", "tpu"], "--device"),
     ("latency", LATENCY + ["--frames", "0"], "--frames"),
+    ("latency", LATENCY + ["--frames", "1000000000"], "--frames"),  # huge sizes: refused before any work
+    ("memory", MEMORY + ["--agents", "100000000"], "--agents"),
+    ("memory", MEMORY + ["--stream", "1000000000"], "--stream"),
+    ("scaling", SCALING[:1] + ["10000000"] + SCALING[2:], "--agents"),
+    ("sim", SIM + ["--azimuth-steps", "100000000"], "--azimuth-steps"),
+    ("lid", LID + ["--repeats", "1000000000"], "--repeats"),
     ("latency", LATENCY + ["--warmup", "-1"], "--warmup"),
     ("latency", LATENCY + ["--threads", "1", "0"], "--threads"),
     ("latency", LATENCY + ["--threads", "100000"], "--threads"),

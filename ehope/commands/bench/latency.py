@@ -23,7 +23,7 @@ from ehope.commands.bench import options
 from ehope.data import NuScenesFrames
 from ehope.engine.inference import load_model, make_trackers
 from ehope.engine.machine import cpu_description
-from ehope.errors import ConfigError, DataError
+from ehope.errors import DataError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
 from ehope.lid.router import ROUTE_NAMES
 from ehope.resources import SHIPPED_WEIGHTS
@@ -110,11 +110,9 @@ def markdown(result: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    options.at_least("--frames", args.frames, 1, "frames timed per cell")
-    options.at_least("--warmup", args.warmup, 0, "untimed frames before each cell")
-    options.at_least("--threads", args.threads, 1)
-    if max(args.threads) > 256:
-        raise ConfigError(f"--threads {max(args.threads)}: at most 256")
+    options.at_least("--frames", args.frames, 1, "frames timed per cell", maximum=options.MAX_FRAMES)
+    options.at_least("--warmup", args.warmup, 0, "untimed frames before each cell", maximum=options.MAX_FRAMES)
+    options.at_least("--threads", args.threads, 1, maximum=options.MAX_THREADS)
     out = check_writable(args.out, args.force, kind="file")
     out_md = check_writable(out.with_suffix(".md"), args.force, kind="file")
     frames = NuScenesFrames(args.dataroot, version=args.version, split=args.split, with_annotations=False)

@@ -141,9 +141,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    options.at_least("--threads", args.threads, 1)
-    options.at_least("--repeats", args.repeats, 1, "timed runs per case")
-    options.at_least("--skdim-repeats", args.skdim_repeats, 1, "timed runs of scikit-dimension")
+    options.at_least("--threads", args.threads, 1, maximum=options.MAX_THREADS)
+    options.at_least("--repeats", args.repeats, 1, "timed runs per case", maximum=options.MAX_REPEATS)
+    options.at_least("--skdim-repeats", args.skdim_repeats, 1, "timed runs of scikit-dimension", maximum=options.MAX_REPEATS)
     check_device(args.device)
 
 

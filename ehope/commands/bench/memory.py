@@ -162,12 +162,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def check_args(args: argparse.Namespace) -> tuple[torch.device, MemoryConfig]:
     """The device and memory config of a run, after refusing counts it cannot use."""
-    options.at_least("--agents", args.agents, 1, "agent counts L")
-    options.at_least("--frames", args.frames, 1, "timed frames per L; a median of none is undefined")
-    options.at_least("--stream", args.stream, 0, "frames of the RSS stream; 0 skips it")
-    options.at_least("--stream-agents", args.stream_agents, 1)
-    options.at_least("--dim", args.dim, 1)
-    options.at_least("--threads", args.threads, 1)
+    options.at_least("--agents", args.agents, 1, "agent counts L", maximum=options.MAX_AGENTS)
+    options.at_least("--frames", args.frames, 1, "timed frames per L; a median of none is undefined", maximum=options.MAX_FRAMES)
+    options.at_least("--stream", args.stream, 0, "frames of the RSS stream; 0 skips it", maximum=options.MAX_FRAMES)
+    options.at_least("--stream-agents", args.stream_agents, 1, maximum=options.MAX_AGENTS)
+    options.at_least("--dim", args.dim, 1, maximum=options.MAX_DIM)
+    options.at_least("--threads", args.threads, 1, maximum=options.MAX_THREADS)
     device = check_device(args.device)
     try:
         config = MemoryConfig(dim=args.dim)

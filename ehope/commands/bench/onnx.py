@@ -103,9 +103,9 @@ def time_route(eager, runner: OnnxDetector, frames: list, route: int, warmup: in
 
 
 def run(args: argparse.Namespace) -> int:
-    options.at_least("--frames", args.frames)
-    options.at_least("--warmup", args.warmup, 0)
-    options.at_least("--threads", args.threads)
+    options.at_least("--frames", args.frames, maximum=options.MAX_FRAMES)
+    options.at_least("--warmup", args.warmup, 0, maximum=options.MAX_FRAMES)
+    options.at_least("--threads", args.threads, maximum=options.MAX_THREADS)
     routes = route_indices(args.routes)
     out = check_writable(args.out, force=args.force, kind="file")
     model, config, _ = load_model(args.checkpoint)

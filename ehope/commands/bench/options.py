@@ -9,16 +9,30 @@ from __future__ import annotations
 
 import math
 
+from ehope.commands.argtypes import MAX_THREADS  # noqa: F401  (the one thread bound, for the benchmarks)
 from ehope.errors import ConfigError
 
 
-def at_least(option: str, value, minimum: int = 1, what: str = "") -> None:
-    """``value`` (an int, or a list of ints from ``nargs``) must be ≥ ``minimum``."""
+# Upper bounds: a size past these is a typo, and would otherwise ask for terabytes or days
+# before failing somewhere deep inside.
+MAX_AGENTS = 1 << 18  # agents L per scene (the scaling curve stops at 16,384)
+MAX_FRAMES = 100_000  # frames per cell, scene or stream
+MAX_REPEATS = 10_000
+MAX_BEAMS = 256
+MAX_AZIMUTH_STEPS = 100_000
+MAX_DIM = 4096
+
+
+def at_least(option: str, value, minimum: int = 1, what: str = "", maximum: int | None = None) -> None:
+    """``value`` (an int, or a list of ints from ``nargs``) must be ≥ ``minimum`` (and ≤ ``maximum``)."""
     values = list(value) if isinstance(value, (list, tuple)) else [value]
     bad = next((v for v in values if v < minimum), None)
     if bad is not None:
         hint = f" ({what})" if what else ""
         raise ConfigError(f"{option} must be ≥ {minimum}{hint}, got {bad}")
+    big = next((v for v in values if maximum is not None and v > maximum), None)
+    if big is not None:
+        raise ConfigError(f"{option} must be ≤ {maximum:,}, got {big:,}")
 
 
 def finite(option: str, value: float, minimum: float = 0.0, strict: bool = True, what: str = "") -> None:

@@ -46,9 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
 
-    options.at_least("--frames", args.frames, 1, "frames timed per scene")
-    options.at_least("--warmup", args.warmup, 0, "untimed frames at each scene start")
-    options.at_least("--threads", args.threads, 1)
+    options.at_least("--frames", args.frames, 1, "frames timed per scene", maximum=options.MAX_FRAMES)
+    options.at_least("--warmup", args.warmup, 0, "untimed frames at each scene start", maximum=options.MAX_FRAMES)
+    options.at_least("--threads", args.threads, 1, maximum=options.MAX_THREADS)
     out = check_writable(args.out, args.force)
     out_csv = check_writable(Path(out).with_suffix(".csv"), args.force)
     # The data set first (cheap): a split whose scenes are all used up by the warm-up would

@@ -463,17 +463,17 @@ def plot(rows: list[Row], path: Path, title: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
 
-    options.at_least("--agents", args.agents, 1)
-    options.at_least("--repeats", args.repeats, 1, "timed forwards per configuration")
-    options.at_least("--threads", args.threads, 1)
-    options.at_least("--warmup", args.warmup, 0)
+    options.at_least("--agents", args.agents, 1, maximum=options.MAX_AGENTS)
+    options.at_least("--repeats", args.repeats, 1, "timed forwards per configuration", maximum=options.MAX_REPEATS)
+    options.at_least("--threads", args.threads, 1, maximum=options.MAX_THREADS)
+    options.at_least("--warmup", args.warmup, 0, maximum=options.MAX_FRAMES)
     options.finite("--density", args.density, 0.0, strict=True, what="agents per square metre")
     options.finite("--max-seconds", args.max_seconds, 0.0, strict=False)
     heads = AttentionConfig().heads
     if args.dim < 1 or args.dim % heads:
         raise ConfigError(f"--dim must be a positive multiple of {heads} (the Transformer's heads), got {args.dim}")
     if args.transformer_max_agents is not None:
-        options.at_least("--transformer-max-agents", args.transformer_max_agents, 0)
+        options.at_least("--transformer-max-agents", args.transformer_max_agents, 0, maximum=options.MAX_AGENTS)
     if args.ghn_n < GHNConfig().max_k:
         raise ConfigError(f"--ghn-n must be ≥ {GHNConfig().max_k}, the deep route's subspace dimension k; got {args.ghn_n}")
     device = check_device(args.device)

@@ -74,10 +74,10 @@ def _size_bytes(root: Path) -> int:
 
 def check_args(args: argparse.Namespace) -> None:
     """Refuse counts the run cannot use and a ``--workdir`` whose data set it would replace."""
-    options.at_least("--per-family", args.per_family, 1, "long-tail scenarios per family")
-    options.at_least("--frames", args.frames, 2, "frames per scene")
-    options.at_least("--beams", args.beams, 1)
-    options.at_least("--azimuth-steps", args.azimuth_steps, 8)
+    options.at_least("--per-family", args.per_family, 1, "long-tail scenarios per family", maximum=options.MAX_REPEATS)
+    options.at_least("--frames", args.frames, 2, "frames per scene", maximum=options.MAX_FRAMES)
+    options.at_least("--beams", args.beams, 1, maximum=options.MAX_BEAMS)
+    options.at_least("--azimuth-steps", args.azimuth_steps, 8, maximum=options.MAX_AZIMUTH_STEPS)
     if args.workdir is None:
         return
     workdir = Path(args.workdir)
