@@ -108,6 +108,30 @@ def test_retroreflector_bright_tail():
     assert np.median(i_ground) < 30 and i_sign.min() > np.percentile(i_ground, 99)
 
 
+def test_mixed_edge_returns_lie_between_the_surfaces_and_belong_to_no_object():
+    """A wall in front of a far wall: with edge mixing, rays at the near wall's edges return a
+    range between it and what lies behind (hit code MIXED), taken from the wall's hits, never
+    beyond the sensor's range; without mixing there are none. Records stay one per ray."""
+    from ehope.sim.lidar import MIXED
+
+    walls = dict(center=np.array([[8.0, 0.0, 0.0], [30.0, 0.0, 0.0]]), size=np.array([[4.0, 0.3, 4.0], [40.0, 0.3, 8.0]]),
+                 yaw=np.array([0.0, 0.0]), reflectivity=np.array([0.5, 0.5]))
+    lidar = LidarConfig.preset("nuscenes", azimuth_jitter_deg=0.0)
+    plain = _cast(LidarConfig.preset("nuscenes", azimuth_jitter_deg=0.0, edge_mixing=0.0), boxes=walls)
+    mixed = _cast(LidarConfig.preset("nuscenes", azimuth_jitter_deg=0.0, edge_mixing=1.0), boxes=walls)
+    assert lidar.edge_mixing == 0.3 and not (plain.hit_box == MIXED).any()
+    assert len(mixed.points) == len(plain.points)  # a record per ray either way, in the same order
+    m = mixed.hit_box == MIXED
+    on_wall = m & (plain.hit_box == 0)
+    assert on_wall.sum() >= 8  # the near wall's two vertical edges, over the beams that see them
+    r0 = np.linalg.norm(plain.points[m, :3], axis=1)
+    r1 = np.linalg.norm(mixed.points[m, :3], axis=1)
+    assert (r1 >= r0 - 1e-4).all() and (r1 <= lidar.max_range + 0.1).all()
+    r_wall = np.linalg.norm(mixed.points[on_wall, :3], axis=1)
+    assert (r_wall > 7.5).all() and (r_wall < 30.5).all()  # between the walls
+    assert mixed.box_points[0] == plain.box_points[0] - on_wall.sum()  # taken from the wall, not added
+
+
 @pytest.fixture(scope="module")
 def nuscenes_root(tmp_path_factory):
     out = tmp_path_factory.mktemp("ns") / "root"

@@ -39,6 +39,10 @@ INTENSITY_MODELS = ("v1", "calibrated")
 NO_RETURN_RANGE = 0.01  # metres: where a lost ray's record lies, along its ray (azimuth kept)
 JITTER_CLIP = 0.75  # a firing's azimuth jitter is clipped to this fraction of the step
 RETRO = 0.9  # reflectivity above which a surface is retro-reflective (sign sheeting)
+# Mixed edge returns: a beam a few centimetres wide that straddles an object's edge gets light
+# from the edge and from what lies behind it, and the receiver reports a range in between.
+EDGE_JUMP = 0.5  # metres: a depth step to the next firing of the same beam that makes an edge
+MIXED = -5  # hit code of a mixed edge return: between two surfaces, no object's own hit
 DIFFUSE_KNEE = 0.4  # calibrated intensity: returned strength at which a diffuse return reaches 63 of 100
 INTENSITY_NOISE = 0.12  # calibrated intensity: relative noise (1 sigma)
 
@@ -70,6 +74,7 @@ class LidarConfig:
     no_return_records: bool = False  # write a record for every ray, a lost one at the origin (intensity 0)
     intensity_model: str = "v1"  # "v1" (255 x reflectivity x incidence) or "calibrated" (Velodyne 0-100 / 101-255)
     ego_body: bool = False  # cast the ego's own roof (``EGO_ROOF``): the low beams' records near the sensor
+    edge_mixing: float = 0.0  # probability that a ray at a depth edge returns a range between the two surfaces
 
     @classmethod
     def preset(cls, name: str, **overrides) -> LidarConfig:
@@ -100,6 +105,8 @@ class LidarConfig:
         if self.intensity_model not in INTENSITY_MODELS:
             raise ConfigError(f"LidarConfig: intensity_model must be one of {', '.join(INTENSITY_MODELS)}, "
                               f"got {self.intensity_model!r}")
+        if not (0.0 <= self.edge_mixing <= 1.0):
+            raise ConfigError(f"LidarConfig: edge_mixing must be a probability in [0, 1], got {self.edge_mixing}")
         if not (0.0 <= self.azimuth_jitter_deg <= JITTER_CLIP * 360.0 / self.azimuth_steps):
             raise ConfigError(f"LidarConfig: azimuth_jitter_deg must be in [0, {JITTER_CLIP} x the azimuth step]")
 
@@ -149,7 +156,8 @@ class LidarConfig:
 # The world-1 values of the fields added for world 2: a sensor holding all of them is v1's,
 # and its records (manifest, calibration token) leave them out, as world 1 wrote them.
 V1_DEFAULTS = {"name": "v1", "elevations_deg": None, "azimuth_jitter_deg": 0.0, "mount_pitch_deg": 0.0,
-               "mount_roll_deg": 0.0, "no_return_records": False, "intensity_model": "v1", "ego_body": False}
+               "mount_roll_deg": 0.0, "no_return_records": False, "intensity_model": "v1", "ego_body": False,
+               "edge_mixing": 0.0}
 
 
 def lidar_settings(lidar: LidarConfig) -> dict:
@@ -173,12 +181,12 @@ SENSOR_PRESETS: dict[str, dict] = {
     # calibrated pitch and roll of v1.0-mini; every ray has a record (docs/simulator.md).
     "nuscenes": {"azimuth_steps": 1084, "max_range": 100.0, "azimuth_jitter_deg": 0.13,
                  "mount_pitch_deg": 1.39, "mount_roll_deg": -0.34, "no_return_records": True,
-                 "intensity_model": "calibrated", "ego_body": True},
+                 "intensity_model": "calibrated", "ego_body": True, "edge_mixing": 0.3},
     # KITTI (HDL-64E): 64 beams from -24.8 to +2 degrees, about 2,083 firings per turn, 120 m,
     # 1.73 m up, x forward. KITTI stores reflectance 0-1; our .pcd.bin holds it x 255.
     "kitti": {"beams": 64, "elevations_deg": _HDL64_ELEVATIONS, "fov_up_deg": 2.0, "fov_down_deg": -24.8,
               "azimuth_steps": 2083, "max_range": 120.0, "mount_height": 1.73, "mount_yaw": 0.0,
-              "azimuth_jitter_deg": 0.04, "intensity_model": "calibrated"},
+              "azimuth_jitter_deg": 0.04, "intensity_model": "calibrated", "edge_mixing": 0.2},
 }
 SENSORS = tuple(SENSOR_PRESETS)
 
@@ -260,7 +268,7 @@ class Sweep:
 
     points: np.ndarray  # (P, 5) float32: x, y, z, intensity 0-255, ring index
     hit_box: np.ndarray  # (P,) int: index into the BoxSet, -1 ground, -2 weather particle, -3 no return,
-    # -4 the ego's own body
+    # -4 the ego's own body, -5 a mixed edge return (``MIXED``)
     box_points: np.ndarray  # (N,) int: returned points per box
     box_rays: np.ndarray  # (N,) int: rays that would hit the box were nothing in front (its unoccluded
     # footprint); for parts of a group, only the rays no earlier part claimed (sum = the union)
@@ -441,6 +449,18 @@ class RayCaster:
 
         noise = rng.standard_normal((B, A)) * (cfg.range_noise + rough)
         r = depth + noise
+        mixed = np.zeros((B, A), bool)
+        if cfg.edge_mixing > 0:
+            # Where the next firing of the same beam (either side) lies EDGE_JUMP or more behind,
+            # the beam straddles an edge: with probability edge_mixing the return is a blend,
+            # somewhere between the two surfaces, and it belongs to neither.
+            far = np.maximum(np.roll(depth, 1, axis=1), np.roll(depth, -1, axis=1))
+            far = np.where(np.isfinite(far) & (far <= limit), far, -np.inf)  # the surface behind is in range
+            edge = keep & ~spur & (hit >= -1) & np.isfinite(depth) & (far > depth + EDGE_JUMP)
+            w = rng.random((B, A))
+            mixed = edge & (rng.random((B, A)) < cfg.edge_mixing)
+            r = np.where(mixed, r + w * (far - depth), r)
+            hit = np.where(mixed, MIXED, hit)
         dfin = np.where(np.isfinite(depth), depth, limit)
         if cfg.intensity_model == "v1":
             # Intensity: reflectivity x incidence (Lambertian, retroreflectors barely care) x extinction.
@@ -456,6 +476,8 @@ class RayCaster:
         if spur_rate > 0:
             particle = {"rain": 0.04, "snow": 0.25, "fog": 0.08}.get(weather.kind, 0.05)
             inten = np.where(spur, 255.0 * particle * rng.random((B, A)), inten)
+        if cfg.edge_mixing > 0:
+            inten = np.where(mixed, 0.5 * inten, inten)  # half the beam's light came back from each surface
         jitter_i = rng.standard_normal((B, A))
         if cfg.intensity_model == "v1":
             inten = np.clip(np.rint(inten + jitter_i * 1.5), 0, 255)
