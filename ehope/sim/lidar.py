@@ -459,7 +459,7 @@ class RayCaster:
             edge = keep & ~spur & (hit >= -1) & np.isfinite(depth) & (far > depth + EDGE_JUMP)
             w = rng.random((B, A))
             mixed = edge & (rng.random((B, A)) < cfg.edge_mixing)
-            r = np.where(mixed, r + w * (far - depth), r)
+            r[mixed] += w[mixed] * (far[mixed] - depth[mixed])
             hit = np.where(mixed, MIXED, hit)
         dfin = np.where(np.isfinite(depth), depth, limit)
         if cfg.intensity_model == "v1":
