@@ -31,6 +31,21 @@ CLASS_INDEX: dict[str, int] = {name: i for i, name in enumerate(DETECTION_CLASSE
 # The five rarest classes in nuScenes; LT-mAP averages AP over these (docs/conventions.md §2, §7).
 LONG_TAIL_CLASSES: tuple[str, ...] = ("construction_vehicle", "trailer", "bus", "motorcycle", "bicycle")
 
+# nuScenes' per-class mean box (w, l, h) in metres (the anchor sizes of mmdetection3d's
+# nuScenes configs): the simulator's mean agent sizes and the detector's decoding bounds.
+NUSCENES_MEAN_SIZE: dict[str, tuple[float, float, float]] = {
+    "car": (1.95, 4.61, 1.72),
+    "truck": (2.46, 6.74, 2.73),
+    "bus": (2.94, 11.19, 3.47),
+    "trailer": (2.87, 12.01, 3.82),
+    "construction_vehicle": (2.73, 6.38, 3.13),
+    "pedestrian": (0.66, 0.73, 1.76),
+    "motorcycle": (0.76, 2.10, 1.44),
+    "bicycle": (0.60, 1.68, 1.27),
+    "traffic_cone": (0.40, 0.40, 1.06),
+    "barrier": (2.49, 0.49, 0.98),
+}
+
 
 @dataclass
 class Boxes:

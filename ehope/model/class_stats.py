@@ -26,21 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ehope.structures import DETECTION_CLASSES
+from ehope.structures import DETECTION_CLASSES, NUSCENES_MEAN_SIZE
 
-# nuScenes per-class mean box size (w, l, h) in metres.
-CLASS_MEAN_SIZE: dict[str, tuple[float, float, float]] = {
-    "car": (1.95, 4.61, 1.72),
-    "truck": (2.46, 6.74, 2.73),
-    "bus": (2.94, 11.19, 3.47),
-    "trailer": (2.87, 12.01, 3.82),
-    "construction_vehicle": (2.73, 6.38, 3.13),
-    "pedestrian": (0.66, 0.73, 1.76),
-    "motorcycle": (0.76, 2.10, 1.44),
-    "bicycle": (0.60, 1.68, 1.27),
-    "traffic_cone": (0.40, 0.40, 1.06),
-    "barrier": (2.49, 0.49, 0.98),
-}
+CLASS_MEAN_SIZE = NUSCENES_MEAN_SIZE  # nuScenes per-class mean box size (w, l, h) in metres
 
 # Plausible size per axis as multiples (low, high) of the class mean. Default [0.4, 2.5];
 # wider where the class spans very different objects: truck length up to 3x (a

@@ -13,29 +13,31 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ehope.structures import NUSCENES_MEAN_SIZE as MEAN
+
 # nuScenes categories we emit: (w, l, h) mean size in metres, size jitter (a fraction of the
 # mean, 1 sigma per axis w, l, h, clipped at 2 sigma) and LiDAR reflectivity of the body.
 # The detection classes' means are nuScenes' own per-class mean boxes (the anchor sizes
 # of mmdetection3d's nuScenes configs); a cycle's is its ridden size.
 # Trucks and trailers vary most in length, as real ones do.
 CATEGORY_SPECS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
-    "vehicle.car": ((1.95, 4.61, 1.72), (0.06, 0.08, 0.08), 0.45),
+    "vehicle.car": (MEAN["car"], (0.06, 0.08, 0.08), 0.45),
     "vehicle.emergency.police": ((2.0, 5.0, 1.85), (0.03, 0.04, 0.03), 0.6),
     "vehicle.emergency.ambulance": ((2.3, 6.3, 2.7), (0.04, 0.06, 0.04), 0.7),
-    "vehicle.truck": ((2.46, 6.74, 2.73), (0.08, 0.15, 0.12), 0.4),
-    "vehicle.bus.rigid": ((2.94, 11.19, 3.47), (0.04, 0.10, 0.05), 0.5),
-    "vehicle.trailer": ((2.87, 12.01, 3.82), (0.05, 0.15, 0.08), 0.45),
-    "vehicle.construction": ((2.73, 6.38, 3.13), (0.10, 0.15, 0.12), 0.55),
-    "human.pedestrian.adult": ((0.66, 0.73, 1.76), (0.08, 0.12, 0.06), 0.35),
+    "vehicle.truck": (MEAN["truck"], (0.08, 0.15, 0.12), 0.4),
+    "vehicle.bus.rigid": (MEAN["bus"], (0.04, 0.10, 0.05), 0.5),
+    "vehicle.trailer": (MEAN["trailer"], (0.05, 0.15, 0.08), 0.45),
+    "vehicle.construction": (MEAN["construction_vehicle"], (0.10, 0.15, 0.12), 0.55),
+    "human.pedestrian.adult": (MEAN["pedestrian"], (0.08, 0.12, 0.06), 0.35),
     "human.pedestrian.child": ((0.5, 0.5, 1.2), (0.10, 0.12, 0.10), 0.35),
     "human.pedestrian.construction_worker": ((0.7, 0.75, 1.8), (0.06, 0.10, 0.05), 0.35),
     "human.pedestrian.police_officer": ((0.7, 0.75, 1.8), (0.06, 0.10, 0.05), 0.5),
-    "vehicle.motorcycle": ((0.76, 2.10, 1.44), (0.10, 0.08, 0.06), 0.5),
-    "vehicle.bicycle": ((0.60, 1.68, 1.27), (0.08, 0.06, 0.06), 0.3),
+    "vehicle.motorcycle": (MEAN["motorcycle"], (0.10, 0.08, 0.06), 0.5),
+    "vehicle.bicycle": (MEAN["bicycle"], (0.08, 0.06, 0.06), 0.3),
     # nuScenes' cones are the tall (about 1 m) kind with reflective collars: their mean box is 1.06 m tall.
-    "movable_object.trafficcone": ((0.40, 0.40, 1.06), (0.10, 0.10, 0.10), 0.55),
+    "movable_object.trafficcone": (MEAN["traffic_cone"], (0.10, 0.10, 0.10), 0.55),
     # Barriers: w is the long side, across the barrier's heading (plastic or concrete jersey barriers).
-    "movable_object.barrier": ((2.49, 0.49, 0.98), (0.15, 0.10, 0.08), 0.6),
+    "movable_object.barrier": (MEAN["barrier"], (0.15, 0.10, 0.08), 0.6),
 }
 
 # Surfaces a part can have other than the agent's body reflectivity: tyres, tracks and glass
