@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         check_output(out, resume, auto=args.resume == "auto")
 
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts them)
-    model = build_model(config, memory=model_opts.memory)
+    model = build_model(config, memory=model_opts.memory, recall=model_opts.recall)
     init_info = None
     if model_opts.init and resume is None:
         init_info = init_from(model, model_opts.init, model_opts.init_prefixes())

@@ -323,6 +323,9 @@ class TrainModel:
     config: str = _field("ehope_tiny", "model config: a YAML path (relative to the current folder) or the name of a "
                                        "shipped config, e.g. ehope_tiny")
     memory: bool = _field(True, "build the model without the Titans episodic memory of its config (ablation e)")
+    recall: int | None = _field(None, "memory.recall of the model config for this run: extra agent slots per frame in "
+                                      "which the memory reports objects the head no longer sees (ehope.model.recall); "
+                                      "default: the config's")
     init: str | None = _field(None, "start from these weights (fine-tuning; fresh optimizer and schedule); tensors "
                                     "whose shapes do not fit, or under --init-exclude, keep their fresh initialisation")
     init_exclude: str = _field("", "comma-separated parameter-name prefixes not taken from --init, "

@@ -73,7 +73,7 @@ from ehope.engine.train_optim import (
 )
 from ehope.engine.train_output import check_out_is_folder
 from ehope.engine.train_resume import restore
-from ehope.errors import CheckpointError, EhopeError
+from ehope.errors import CheckpointError, ConfigError, EhopeError
 from ehope.io import atomic_write_json
 from ehope.model import EHopeConfig, load_config
 from ehope.model.build import build_detector
@@ -394,17 +394,26 @@ class _Progress:
 # The model a run trains
 
 
-def build_model(config, memory: bool = True):
+def build_model(config, memory: bool = True, recall: int | None = None):
     """The model of a config (YAML path, shipped name or ``EHopeConfig``): ``EnhancedHOPE`` or the
     baseline its ``detector`` names (``ehope.model.build.build_detector``).
 
-    ``memory=False`` drops the config's episodic memory (ablation (e)); otherwise the
-    model is exactly what the config says.
+    ``memory=False`` drops the config's episodic memory (ablation (e)); ``recall`` sets its
+    ``recall`` slots (``ehope.model.recall``); otherwise the model is exactly what the config says.
     """
 
     config = config if isinstance(config, EHopeConfig) else load_config(config)
     if not memory:
         config = dataclasses.replace(config, memory=None)
+    if recall is not None:
+        if config.memory is None:
+            raise ConfigError("--recall: the model has no episodic memory (its config has no memory: section, "
+                              "or --no-memory was given)")
+        try:
+            config = dataclasses.replace(config, memory=dataclasses.replace(config.memory, recall=int(recall)))
+        except ConfigError as err:
+            raise ConfigError(f"--recall {recall}: {err}") from None
+        config.validate("--recall")
     return build_detector(config)
 
 

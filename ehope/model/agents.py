@@ -35,6 +35,24 @@ class Agents:
     cells: torch.Tensor  # (B, L) long flat head-grid cells
     code: torch.Tensor  # (B, L, 10) head regression code at the peak
     boxes: torch.Tensor  # (B, L, 9) decoded head boxes x, y, z, w, l, h, yaw, vx, vy
+    recalled: torch.Tensor | None = None  # (B, L) bool: slots the memory recalled (ehope.model.recall)
+
+    def frame(self, i: int) -> Agents:
+        """Frame ``i`` as a batch of one."""
+        return Agents(*(None if v is None else v[i:i + 1] for v in (
+            self.features, self.positions, self.scores, self.mask, self.cells, self.code, self.boxes, self.recalled)))
+
+    def followed_by(self, other: Agents) -> Agents:
+        """These slots, then ``other``'s (same batch; both with ``recalled`` set)."""
+        names = ("features", "positions", "scores", "mask", "cells", "code", "boxes", "recalled")
+        return Agents(*(torch.cat([getattr(self, n), getattr(other, n)], dim=1) for n in names))
+
+    @staticmethod
+    def stack(frames: list[Agents]) -> Agents:
+        """Batches of one (``frame``) back into one batch."""
+        names = ("features", "positions", "scores", "mask", "cells", "code", "boxes", "recalled")
+        return Agents(*(None if getattr(frames[0], n) is None else torch.cat([getattr(f, n) for f in frames])
+                        for n in names))
 
 
 class AgentEncoder(nn.Module):
@@ -102,8 +120,25 @@ class AgentTargets:
     classes: torch.Tensor  # (B, L, K) one-hot class target (zeros when unmatched)
 
 
-def agent_targets(agents: Agents, boxes_per_frame: list[Boxes], config: EHopeConfig) -> AgentTargets:
-    """Match each agent to the nearest ground-truth centre within ``match_radius`` (one GT per agent)."""
+def agent_targets(agents: Agents, boxes_per_frame: list[Boxes], config: EHopeConfig,
+                  recall_boxes: list[Boxes] | None = None) -> AgentTargets:
+    """Match each agent to the nearest ground-truth centre within ``match_radius`` (one GT per agent).
+
+    Recalled slots (``agents.recalled``) are matched against ``recall_boxes`` when given:
+    every annotated box, hidden ones included, since a recalled slot stands for an object the
+    head cannot see (ehope.model.recall).
+    """
+    if recall_boxes is None or agents.recalled is None or not bool(agents.recalled.any()):
+        return _match_agents(agents, agents.mask, boxes_per_frame, config)
+    fresh = _match_agents(agents, agents.mask & ~agents.recalled, boxes_per_frame, config)
+    recalled = _match_agents(agents, agents.mask & agents.recalled, recall_boxes, config)
+    pick = recalled.matched
+    return AgentTargets(fresh.matched | pick, torch.where(pick[..., None], recalled.code, fresh.code),
+                        fresh.classes + recalled.classes)
+
+
+def _match_agents(agents: Agents, valid_mask: torch.Tensor, boxes_per_frame: list[Boxes],
+                  config: EHopeConfig) -> AgentTargets:
     b, n = agents.mask.shape
     k = config.head.num_classes
     device = agents.positions.device
@@ -113,7 +148,7 @@ def agent_targets(agents: Agents, boxes_per_frame: list[Boxes], config: EHopeCon
     nx, _ = config.head_grid
     pos = agents.positions.detach().cpu().numpy()
     cells = agents.cells.cpu().numpy()
-    valid = agents.mask.cpu().numpy()
+    valid = valid_mask.cpu().numpy()
     for i, boxes in enumerate(boxes_per_frame):
         if boxes is None or len(boxes) == 0:
             continue

@@ -280,6 +280,13 @@ class MemoryConfig:
     gate_wr: float = 10.0  # Eq. 4 initial w_r
     gate_b: float = -11.0  # Eq. 4 initial b
     dropout: float = 0.0
+    # Recall (ehope.model.recall): up to ``recall`` extra agents per frame for objects the memory
+    # reported before and the head does not see now (hidden). 0: off, the memory only refines.
+    recall: int = 0
+    recall_radius: float = 2.0  # metres; a kept object this close to a fresh agent is that agent
+    recall_min_score: float = 0.2  # reported score an agent needs to be kept
+    recall_decay: float = 0.9  # prior score factor per second of a step
+    recall_max_age: float = 8.0  # seconds unseen after which a kept object is forgotten
 
     def __post_init__(self) -> None:
         if self.dim is not None and self.dim % self.heads:
@@ -292,6 +299,12 @@ class MemoryConfig:
             raise ConfigError(f"MemoryConfig: ltm_momentum must be in [0, 1), got {self.ltm_momentum}")
         if not 0.0 <= self.ltm_decay < 1.0:
             raise ConfigError(f"MemoryConfig: ltm_decay must be in [0, 1), got {self.ltm_decay}")
+        if self.recall < 0:
+            raise ConfigError(f"MemoryConfig: recall must be >= 0, got {self.recall}")
+        if not 0.0 <= self.recall_min_score < 1.0:
+            raise ConfigError(f"MemoryConfig: recall_min_score must be in [0, 1), got {self.recall_min_score}")
+        if not 0.0 < self.recall_decay <= 1.0:
+            raise ConfigError(f"MemoryConfig: recall_decay must be in (0, 1], got {self.recall_decay}")
 
     def validate(self, where: str) -> None:
         try:
@@ -302,8 +315,10 @@ class MemoryConfig:
                            ("tokens_per_frame", MAX_COUNT), ("ltm_key_dim", MAX_WIDTH), ("ltm_hidden", MAX_WIDTH)):
             if getattr(self, name) is not None:
                 _positive(getattr(self, name), f"{where}.{name}", high)
-        for name in ("pos_scale", "time_scale"):
+        for name in ("pos_scale", "time_scale", "recall_radius", "recall_max_age"):
             _positive(getattr(self, name), f"{where}.{name}")
+        if self.recall > MAX_COUNT:
+            raise ConfigError(f"{where}.recall: must be <= {MAX_COUNT}, got {self.recall}")
 
 
 @dataclass

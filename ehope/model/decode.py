@@ -61,6 +61,22 @@ def decode_codes(code: torch.Tensor, cells: torch.Tensor, config: EHopeConfig) -
     return torch.cat([x[..., None], y[..., None], code[..., 2:3], size, yaw[..., None], code[..., 8:10]], dim=-1)
 
 
+def encode_codes(box: torch.Tensor, config: EHopeConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 9) ego boxes → (N,) flat head cells and (N, 10) codes: ``decode_codes`` inverted
+    (``targets.encode_boxes`` in torch). Centres off the grid take its nearest border cell."""
+    nx, ny = config.head_grid
+    sx, sy = config.head_cell
+    x0, y0 = config.pillars.point_range[0], config.pillars.point_range[1]
+    fx = (box[:, 0] - x0) / sx
+    fy = (box[:, 1] - y0) / sy
+    ix = torch.floor(fx).clamp(0, nx - 1)
+    iy = torch.floor(fy).clamp(0, ny - 1)
+    size = box[:, 3:6].clamp(min=1e-3).log()
+    code = torch.cat([(fx - ix)[:, None], (fy - iy)[:, None], box[:, 2:3], size,
+                      torch.sin(box[:, 6:7]), torch.cos(box[:, 6:7]), box[:, 7:9]], dim=1)
+    return (iy * nx + ix).long(), code
+
+
 def bound_boxes(box: torch.Tensor, label: torch.Tensor, config: EHopeConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """(K, 9) decoded boxes and (K,) labels → (sizes clamped into their class bounds, (K,) keep mask).
 

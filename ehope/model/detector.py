@@ -56,7 +56,7 @@ from ehope.model.config import (
     load_config,
     stored_config_dict,
 )
-from ehope.model.decode import boxes_from_tensors
+from ehope.model.decode import boxes_from_tensors, decode_codes, encode_codes
 from ehope.model.head import CenterHead, HeadOutput
 from ehope.model.interaction import make_interaction
 from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
@@ -78,6 +78,7 @@ class Detections:
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage for this frame
     route_weights: np.ndarray | None = None  # (3,) Eq. 1 weights (one-hot for static/random/explicit)
     sensor_noise: float = math.nan  # Eq. 4's noise_t of this frame (computed by the memory; NaN without one)
+    recalled: np.ndarray | None = None  # (N,) bool: boxes the memory recalled (hidden objects); None without recall
 
 
 @dataclass
@@ -314,6 +315,8 @@ class EnhancedHOPE(nn.Module):
         return ForwardOutput(head, agents, refined, None, pillars, timings)
 
     def _finish(self, fwd: ForwardOutput) -> ForwardOutput:
+        if fwd.out is not None:  # the memory's recall ran the box head frame by frame
+            return fwd
         t = time.perf_counter()
         fwd.out = self.box_head(fwd.refined, fwd.agents)
         fwd.timings["box_head"] = time.perf_counter() - t
@@ -339,13 +342,15 @@ class EnhancedHOPE(nn.Module):
         cfg = self.config
         boxes = [visible_boxes(b, cfg.loss.min_points) for b in batch.boxes]
         targets = build_targets(boxes, cfg, self.device)
+        # Recalled slots learn every annotated box, hidden ones included (ehope.model.recall).
+        recall_boxes = list(batch.boxes) if fwd.agents.recalled is not None else None
         weights = torch.tensor(cfg.loss.code_weights, device=self.device)
         losses = {
             "heatmap": focal_heatmap_loss(fwd.head.heatmap, targets.heatmap),
             "regression": masked_l1_loss(gather_cells(fwd.head.regression, targets.index), targets.code,
                                          targets.mask, weights),
         }
-        losses.update(agent_losses(fwd.out, fwd.agents, agent_targets(fwd.agents, boxes, cfg), cfg))
+        losses.update(agent_losses(fwd.out, fwd.agents, agent_targets(fwd.agents, boxes, cfg, recall_boxes), cfg))
         l = cfg.loss
         losses["loss"] = (l.heatmap * losses["heatmap"] + l.regression * losses["regression"]
                           + l.agent_class * losses["agent_class"] + l.agent_box * losses["agent_box"])
@@ -363,6 +368,9 @@ class EnhancedHOPE(nn.Module):
         order, which the memory's per-frame token cap relies on.
         """
 
+        if self.memory.recall is not None:
+            self._apply_memory_with_recall(frames, fwd, reset_every)
+            return
         refined = fwd.refined.clone()
         fwd.noise = []
         for i, frame in enumerate(frames):
@@ -377,6 +385,70 @@ class EnhancedHOPE(nn.Module):
                 timestamp=frame.timestamp * 1e-6, noise=fwd.noise[-1])
             refined[i, mask] = readout.tokens.to(refined.dtype)
         fwd.refined = refined
+
+    def _grid_bounds(self) -> tuple[float, float, float, float]:
+        nx, ny = self.config.head_grid
+        sx, sy = self.config.head_cell
+        x0, y0 = self.config.pillars.point_range[0], self.config.pillars.point_range[1]
+        return x0, y0, x0 + nx * sx, y0 + ny * sy
+
+    def _recalled_slots(self, agents: Agents, recalled, slots: int) -> Agents:
+        """Frame agents (a batch of one, L slots) + ``slots`` recall slots filled from
+        ``recalled`` (``RecalledAgents`` or None); unfilled slots are masked out."""
+        dev, c = agents.features.device, agents.features.shape[-1]
+        k = agents.scores.shape[-1]
+        n = 0 if recalled is None else len(recalled)
+        features = torch.zeros(slots, c, device=dev, dtype=agents.features.dtype)
+        boxes = torch.zeros(slots, 9, device=dev)
+        scores = torch.zeros(slots, k, device=dev)
+        if n:
+            features = torch.cat([recalled.tokens.to(features.dtype), features[n:]])
+            boxes = torch.cat([recalled.boxes.float(), boxes[n:]])
+            scores = torch.cat([recalled.scores.float(), scores[n:]])
+        cells, code = encode_codes(boxes, self.config)
+        mask = torch.arange(slots, device=dev) < n
+        extra = Agents(features[None], boxes[None, :, :2], scores[None], mask[None], cells[None], code[None],
+                       decode_codes(code[None], cells[None], self.config), mask[None])
+        return dataclasses.replace(agents, recalled=torch.zeros_like(agents.mask)).followed_by(extra)
+
+    def _apply_memory_with_recall(self, frames: list[Frame], fwd: ForwardOutput, reset_every: int | None) -> None:
+        """``_apply_memory`` with recall (``MemoryConfig.recall`` slots per frame, ehope.model.recall).
+
+        Each frame gains the memory's recalled agents before the memory read; the box head
+        then runs frame by frame, since what a frame reports is what the next one recalls.
+        """
+        slots = self.config.memory.recall
+        bank = self.memory.recall
+        num_fresh = fwd.agents.mask.shape[1]
+        frame_agents, frame_refined, frame_out = [], [], []
+        fwd.noise = []
+        for i, frame in enumerate(frames):
+            if frame.scene_token != self._memory_scene or (reset_every and i % reset_every == 0):
+                self.memory.reset()
+                self._memory_scene = frame.scene_token
+            pose = torch.as_tensor(frame.ego_to_global, dtype=torch.float32, device=self.device)
+            timestamp = frame.timestamp * 1e-6
+            fresh = fwd.agents.frame(i)
+            recalled = bank.propose(fresh.positions[0][fresh.mask[0]], pose, timestamp, self._grid_bounds())
+            agents = self._recalled_slots(fresh, recalled, slots)
+            # A recalled slot enters the memory read with its kept token (it had no interaction).
+            tokens = torch.cat([fwd.refined[i], agents.features[0, num_fresh:].to(fwd.refined.dtype)])
+            rows = torch.nonzero(agents.mask[0]).flatten()
+            fwd.noise.append(float(sensor_noise(frame.points)) if len(frame.points) else -10.0)
+            readout = self.memory(tokens=tokens[rows], positions=agents.positions[0][rows],
+                                  ego_to_global=pose, timestamp=timestamp, noise=fwd.noise[-1])
+            refined = tokens.index_put((rows,), readout.tokens.to(tokens.dtype))[None]
+            out = self.box_head(refined, agents)
+            age = torch.zeros(num_fresh + slots, device=self.device)
+            if recalled is not None:
+                age[num_fresh:num_fresh + len(recalled)] = recalled.age.float()
+            bank.store(refined[0, rows], out.boxes[0, rows], out.logits[0, rows], age[rows], pose, timestamp)
+            frame_agents.append(agents)
+            frame_refined.append(refined)
+            frame_out.append(out)
+        fwd.agents = Agents.stack(frame_agents)
+        fwd.refined = torch.cat(frame_refined)
+        fwd.out = AgentOutput(*(torch.cat([getattr(o, n) for o in frame_out]) for n in ("code", "logits", "boxes")))
 
     def reset(self) -> None:
         """Start a new episode: clear the memory's buffers and test-time weights (a no-op without memory).
@@ -414,17 +486,18 @@ class EnhancedHOPE(nn.Module):
             mask = fwd.agents.mask[i] if bool(occupied[i]) else torch.zeros_like(fwd.agents.mask[i])
             boxes, idx = boxes_from_tensors(fwd.out.boxes[i], score[i], label[i], self.config, mask,
                                             bounded=self.config.decode.physical_bounds)
-            results.append((boxes, fwd.refined[i, idx].detach().cpu()))
+            recalled = None if fwd.agents.recalled is None else fwd.agents.recalled[i, idx].cpu().numpy()
+            results.append((boxes, fwd.refined[i, idx].detach().cpu(), recalled))
         t_decode = (time.perf_counter() - t) / len(frames)
         b = len(frames)
         # Stages ran batched: each frame is charged an equal share (call with one frame for latency).
         shared = {k: v / b for k, v in fwd.timings.items()}
         shared["route"] = t_route / b
         dets = []
-        for i, (boxes, feats) in enumerate(results):
+        for i, (boxes, feats, recalled) in enumerate(results):
             timings = dict(shared, decode=t_decode)
             timings["total"] = sum(timings.values())
             dets.append(Detections(boxes, int(routing.index[i]), float(routing.d_hat[i]), feats, timings,
                                    routing.weights[i].detach().cpu().numpy(),
-                                   fwd.noise[i] if fwd.noise is not None else math.nan))
+                                   fwd.noise[i] if fwd.noise is not None else math.nan, recalled))
         return dets

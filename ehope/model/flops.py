@@ -745,11 +745,29 @@ def count_flops(config: EHopeConfig, route: int, num_points: int, num_pillars: i
     report.stages["head"] = head_flops(config)
     report.stages["agents"] = agent_flops(config, num_agents)
     report.stages["interaction"] = interaction_flops(interaction, num_agents, route, threads)
+    # Recall (ehope.model.recall) adds up to ``memory.recall`` slots after the interaction.
+    recall = 0 if memory is None else int(getattr(memory, "recall", 0))
+    slots = num_agents + recall
     if memory is not None:
-        report.stages["memory"] = memory_flops(memory, num_agents, buffer_tokens)
-    report.stages["box_head"] = box_head_flops(config, num_agents)
-    report.stages["decode"] = decode_flops(config, num_agents)
+        if recall:
+            report.stages["memory.recall"] = recall_flops(memory, num_agents)
+        report.stages["memory"] = memory_flops(memory, slots, buffer_tokens)
+    report.stages["box_head"] = box_head_flops(config, slots)
+    report.stages["decode"] = decode_flops(config, slots)
     return report
+
+
+def recall_flops(memory_config, num_agents: int) -> StageFlops:
+    """Proposing ``recall`` slots from a full bank (``tokens_per_frame`` kept objects): moving
+    and re-expressing the kept centres, their distances to the fresh agents, the age encoding
+    of the recalled ones and its linear map to the token width."""
+    c = memory_config
+    kept, slots = c.tokens_per_frame, c.recall
+    move = kept * (2 * 2 + 2 * 2 * 2)  # p + v dt, then R^T (p − t)
+    distances = kept * num_agents * 3 * 2
+    age = slots * 4 * 2 * 2  # 4 bands, sin and cos
+    embed = 2 * slots * (2 * 4) * c.dim
+    return StageFlops(dense=embed, other=move + distances + age)
 
 
 def model_flops(model, frame, route: int | None = None) -> FlopReport:

@@ -39,6 +39,7 @@ from torch import Tensor, nn
 
 from ehope.errors import ConfigError
 from ehope.model.config import MemoryConfig  # noqa: F401  (its options live in the model config: EHopeConfig.memory)
+from ehope.model.recall import RecallBank
 
 
 
@@ -511,11 +512,15 @@ class EpisodicMemory(nn.Module):
         self.ltm_out = nn.Linear(config.ltm_key_dim, config.dim)
         nn.init.zeros_(self.ltm_out.weight)  # identity at start, as for the STM
         nn.init.zeros_(self.ltm_out.bias)
+        # Recall of hidden objects (ehope.model.recall); the detector asks it for extra agents.
+        self.recall = RecallBank(config) if config.recall > 0 else None
 
     def reset(self) -> None:
         """Call at the start of every episode (scene)."""
         self.stm.reset()
         self.ltm.reset()
+        if self.recall is not None:
+            self.recall.reset()
 
     def forward(self, tokens: Tensor, positions: Tensor, ego_to_global: Tensor, timestamp: float,
                 noise: float) -> MemoryReadout:

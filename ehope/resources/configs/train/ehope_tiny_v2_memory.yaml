@@ -1,5 +1,7 @@
-# Stage 2 of the v2 weights (docs/weights.md): from stage 1's weights, clips of 4 frames 0.5 s
-# apart train the Titans memory (paper §3.4) with the box head's losses taken on its output;
+# Stage 2 of the v2 weights (docs/weights.md): from stage 1's weights, clips of 6 frames 1 s
+# apart (5 s of history, the length of an occlusion event) train the Titans memory (paper §3.4)
+# with the box head's losses taken on its output, and its recall (16 slots per frame that report
+# objects the head no longer sees; they learn the hidden boxes too, docs/memory.md "Recall");
 # hard routing; the v2 augmentations drawn once per clip (no ground-truth pasting in clips:
 # a pasted object would ride along with the ego).
 #   ehope train --recipe ehope_tiny_v2_memory --dataroot data/train
@@ -10,6 +12,7 @@ simulate:
 model:
   config: ehope_tiny_v2
   init: runs/ehope_tiny_v2_detector/final.safetensors
+  recall: 16
 data:
   split: synth_train
   sweeps: 3
@@ -18,9 +21,9 @@ augment:
 train:
   out: runs/ehope_tiny_v2_memory
   steps: 3000
-  batch_size: 4
-  clip_length: 4
-  clip_stride: 5
+  batch_size: 6
+  clip_length: 6
+  clip_stride: 10
   lr: 1.0e-3
   schedule: cosine
   warmup_frac: 0.03
