@@ -50,3 +50,14 @@ def test_a_folder_frame_drops_the_records_a_sweep_holds_at_the_sensor(tmp_path):
     pts.tofile(path)
     got = read_frame_file(path)
     np.testing.assert_allclose(got, [[10.0, 0.0, -1.8, 20.0, 0.0]])
+
+
+def test_newest_sweep_keeps_the_smallest_lag_and_leaves_single_sweeps_alone():
+    from ehope.data.points import newest_sweep
+
+    stack = np.array([[0, 0, 0, 1, 0.2], [1, 0, 0, 1, 0.0], [2, 0, 0, 1, 0.1], [3, 0, 0, 1, 0.0005],
+                      [4, 0, 0, 1, np.nan]], np.float32)
+    np.testing.assert_array_equal(newest_sweep(stack)[:, 0], [1, 3])
+    one = stack[[1, 3]]
+    assert newest_sweep(one) is one and newest_sweep(stack[:, :4]).shape == (5, 4)
+    assert newest_sweep(np.zeros((0, 5))).shape == (0, 5)

@@ -174,7 +174,9 @@ def test_reproduce_quick_two_rows(tmp_path):
             figures = [run[key][f] for f in ("map", "nds", "gflops", "latency_ms")]
             assert all(f["low"] - 1e-9 <= f["value"] <= f["high"] + 1e-9 for f in figures), figures
         assert run["longtail"]["lt_map"]["low"] - 1e-9 <= run["longtail"]["lt_map"]["value"]
-        assert set(run["longtail"]["occ_track"]) == {row["config"]["tracker"]}
+        # Its own tracker, and the HOPE and greedy trackers on the same detections.
+        assert set(run["longtail"]["occ_track"]) == {row["config"]["tracker"], *row["config"]["also_tracked"]}
+        assert set(run["longtail"]["occ_track"]) >= {"hope", "greedy"}
     # The tables print "value (low–high)"; no claim pairs these two rows, and claims.md says which were not checked.
     v = data["rows"]["adaptive"]["seeds"][0]["val"]["map"]
     assert f"| {100 * v['value']:.1f} ({100 * v['low']:.1f}–{100 * v['high']:.1f}) |" in t1
@@ -320,6 +322,11 @@ def test_reproduce_claims_verdicts_follow_the_paired_interval(tmp_path):
     assert by["memory_vs_transformer"].seeds[0].a == pytest.approx(by["memory_vs_transformer"].seeds[0].b)
     assert by["memory_vs_transformer"].verdict == "not resolved"
     assert {c.key for c, _ in missing} >= {"ghn_vs_none", "memory_vs_sparsedrive"}
+    # The detector's memory alone: both rows under the greedy tracker, whatever their own trackers are.
+    rows = {"no_memory": [_synthetic_row(tmp_path / "nm", "no_memory", 0, 0.5, success=0.1)],
+            "recall": [_synthetic_row(tmp_path / "rc", "recall", 0, 0.5, success=0.9)]}
+    recall = {c.claim.key: c for c in check_claims(rows)[0]}["recall_occ_track"]
+    assert recall.verdict == "met" and "both greedy tracker" in recall.seeds[0].note
     # The highway cuts need per-frame records, which these rows lack: not resolved, with the reason.
     assert by["highway_gflops_val"].verdict == "not resolved" and "no per-frame records" in by["highway_gflops_val"].seeds[0].note
     # Per seed: static above transfusion with seed 0, below with seed 1.

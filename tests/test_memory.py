@@ -259,6 +259,23 @@ def test_isolated_share_rises_with_spurious_returns():
     assert isolated_share(np.zeros((1, 5))) == 0.0
 
 
+def test_isolated_share_reads_the_newest_sweep_of_a_stack():
+    rng = np.random.default_rng(1)
+    az = np.deg2rad(np.arange(0, 360, 0.2))
+    ground = np.concatenate([np.stack([r * np.cos(az), r * np.sin(az), np.full_like(az, -1.8)], 1) for r in (10, 20)])
+    echoes = rng.uniform(-20, 20, size=(300, 3)) * [1, 1, 0.2]
+    newest = np.concatenate([ground, echoes])
+    newest = np.c_[newest, np.zeros((len(newest), 1)), np.zeros((len(newest), 1))]  # x y z intensity lag
+    # Older sweeps of the same echoes' surroundings, 0.1 and 0.2 s back: they must not count.
+    older = [np.c_[echoes + rng.normal(0, 0.05, echoes.shape), np.zeros((len(echoes), 1)), np.full((len(echoes), 1), lag)]
+             for lag in (0.1, 0.2)]
+    stacked = np.concatenate([newest, *older])
+    assert isolated_share(stacked) == isolated_share(newest) > 0.01
+    flattened = stacked.copy()
+    flattened[:, 4] = 0.0  # read as one sweep, the older copies become neighbours of the echoes
+    assert isolated_share(flattened) < isolated_share(newest) / 2
+
+
 def test_closed_form_gradient_equals_autograd():
     torch.manual_seed(3)
     m = NeuralMemory(12, 12, 20, project=False)

@@ -16,6 +16,7 @@ centerpoint        none (CenterPoint)      static deep  no                  gree
 transfusion        transformer (TransF.)   static deep  no                  greedy
 static             GHN                     static deep  yes                 hope
 adaptive  (a)      GHN                     LID (Eq. 1)  yes                 hope
+recall             GHN                     LID (Eq. 1)  yes, with recall    greedy (+ hope)
 no_lid    (b)      = ``static``: the same model without LID routing (not retrained)
 euclidean (c)      Euclidean features      LID          yes                 hope
 pairwise  (d)      pairwise edges          LID          yes                 hope
@@ -24,7 +25,12 @@ random    (f)      GHN                     random       yes                 hope
 =================  ======================  ===========  ==================  =========
 
 Row (e) removes the Titans memory from both the detector and the tracker and uses the
-long-max-age Kalman tracker so the comparison is about memory, not track lifetime.
+long-max-age Kalman tracker so the comparison is about memory, not track lifetime. Every
+Enhanced HOPE row is also tracked by the HOPE and the memoryless greedy trackers: under the
+greedy tracker, which keeps nothing, Occ-Track measures the detector's memory alone. The
+``recall`` row is (a) with the memory's recall (``ehope.model.recall``: 16 slots per frame that
+report objects the head no longer sees), the paper's reading of "the memory keeps objects";
+it trains through the schedule's clips and is scored under the greedy tracker.
 The ``pointpillars`` row is the base config's pillars and the deep route of its backbone
 under PointPillars' anchor head (``ehope.model.pointpillars``, docs/baselines.md); Table 1
 quotes the paper's figures for it beside ours. The ``sparsedrive`` row is the same trunk under
@@ -117,6 +123,7 @@ class Row:
     paper_longtail: str | None = None  # its Table 2 figures (CARLA-LongTail), quoted beside ours
     also_tracked: tuple[str, ...] = ()  # trackers also run on its long-tail detections (Occ-Track beside its own)
     temporal: bool = False  # its detector trains through time: clips of >= 2 frames
+    recall: int = 0  # MemoryConfig.recall of its memory: slots that report hidden objects (ehope.model.recall)
 
 
 ROWS: tuple[Row, ...] = (
@@ -125,20 +132,26 @@ ROWS: tuple[Row, ...] = (
     Row("sparsedrive", "SparseDrive-style", "none", "static_deep", False, "bank", detector="sparsedrive",
         paper="63.5 mAP, 38.4 GFLOPs", paper_longtail="67.1 mAP, 49.5 LT-mAP, 36.2 % Occ-Track",
         also_tracked=("hope", "greedy"), temporal=True),
-    Row("centerpoint", "No interaction (CenterPoint-style)", "none", "static_deep", False, "greedy"),
-    Row("transfusion", "Transformer interaction (TransFusion-style)", "transformer", "static_deep", False, "greedy"),
-    Row("static", "Ours (static, ℓ=6)", "ghn", "static_deep", True, "hope"),
-    Row("adaptive", "Ours† (adaptive) = (a) full model", "ghn", "lid", True, "hope"),
+    # Every Enhanced HOPE row is also tracked by the HOPE and the memoryless greedy tracker, so
+    # that Occ-Track can be compared under one tracker: the detector's memory alone (greedy).
+    Row("centerpoint", "No interaction (CenterPoint-style)", "none", "static_deep", False, "greedy",
+        also_tracked=("hope",)),
+    Row("transfusion", "Transformer interaction (TransFusion-style)", "transformer", "static_deep", False, "greedy",
+        also_tracked=("hope",)),
+    Row("static", "Ours (static, ℓ=6)", "ghn", "static_deep", True, "hope", also_tracked=("greedy",)),
+    Row("adaptive", "Ours† (adaptive) = (a) full model", "ghn", "lid", True, "hope", also_tracked=("greedy",)),
+    Row("recall", "(a) + recall: the memory reports hidden objects", "ghn", "lid", True, "greedy",
+        also_tracked=("hope",), temporal=True, recall=16),
     Row("no_lid", "(b) w/o LID routing", "ghn", "static_deep", True, "hope", same_as="static"),
-    Row("euclidean", "(c) w/o Grassmann", "euclidean", "lid", True, "hope"),
-    Row("pairwise", "(d) w/o hyperedges", "pairwise", "lid", True, "hope"),
-    Row("no_memory", "(e) w/o Titans memory", "ghn", "lid", False, "kalman"),
-    Row("random", "(f) Random routing", "ghn", "random", True, "hope"),
+    Row("euclidean", "(c) w/o Grassmann", "euclidean", "lid", True, "hope", also_tracked=("greedy",)),
+    Row("pairwise", "(d) w/o hyperedges", "pairwise", "lid", True, "hope", also_tracked=("greedy",)),
+    Row("no_memory", "(e) w/o Titans memory", "ghn", "lid", False, "kalman", also_tracked=("hope", "greedy")),
+    Row("random", "(f) Random routing", "ghn", "random", True, "hope", also_tracked=("greedy",)),
 )
 ROW_BY_NAME = {r.name: r for r in ROWS}
 TABLE1 = ("pointpillars", "centerpoint", "transfusion", "sparsedrive", "static", "adaptive")
 TABLE2 = ("centerpoint", "transfusion", "sparsedrive", "static", "adaptive")
-TABLE3 = ("adaptive", "no_lid", "euclidean", "pairwise", "no_memory", "random")
+TABLE3 = ("adaptive", "recall", "no_lid", "euclidean", "pairwise", "no_memory", "random")
 
 
 @dataclass
@@ -191,7 +204,7 @@ def row_config(base_config: str | Path, row: Row, quick: bool = False):
             cfg, name=f"{cfg.name}-{row.name}",
             interaction=dataclasses.replace(cfg.interaction, kind=row.interaction),
             routing=dataclasses.replace(cfg.routing, mode=row.routing),
-            memory=(cfg.memory or MemoryConfig()) if row.memory else None,
+            memory=dataclasses.replace(cfg.memory or MemoryConfig(), recall=row.recall) if row.memory else None,
         )
     if quick:
         shrink_config(cfg)
@@ -541,6 +554,7 @@ class Claim:
     split: str  # "val" (synth_val) or "longtail"
     figure: str
     threshold: float = 0.0
+    tracker: str | None = None  # occ_track under this tracker for both rows (None: each row's own)
 
     @property
     def cut(self) -> bool:
@@ -583,6 +597,17 @@ CLAIMS: tuple[Claim, ...] = (
           "Table 3: (f) below the full model (a)", "random", "adaptive", "val", "map"),
     Claim("memory_occ_track", "The memory keeps objects: Occ-Track with memory above without (hope vs kalman tracker)",
           "Table 3: (e) w/o Titans memory loses Occ-Track", "no_memory", "adaptive", "longtail", "occ_track"),
+    Claim("memory_detector_occ_track", "The detector's memory alone keeps objects: Occ-Track of the full model "
+          "above (e), both under the memoryless greedy tracker",
+          "Table 3: (e) w/o Titans memory loses Occ-Track", "no_memory", "adaptive", "longtail", "occ_track",
+          tracker="greedy"),
+    Claim("recall_occ_track", "The memory keeps reporting hidden objects: Occ-Track of (a) + recall above (e), "
+          "both under the memoryless greedy tracker",
+          "Table 3: (e) w/o Titans memory loses Occ-Track", "no_memory", "recall", "longtail", "occ_track",
+          tracker="greedy"),
+    Claim("recall_map_cost", "Reporting hidden objects costs no mAP (recall vs the full model; hidden boxes are "
+          "not in the devkit's ground truth)", "not claimed by the paper", "adaptive", "recall", "val", "map",
+          -NON_INFERIORITY_MARGIN),
     Claim("memory_vs_transformer", "Occ-Track of the full model above the memoryless Transformer row",
           "61.3 % vs 38.7 % (Table 2: Ours vs TransFusion)", "transfusion", "adaptive", "longtail", "occ_track"),
     Claim("memory_vs_sparsedrive", "The episodic memory keeps objects better than SparseDrive's instance bank",
@@ -706,13 +731,15 @@ def _measure(claim: Claim, ma: dict, mb: dict, records: _Records, n: int, seed: 
         note = f"{claim.b} routes {_pct(shallow)} % of the highway frames shallow" if shallow is not None else ""
         return SeedCheck(mb.get("seed", 0), pa, pb, cut, claim_verdict(cut, claim.threshold), note)
     boot_a, boot_b = records.bootstrap(ma, claim.split), records.bootstrap(mb, claim.split)
-    stat_a, stat_b = ((OCC_PREFIX + row_a.tracker, OCC_PREFIX + row_b.tracker) if claim.figure == "occ_track"
+    tracker_a, tracker_b = (claim.tracker, claim.tracker) if claim.tracker else (row_a.tracker, row_b.tracker)
+    stat_a, stat_b = ((OCC_PREFIX + tracker_a, OCC_PREFIX + tracker_b) if claim.figure == "occ_track"
                       else (claim.figure, claim.figure))
     diff = paired_difference(boot_a, boot_b, stat_a, n, seed, level, stat_b=stat_b, names=(claim.a, claim.b))
     note = ""
     if claim.figure == "occ_track":
-        events = len(boot_b.occlusion.get(row_b.tracker, EventRecords([], [])).scene)
-        note = f"{events} occlusion events ({row_a.tracker} vs {row_b.tracker} tracker)"
+        events = len(boot_b.occlusion.get(tracker_b, EventRecords([], [])).scene)
+        note = (f"{events} occlusion events (both {tracker_a} tracker)" if claim.tracker else
+                f"{events} occlusion events ({tracker_a} vs {tracker_b} tracker)")
     return SeedCheck(mb.get("seed", 0), boot_a.point()[stat_a], boot_b.point()[stat_b], diff,
                      claim_verdict(diff, claim.threshold), note)
 
@@ -880,7 +907,7 @@ def make_tables(results: dict, command: str, quick: bool, machine: str,
         events = next((o["events"] for o in occ(lt, tracker) if o and o.get("events") is not None), None)
         t2.append(f"| {ROW_BY_NAME[name].label} | {_cell([f['map'] for f in lt])} | {_cell([f['lt_map'] for f in lt])} | "
                   f"{_cell(occ(lt, tracker))} | {events if events is not None else 'n/a'} | {tracker} |")
-    for name in TABLE2:
+    for name in dict.fromkeys(TABLE2 + TABLE3):
         if resolve(name) is None or not ROW_BY_NAME[name].also_tracked:
             continue
         lt = figs(name, "longtail")
@@ -950,7 +977,7 @@ def reproduce_record(results: dict, claims: tuple[list[ClaimCheck], list], *, co
             "label": row.label,
             "config": {"base": config, "detector": row.detector, "interaction": row.interaction,
                        "routing": row.routing, "memory": row.memory, "tracker": row.tracker,
-                       "also_tracked": list(row.also_tracked)},
+                       "also_tracked": list(row.also_tracked), "recall": row.recall},
             "seeds": seeds, "mean": mean}
     checked, missing = claims
     return {"format": RESULTS_FORMAT, "command": command, "quick": quick, "machine": machine,

@@ -86,3 +86,21 @@ def read_pcd_bin(path: str | os.PathLike) -> np.ndarray:
     records raises ``DataError`` naming the file.
     """
     return load_pcd_bin(path).points
+
+
+def newest_sweep(points: np.ndarray) -> np.ndarray:
+    """The rows of a stacked cloud's newest sweep: those whose time lag (column 4) is the
+    smallest finite one. A cloud without a lag column, or of one sweep, comes back as it is.
+
+    What is measured on a frame's geometry (the LID monitor's d̂, the memory's sensor noise)
+    must not depend on how many sweeps the loader stacked: a threshold calibrated with one
+    setting would be wrong under another.
+    """
+    if points.ndim != 2 or points.shape[1] < 5 or len(points) == 0:
+        return points
+    lag = points[:, 4]
+    finite = np.isfinite(lag)
+    if not finite.any():
+        return points
+    newest = lag <= lag[finite].min() + 1e-3
+    return points if newest.all() else points[newest]

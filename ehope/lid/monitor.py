@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 import torch
 
+from ehope.data.points import newest_sweep
 from ehope.errors import ConfigError
 from ehope.lid import features as F
 from ehope.lid.twonn import TwoNN, TwoNNResult
@@ -157,15 +158,8 @@ class LIDMonitor:
                     points = points[finite]
             if space == "pillar_rp" and points.shape[1] < 4:
                 points = np.concatenate([points[:, :3], np.zeros((len(points), 1))], axis=1)
-            if c.newest_sweep_only and space != "xyzt" and points.shape[1] >= 5 and len(points):
-                # d̂ must not depend on how many sweeps the loader stacked, or thresholds
-                # calibrated with one setting would be wrong under another.
-                lag = points[:, 4]
-                if np.isfinite(lag).any():
-                    first = lag.min()
-                    newest = lag <= (np.nanmin(lag) if np.isnan(first) else first) + 1e-3
-                    if not newest.all():
-                        points = points[newest]
+            if c.newest_sweep_only and space != "xyzt":
+                points = newest_sweep(points)  # d̂ must not depend on how many sweeps were stacked
             if c.max_range is not None:
                 points = points[np.hypot(points[:, 0], points[:, 1]) <= c.max_range]
         rng = np.random.default_rng(c.seed)

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ehope.data.points import newest_sweep
 from ehope.errors import ConfigError
 from ehope.model.config import MemoryConfig  # noqa: F401  (its options live in the model config: EHopeConfig.memory)
 from ehope.model.recall import RecallBank
@@ -446,14 +447,18 @@ class NoiseConfig:
     the same setting holds for a 16-beam and a 32-beam LiDAR. Spurious rain / fog / snow
     echoes float free of any surface and are isolated. ``midpoint`` and ``scale`` are
     calibrated on the embedded world's long-tail suite (docs/memory.md): clear scenes lie
-    below the midpoint (noise < 0, r_t → 1), rain / fog / snow above it (r_t → 0).
+    below the midpoint (noise < 0, r_t → 1), heavy rain / fog / snow above it (r_t → 0); light
+    rain sits among the busiest clear streets and stays mostly reliable.
     """
 
     spacing_factor: float = 6.0
     min_radius: float = 0.3  # metres
     max_points: int = 10000  # random subsample of query points, for speed (r_t equal to 20k's within 0.01)
-    midpoint: float = 0.0045
-    scale: float = 0.001
+    # World 3's long-tail suite, one sweep (benchmarks/results/noise_sweeps.json, docs/memory.md):
+    # clear frames p 0.0013-0.0121 (1st-99th percentile; busy streets highest), light rain
+    # 0.0097, heavy rain 0.020, fog 0.023-0.032, snow 0.034-0.036 (scene means).
+    midpoint: float = 0.012
+    scale: float = 0.0025
     seed: int = 0
 
 
@@ -462,7 +467,9 @@ def isolated_share(points: np.ndarray, config: NoiseConfig | None = None) -> flo
     from scipy.spatial import cKDTree
 
     config = config or NoiseConfig()
-    xyz = np.asarray(points)[:, :3].astype(np.float64)
+    # The newest sweep only: stacked older sweeps would fill the gaps around a spurious echo
+    # and shift p away from the single-sweep calibration (and triple the search's cost).
+    xyz = newest_sweep(np.asarray(points))[:, :3].astype(np.float64)
     finite = np.isfinite(xyz).all(axis=1)
     if not finite.all():
         xyz = xyz[finite]  # as the pillar encoder and the LID monitor do (cKDTree refuses NaN)
