@@ -194,3 +194,26 @@ def test_flops_count_the_recalled_slots(small_config):
     assert "memory.recall" in recall.stages and "memory.recall" not in plain.stages
     assert recall.stages["box_head"].total == pytest.approx(plain.stages["box_head"].total * (slots + 8) / slots)
     assert recall.total > plain.total
+
+
+def test_recall_can_be_turned_off_or_on_for_the_same_weights(small_config, tmp_path):
+    from ehope.engine.checkpoint import save_weights
+    from ehope.engine.inference import load_model
+
+    trained = recall_model(small_config)
+    torch.nn.init.normal_(trained.memory.recall.age_embed.weight)
+    path = save_weights(tmp_path / "recall", trained, trained.config)
+    off, config, _ = load_model(path, recall=0)
+    assert off.memory.recall is None and config.memory.recall == 0
+    assert torch.equal(off.memory.stm.to_q.weight, trained.memory.stm.to_q.weight)
+    same, _, _ = load_model(path)
+    assert torch.equal(same.memory.recall.age_embed.weight, trained.memory.recall.age_embed.weight)
+    # Weights that never had a recall: its own part starts fresh (zero: the kept token as it was).
+    plain = EnhancedHOPE(dataclasses.replace(small_config("none"), memory=MemoryConfig()))
+    on, config, _ = load_model(save_weights(tmp_path / "plain", plain, plain.config), recall=6)
+    assert config.memory.recall == 6 and on.memory.recall.age_embed.weight.abs().sum() == 0
+    no_memory = EnhancedHOPE(small_config("none"))
+    with pytest.raises(ConfigError, match="no episodic memory"):
+        load_model(save_weights(tmp_path / "none", no_memory, no_memory.config), recall=4)
+    with pytest.raises(ConfigError, match="--recall -1"):
+        load_model(path, recall=-1)

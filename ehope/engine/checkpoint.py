@@ -292,16 +292,22 @@ def check_compatible(model: nn.Module, tensors: dict[str, torch.Tensor], source:
 
 
 def load_weights(path: str | Path, model: nn.Module, strict: bool = True,
-                 ignore_prefixes: tuple[str, ...] = ()) -> CheckpointMeta | None:
+                 ignore_prefixes: tuple[str, ...] = (), fresh_prefixes: tuple[str, ...] = ()) -> CheckpointMeta | None:
     """Load ``NAME.safetensors`` into ``model`` (in place) and return its metadata.
 
     ``ignore_prefixes``: checkpoint tensors to leave out on purpose (e.g. ``router.`` when
-    weights trained with LID routing are evaluated with static routing).
+    weights trained with LID routing are evaluated with static routing). ``fresh_prefixes``:
+    model tensors the checkpoint may lack, which then keep their initialisation (e.g. the
+    memory's recall turned on for weights trained without it).
     """
     weights_path, _, _ = checkpoint_paths(path)
     tensors, meta = load_state_dict(weights_path)
     if ignore_prefixes:
         tensors = {k: v for k, v in tensors.items() if not k.startswith(tuple(ignore_prefixes))}
+    if fresh_prefixes:
+        own = model.state_dict()
+        tensors = {**{k: v for k, v in own.items() if k.startswith(tuple(fresh_prefixes)) and k not in tensors},
+                   **tensors}
     if strict:
         check_compatible(model, tensors, weights_path)
     try:

@@ -82,6 +82,8 @@ class EvalOptions:
     route: int | None = _option(None, "force one route for every frame (0 shallow, 1 medium, 2 deep)",
                                 choices=(0, 1, 2))
     routing: str | None = _option(None, "override the config's routing mode", choices=("lid", "static_deep", "random"))
+    recall: int | None = _option(None, "override the memory's recall slots (0: off; ehope.model.recall), same weights",
+                                 min=0)
     trackers: tuple[str, ...] = _option(TRACKER_NAMES, "comma-separated trackers for Occ-Track: hope, greedy, kalman, "
                                                           "or bank (the detector's own instance ids; sparsedrive only)")
     warmup: int = _option(3, "frames excluded from latency medians", min=0)
@@ -104,7 +106,7 @@ def _shard_worker(opts: EvalOptions, scenes: list[str]) -> InferenceRun:
     """One process of a parallel evaluation: its own model, data and trackers, whole scenes."""
 
     torch.set_num_threads(1)
-    model, _, meta = load_model(opts.checkpoint, opts.config, opts.device, opts.routing)
+    model, _, meta = load_model(opts.checkpoint, opts.config, opts.device, opts.routing, opts.recall)
     frames = NuScenesFrames(opts.dataroot, version=opts.version, split=opts.split,
                             sweeps=opts.sweeps or data_sweeps(meta), with_annotations=False)
     return run_inference(model, frames, opts.route, make_trackers(opts.trackers, opts.device), opts.warmup,
@@ -138,7 +140,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
     if opts.threads:
         torch.set_num_threads(opts.threads)
     if model is None:
-        model, model_config, meta = load_model(opts.checkpoint, opts.config, opts.device, opts.routing)
+        model, model_config, meta = load_model(opts.checkpoint, opts.config, opts.device, opts.routing, opts.recall)
     sweeps = opts.sweeps or data_sweeps(meta)
     frames = NuScenesFrames(opts.dataroot, version=opts.version, split=opts.split, sweeps=sweeps, with_annotations=True)
     if len(frames) == 0:
@@ -195,6 +197,7 @@ def evaluate(opts: EvalOptions, model=None, model_config=None, meta=None) -> dic
         "routing_mode": model_config.routing.mode if opts.route is None else f"forced route {opts.route}",
         "interaction": model_config.interaction.kind,
         "memory": getattr(model, "memory", None) is not None,
+        "recall": model_config.memory.recall if getattr(model_config, "memory", None) is not None else 0,
         "dataroot": str(opts.dataroot),
         "split": opts.split,
         "frames": len(run.records),

@@ -11,6 +11,7 @@ detector's own track ids passed through (``BankTracks``; SparseDrive's instance 
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ from ehope.engine.checkpoint import CheckpointMeta, checkpoint_paths, read_meta
 from ehope.errors import ConfigError
 from ehope.lid.router import ROUTE_NAMES
 from ehope.model.build import load_detector
+from ehope.model.config import EHopeConfig, config_from_dict, load_config, stored_config_dict
 from ehope.model.flops import count_flops
 from ehope.resources import SHIPPED_WEIGHTS
 from ehope.structures import Boxes
@@ -39,19 +41,41 @@ TRACKER_KINDS = (*TRACKER_NAMES, BANK)  # every name ``make_trackers`` accepts
 # Loading a model
 
 
-def load_model(path: str | Path | None, config=None, device: str = "cpu", routing: str | None = None):
+def load_model(path: str | Path | None, config=None, device: str = "cpu", routing: str | None = None,
+               recall: int | None = None):
     """``(model, config, meta)`` from ``NAME.safetensors`` (+ its JSON, or a YAML config).
 
     The model is ``ehope.model.build.load_detector(path, device, routing, config=config)``: the
     class the config's ``detector`` names (``EnhancedHOPE.from_pretrained`` for "ehope"), in
-    eval mode; ``path`` None is the shipped weights. ``meta`` is the checkpoint's JSON (None
-    when it has none), for what the commands report beside the metrics (step, sweeps).
+    eval mode; ``path`` None is the shipped weights. ``recall`` overrides the memory's
+    ``recall`` slots (0: off; ``ehope.model.recall``) for the same weights. ``meta`` is the
+    checkpoint's JSON (None when it has none), for what the commands report beside the
+    metrics (step, sweeps).
     """
 
-    model = load_detector(path, device, routing, config=config)
     json_path = checkpoint_paths(SHIPPED_WEIGHTS if path is None else path)[1]
     meta = read_meta(json_path) if json_path.is_file() else None
+    if recall is not None:
+        config = with_recall(config, meta, json_path, recall)
+    model = load_detector(path, device, routing, config=config)
     return model, model.config, meta
+
+
+def with_recall(config, meta: CheckpointMeta | None, json_path: Path, recall: int):
+    """The model config (``config``, else the checkpoint's) with ``memory.recall`` set; one-line errors."""
+    if config is None:
+        if meta is None:
+            raise ConfigError(f"--recall: checkpoint {json_path} has no config; pass --config")
+        config = config_from_dict(stored_config_dict(meta.config, meta.extra), str(json_path))
+    elif not isinstance(config, EHopeConfig):
+        config = load_config(config)
+    if config.detector != "ehope" or config.memory is None:
+        raise ConfigError(f"--recall {recall}: the model has no episodic memory to recall from")
+    try:
+        memory = dataclasses.replace(config.memory, recall=int(recall))
+    except ConfigError as err:
+        raise ConfigError(f"--recall {recall}: {err}") from None
+    return dataclasses.replace(config, memory=memory)
 
 
 def data_sweeps(meta: CheckpointMeta | None, default: int = 1) -> int:

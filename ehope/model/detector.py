@@ -188,7 +188,11 @@ class EnhancedHOPE(nn.Module):
             model_config.validate("--routing")
         model = cls(model_config)
         # Weights trained with LID routing hold the router's centres; a static/random model has none.
-        load_weights(weights, model, ignore_prefixes=("router.",) if model.router is None else ())
+        # The memory's recall may be turned off (its weights ignored) or on (fresh if never trained).
+        ignore = ("router.",) if model.router is None else ()
+        recall = model.memory is not None and model.memory.recall is not None
+        load_weights(weights, model, ignore_prefixes=ignore + (() if recall else ("memory.recall.",)),
+                     fresh_prefixes=("memory.recall.",) if recall else ())
         return model.to(device).eval()
 
     @property
