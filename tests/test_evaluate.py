@@ -248,6 +248,20 @@ def test_reproduce_seeds_option_refuses_repeats_and_non_seeds():
             seed_list(bad)
 
 
+def test_reproduce_trains_rows_with_the_trunk_sweeps_and_augmentation(tmp_path):
+    """--sweeps and --augment-preset reach every row's training data and its checkpoint (which the
+    evaluation reads its sweeps from); a bad value is refused before any world is made."""
+    out = tmp_path / "repro"
+    common = ["reproduce", "--quick", "--rows", "centerpoint", "--out", str(out), "--no-progress",
+              "--train-root", str(tmp_path / "train"), "--longtail-root", str(tmp_path / "longtail")]
+    assert main([*common, "--sweeps", "0"]) == 2 and not (tmp_path / "train").exists()
+    assert main([*common, "--sweeps", "2", "--augment-preset", "v2"]) == 0
+    meta = json.loads((out / "centerpoint" / "train" / "final.json").read_text())
+    assert meta["extra"]["data"]["sweeps"] == 2 and meta["extra"]["data"]["augment"]["rotation"] > 0
+    data = json.loads((out / "results" / "reproduce.json").read_text())
+    assert data["schedule"]["sweeps"] == 2 and data["schedule"]["augment"] == "v2"
+
+
 def test_reproduce_frame_figures_are_the_mean_and_median_of_the_repeated_frames():
     """GFLOPs (mean) and latency (median of warm frames) of a resample equal numpy's on the list in
     which every scene's frames appear as often as the scene is drawn."""

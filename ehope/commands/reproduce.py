@@ -79,7 +79,7 @@ from ehope.engine.checkpoint import has_training_state, read_meta
 from ehope.engine.evaluation import EvalOptions, evaluate
 from ehope.engine.inference import sample_families
 from ehope.engine.machine import cpu_description
-from ehope.engine.train_config import TrainConfig
+from ehope.engine.train_config import AUGMENT_PRESETS, TrainAugment, TrainConfig
 from ehope.engine.training import build_dataset, init_from, train
 from ehope.errors import ConfigError, DataError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable, read_json
@@ -165,6 +165,8 @@ class Schedule:
     clip_length: int = 4  # frames per training clip (the memory's and the bank's training signal; all rows alike)
     clip_stride: int = 5
     router_warmup: float = 0.3
+    sweeps: int = 1  # stacked LiDAR sweeps per frame (the v2 weights: 3; evaluation reads it from each checkpoint)
+    augment: str = "none"  # augmentation preset of every row's training (TrainAugment.preset; the v2 weights: v2)
     init: str | None = None  # shared starting weights (fine-tuning protocol); None: from scratch
     init_exclude: tuple[str, ...] = ("interaction.", "box_head.", "memory.")  # fresh in every row
     val_every: int = 1  # evaluate every K-th synth_val scene
@@ -298,10 +300,12 @@ def world_roots(args) -> tuple[Path, Path]:
 def check_run(args, sched: Schedule, rows: list[Row]) -> None:
     """Every option checked before any world is generated (which takes minutes at the default sizes)."""
 
-    for key in ("val_every", "longtail_every", "workers"):
+    for key in ("val_every", "longtail_every", "workers", "sweeps"):
         value = getattr(sched, key)
         if not isinstance(value, int) or value < 1:
             raise ConfigError(f"--{key.replace('_', '-')} must be at least 1, got {value!r}")
+    if sched.augment not in AUGMENT_PRESETS:
+        raise ConfigError(f"--augment-preset {sched.augment!r}: choose one of {', '.join(AUGMENT_PRESETS)}")
     if sched.init and not Path(sched.init).exists():
         raise ConfigError(f"--init {sched.init}: no such checkpoint")
     train_config(args, sched, Path(args.out) / "check")
@@ -332,13 +336,15 @@ def run_row(row: Row, args, sched: Schedule, train_root: Path, longtail_root: Pa
 
         init_info = init_from(model, sched.init, tuple(sched.init_exclude))
         init_info["fresh"] = sorted({k.split(".")[0] for k in init_info["fresh"]})
-    dataset = build_dataset(train_root, "v1.0-ehope", "synth_train", seed=seed)
+    dataset = build_dataset(train_root, "v1.0-ehope", "synth_train", sweeps=sched.sweeps,
+                            augment=TrainAugment(preset=sched.augment), seed=seed)
     cfg = train_config(args, sched, folder, seed)
     resume = None
     if has_training_state(folder / "train" / "last") and not (folder / "train" / "final.safetensors").exists():
         resume = folder / "train" / "last.safetensors"  # an interrupted reproduce run picks up here
     result = train(model, dataset, cfg, model_config=config, resume=resume,
-                   data_info={"dataroot": str(train_root), "split": "synth_train", "sweeps": 1},
+                   data_info={"dataroot": str(train_root), "split": "synth_train", "sweeps": sched.sweeps,
+                              "augment": TrainAugment(preset=sched.augment).record()},
                    extra={"row": row.name, "init": init_info})
     train_s = time.perf_counter() - t0
     model.eval()
@@ -1023,6 +1029,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=None, help=f"peak learning rate (default: {Schedule().lr})")
     p.add_argument("--clip-length", type=int, default=None, help=f"frames per training clip, the memory's training signal (default: {Schedule().clip_length})")
     p.add_argument("--router-warmup", type=float, default=None, help=f"share of steps with soft routing (default: {Schedule().router_warmup})")
+    p.add_argument("--sweeps", type=int, default=None, help="stacked LiDAR sweeps per training frame, as the trunk was "
+                   f"trained (the v2 weights: 3; default: {Schedule().sweeps})")
+    p.add_argument("--augment-preset", dest="augment", choices=tuple(AUGMENT_PRESETS), default=None,
+                   help=f"augmentation preset of every row's training (the v2 weights: v2; default: {Schedule().augment})")
     p.add_argument("--init", default=None, help="fine-tuning protocol: every row starts from these weights (pillars, backbone, heads; "
                    "the parts named by --init-exclude start fresh); default: every row from scratch")
     p.add_argument("--init-exclude", default=None, help=f"comma-separated prefixes kept fresh under --init (default: {','.join(Schedule().init_exclude)})")
@@ -1065,7 +1075,7 @@ def run(args: argparse.Namespace) -> int:
     seeds = tuple(args.seeds) if getattr(args, "seeds", None) else (args.seed,)
     sched = dataclasses.replace(QUICK) if args.quick else Schedule()
     for key in ("steps", "batch_size", "threads", "val_max_frames", "longtail_max_frames", "lr", "clip_length",
-                "router_warmup", "init", "val_every", "longtail_every", "workers"):
+                "router_warmup", "sweeps", "augment", "init", "val_every", "longtail_every", "workers"):
         if getattr(args, key, None) is not None:
             setattr(sched, key, getattr(args, key))
     if args.init_exclude is not None:
