@@ -33,7 +33,7 @@ from ehope.engine.onnx_runtime import OnnxDetector
 from ehope.errors import ConfigError
 from ehope.io import OutputExistsError
 from ehope.lid.router import ROUTE_NAMES
-from ehope.model.config import MemoryConfig
+from ehope.model.config import InteractionConfig, MemoryConfig
 from ehope.model.detector import EnhancedHOPE
 from ehope.structures import Frame
 
@@ -43,7 +43,11 @@ HEAD_TOL = 1e-4  # issue 21: max abs diff on the head maps
 @pytest.fixture(scope="module")
 def model(small_config):
     torch.manual_seed(0)
-    config = dataclasses.replace(small_config("ghn"), memory=MemoryConfig())
+    # A GHN of few rounds and narrow subspaces: each round and column is one more unrolled piece of
+    # the graph and of the export's time; the deep shipped routes are checked by `ehope bench onnx`,
+    # and tests/test_export_ghn.py checks the graph's GHN against the eager one on deeper routes.
+    ghn = InteractionConfig(kind="ghn", options={"n": 32, "routes": [[1, 4], [2, 8], [3, 8]]})
+    config = dataclasses.replace(small_config("ghn"), memory=MemoryConfig(), interaction=ghn)
     m = EnhancedHOPE(config).eval()
     # Make the head see something: an untrained heatmap bias is a flat map of ties.
     with torch.no_grad():
@@ -90,7 +94,9 @@ def test_manifest_lists_graphs_shapes_and_python_parts(model, graphs):
     manifest = json.loads((out / MANIFEST).read_text())
     assert manifest["routes"] == list(ROUTE_NAMES) and manifest["opset"] == 18
     assert manifest["fingerprint"] == fingerprint(model)
-    assert set(manifest["in_python"]) == {"lid_routing", "interaction", "memory", "decode", "tracker"}
+    assert set(manifest["in_python"]) == {"lid_routing", "memory", "decode", "tracker"}  # the GHN is in the graph
+    assert all(manifest["graphs"][r]["interaction_in_graph"] for r in ROUTE_NAMES)
+    assert "interaction" not in manifest["pipeline"]
     k, (w, h) = model.config.head.num_classes, model.config.head_grid
     route = manifest["graphs"]["deep"]
     assert route["inputs"] == [{"name": "points", "dtype": "float32", "shape": ["N", 5],
@@ -117,6 +123,11 @@ def test_head_maps_match_eager(model, graphs, frames, route):
         assert set(got.agents.cells[0][got.agents.mask[0]].tolist()) == \
             set(fwd.agents.cells[0][fwd.agents.mask[0]].tolist())
         assert got.num_points == fwd.pillars.num_points > 0
+        # The GHN inside the graph: the eager interaction of the graph's own agents.
+        with torch.no_grad():
+            want = model.interaction(got.agents.features, got.agents.positions, got.agents.mask, route)
+        assert (got.interacted - want).abs().max() <= HEAD_TOL
+        assert (want - got.agents.features).abs().max() > 1e-3  # the agents did interact
 
 
 def _same_boxes(a, b):

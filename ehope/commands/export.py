@@ -3,9 +3,10 @@
     ehope export --format onnx --out runs/onnx
     ehope export --format onnx --out runs/onnx --routes shallow,deep --force
 
-Writes ``route_<name>.onnx`` (points in, head maps and the top-L agents out), ``box_head.onnx``
-(refined agent tokens in, refined boxes out) and ``manifest.json``; the LID routing, the GHN,
-the memory, decoding and the tracker stay in Python (``ehope.engine.onnx_runtime``).
+Writes ``route_<name>.onnx`` (points in; head maps, the top-L agents and the agents after the
+route's GHN out), ``box_head.onnx`` (refined agent tokens in, refined boxes out) and
+``manifest.json``; the LID routing, the memory, decoding and the tracker stay in Python
+(``ehope.engine.onnx_runtime``).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import torch
 
 from ehope.commands import argtypes
 from ehope.commands.options import comma_list
-from ehope.engine.export import DEFAULT_OPSET, MANIFEST, export_onnx, route_indices
+from ehope.engine.export import DEFAULT_OPSET, MANIFEST, export_onnx, read_manifest, route_indices
 from ehope.engine.inference import load_model
 from ehope.errors import ConfigError
 from ehope.io import check_writable
@@ -58,10 +59,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"ehope export: checkpoint {args.checkpoint} is a {config.detector} model; only the "
                           "Enhanced HOPE detector ('ehope') has an ONNX export")
     t = time.perf_counter()
+    print(f"exporting {len(routes)} route graph(s) + box head (about a minute per route) ...", flush=True)
     paths = export_onnx(model, args.out, routes=routes, opset=args.opset, force=args.force)
     for path in paths:
         print(f"wrote {path} ({path.stat().st_size / 2 ** 20:.1f} MiB)" if path.name != MANIFEST else f"wrote {path}")
+    in_python = ", ".join(read_manifest(args.out)["in_python"])
     print(f"{config.name}: {len(routes)} route graph(s) + box head, opset {args.opset}, "
-          f"{time.perf_counter() - t:.0f} s; in Python: LID routing, interaction, memory, decoding, tracker "
+          f"{time.perf_counter() - t:.0f} s; in Python: {in_python} "
           "(ehope.engine.onnx_runtime.OnnxDetector runs them around the graphs)")
     return 0

@@ -4,20 +4,21 @@ Where the cut is, and why (paper Figure 2):
 
     points ─► [LID + router] ─► route r
       └─► graph route_<r>: PillarEncoder ─► BEVBackbone(r) ─► CenterHead ─► AgentEncoder (top-L peaks)
-            ─► [interaction (GHN) of r] ─► [EpisodicMemory] ─► graph box_head ─► [decode: threshold + circle NMS]
+            ─► GHN of r (Eq. 2-3) ─► [EpisodicMemory] ─► graph box_head ─► [decode: threshold + circle NMS]
 
 Brackets stay in Python (eager torch / numpy). Each route's graph takes one frame's raw points
-and returns the head maps and the top-L agents; everything in it has a fixed shape except
-the point count, the pillar count (the occupied grid cells) and the points in range. What is left out
-is left out because it is not a fixed computation of tensors:
+and returns the head maps, the top-L agents and the agents after the route's interaction;
+everything in it has a fixed shape except the point count, the pillar count (the occupied grid
+cells) and the points in range. The GHN, whose eager module is a Python loop over
+data-dependent hyperedge groups, enters the graph as ``export_ghn.GraphGHN``: the same
+function with sorts, scatters and matmuls over the L agent slots. What is left out is left
+out because it is not a fixed computation of tensors:
 
 * the LID monitor and router pick *which* graph runs (a KD-tree TwoNN on sub-sampled points);
-* the GHN rebuilds its hyperedges every round from the current subspaces (a grid hash plus
-  Grassmann tests against successive anchors, ``layers/hyperedges.py``), and runs one batched
-  product per hyperedge size present: the graph of the next round depends on the result of
-  the last, so the rounds are a Python loop over data-dependent groups;
 * the memory holds state across frames (STM ring buffer, test-time-trained LTM weights);
-* decoding keeps a data-dependent number of boxes (greedy circle NMS per class).
+* decoding keeps a data-dependent number of boxes (greedy circle NMS per class);
+* the pairwise and Euclidean ablations of the interaction (radius graph by KD-tree; no
+  graph form is written for them): their route graphs end at the agents.
 
 Graphs are exported with ``torch.export.export(strict=True)`` (strict: the pillar encoder
 sizes tensors by the count of points in range, which the non-strict tracer refuses to
@@ -39,6 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ehope.engine.export_ghn import graph_interaction, stable_argsort_onnx
 from ehope.errors import ConfigError
 from ehope.io import atomic_write_bytes, atomic_write_json, check_writable, read_json
 from ehope.lid.router import ROUTE_NAMES
@@ -64,6 +66,8 @@ ROUTE_OUTPUTS = {
     "agent_code": "head box code at each agent's peak (1, L, 10)",
     "agent_boxes": "head boxes decoded at the peaks (1, L, 9): x, y, z, w, l, h, yaw, vx, vy",
     "num_points": "points inside the range that were encoded (0: a blank frame, whose boxes are dropped)",
+    "interacted": "agent tokens after the route's interaction (GHN, Eq. 2-3) (1, L, dim), the memory's input; "
+                  "absent where the interaction runs in Python (the pairwise and Euclidean ablations)",
 }
 BOX_HEAD_INPUTS = {
     "refined": "agent tokens after interaction and memory (1, L, dim)",
@@ -79,8 +83,8 @@ BOX_HEAD_OUTPUTS = {
 }
 IN_PYTHON = {
     "lid_routing": "LID monitor + router (Eq. 1): choose which route graph runs (KD-tree TwoNN on sub-sampled points)",
-    "interaction": "GHN (Eq. 2-3) of the route on the agent tokens: hyperedges are rebuilt every round from the "
-                   "current subspaces (data-dependent groups), so the rounds run in eager torch",
+    "interaction": "only where the route graph has no 'interacted' output (the pairwise and Euclidean ablations): "
+                   "the route's interaction in eager torch on the graph's agent tokens",
     "memory": "EpisodicMemory (Eq. 4): state across frames (STM buffer, test-time-trained LTM), eager torch",
     "decode": "score threshold, per-class circle NMS and max_detections on the box head's output",
     "tracker": "HOPE tracker over the decoded boxes (not part of the detector)",
@@ -134,7 +138,8 @@ def _scatter_rows_onnx(base, index, src, reduce: str):
     return op.ScatterND(base, op.Unsqueeze(index, [-1]), src, reduction={"sum": "add", "amax": "max"}[reduce])
 
 
-CUSTOM_TRANSLATIONS = {torch.ops.ehope.scatter_rows.default: _scatter_rows_onnx}
+CUSTOM_TRANSLATIONS = {torch.ops.ehope.scatter_rows.default: _scatter_rows_onnx,
+                       torch.ops.ehope.stable_argsort.default: stable_argsort_onnx}
 
 
 def exportable(module: nn.Module) -> nn.Module:
@@ -164,14 +169,23 @@ class RouteGraph(nn.Module):
         self.pillars, self.backbone, self.head = (exportable(m) for m in (model.pillars, model.backbone, model.head))
         self.agent_encoder = exportable(model.agent_encoder)
         self.route = int(route)
+        # The GHN of the route as fixed-shape tensors (export_ghn.GraphGHN), or None: in Python.
+        self.interaction = graph_interaction(copy.deepcopy(model.interaction), self.route)
+
+    @property
+    def output_names(self) -> list[str]:
+        return [n for n in ROUTE_OUTPUTS if n != "interacted" or self.interaction is not None]
 
     def forward(self, points: torch.Tensor):
         bev, pillars = self.pillars([points])
         feat = self.backbone(bev, self.route)
         head = self.head(feat)
         a = self.agent_encoder(feat, head)
-        return (head.heatmap, head.regression, a.features, a.positions, a.scores, a.mask, a.cells, a.code, a.boxes,
-                pillars.counts.sum())
+        out = (head.heatmap, head.regression, a.features, a.positions, a.scores, a.mask, a.cells, a.code, a.boxes,
+               pillars.counts.sum())
+        if self.interaction is None:
+            return out
+        return out + (self.interaction(a.features, a.positions, a.mask),)
 
 
 class BoxHeadGraph(nn.Module):
@@ -213,10 +227,10 @@ def graph_file(name: str) -> str:
 
 
 def fingerprint(model: nn.Module) -> str:
-    """sha256 of the weights the graphs hold (pillars, backbone, head, agent encoder, box head),
-    so a runner can tell that its eager model (for the Python parts) is the exported one."""
+    """sha256 of the weights the graphs hold (pillars, backbone, head, agent encoder, interaction,
+    box head), so a runner can tell that its eager model (for the Python parts) is the exported one."""
     h = hashlib.sha256()
-    for part in ("pillars", "backbone", "head", "agent_encoder", "box_head"):
+    for part in ("pillars", "backbone", "head", "agent_encoder", "interaction", "box_head"):
         for name, t in sorted(getattr(model, part).state_dict().items()):
             h.update(f"{part}.{name}:{tuple(t.shape)}:{t.dtype}".encode())
             h.update(t.detach().cpu().contiguous().numpy().tobytes())
@@ -298,11 +312,12 @@ def export_onnx(model: nn.Module, out_dir, routes=None, opset: int = DEFAULT_OPS
     graphs, written = {}, []
     for r in indices:
         name = ROUTE_NAMES[r]
-        data = _to_onnx(RouteGraph(model, r), (points,), list(ROUTE_INPUTS), list(ROUTE_OUTPUTS), {"points": {0: n}},
-                        opset)
+        graph = RouteGraph(model, r)
+        data = _to_onnx(graph, (points,), list(ROUTE_INPUTS), graph.output_names, {"points": {0: n}}, opset)
         written.append(atomic_write_bytes(out_dir / graph_file(name), data))
         graphs[name] = {"file": graph_file(name), "route": r, "inputs": _signature(data, ROUTE_INPUTS, "inputs"),
-                        "outputs": _signature(data, ROUTE_OUTPUTS, "outputs")}
+                        "outputs": _signature(data, ROUTE_OUTPUTS, "outputs"),
+                        "interaction_in_graph": graph.interaction is not None}
     with torch.no_grad():
         agents = model.agent_encoder(*_head_of(model, points))
     # Distinct tensors: the tracer merges inputs that are one tensor object into one graph input.
@@ -311,6 +326,7 @@ def export_onnx(model: nn.Module, out_dir, routes=None, opset: int = DEFAULT_OPS
     written.append(atomic_write_bytes(out_dir / graph_file(BOX_HEAD), data))
     graphs[BOX_HEAD] = {"file": graph_file(BOX_HEAD), "inputs": _signature(data, BOX_HEAD_INPUTS, "inputs"),
                         "outputs": _signature(data, BOX_HEAD_OUTPUTS, "outputs")}
+    in_graph = all(g.get("interaction_in_graph", True) for g in graphs.values())
     manifest = {
         "format": "onnx",
         "opset": opset,
@@ -320,8 +336,9 @@ def export_onnx(model: nn.Module, out_dir, routes=None, opset: int = DEFAULT_OPS
         "point_columns": POINT_COLUMNS,
         "point_features": POINT_FEATURES,
         "graphs": graphs,
-        "pipeline": ["lid_routing", "route_<route>", "interaction", "memory", BOX_HEAD, "decode"],
-        "in_python": IN_PYTHON,
+        "pipeline": ["lid_routing", "route_<route>"] + ([] if in_graph else ["interaction"])
+                    + ["memory", BOX_HEAD, "decode"],
+        "in_python": {k: v for k, v in IN_PYTHON.items() if k != "interaction" or not in_graph},
         "exporter": "torch.export.export(strict=True) + torch.onnx.export(dynamo=True)",
         "versions": {"torch": torch.__version__, "onnx": onnx.__version__, "onnxscript": onnxscript.__version__},
     }

@@ -1,12 +1,12 @@
 """Run an ONNX export (``ehope.engine.export``) under onnxruntime's CPU provider, with the
-Python parts around the graphs: LID routing, the route's interaction (GHN), the episodic
-memory and decoding, taken from the eager model the graphs were exported from.
+Python parts around the graphs: LID routing, the episodic memory and decoding, taken from the eager model the graphs were exported from.
 
 Per frame (as ``EnhancedHOPE.predict`` on a batch of one):
 
     route = LID + router(points)                      Python (the model's own routing)
-    maps, agents = route_<route>.onnx(points)         onnxruntime
-    refined = interaction(agents, route)              eager torch
+    maps, agents, refined = route_<route>.onnx(points)   onnxruntime, the GHN included
+    (refined = interaction(agents, route)             eager torch, only for the pairwise and
+                                                      Euclidean ablations, which stay in Python)
     refined = memory(refined)                         eager torch, state across frames
     code, logits, boxes = box_head.onnx(refined, agents)  onnxruntime
     Boxes = threshold + circle NMS                    ehope.model.decode.boxes_from_tensors
@@ -24,7 +24,6 @@ import torch
 from ehope.engine.export import (
     BOX_HEAD,
     POINT_COLUMNS,
-    ROUTE_OUTPUTS,
     fingerprint,
     read_manifest,
 )
@@ -44,6 +43,7 @@ class RouteOutput:
     head: HeadOutput
     agents: Agents
     num_points: int
+    interacted: torch.Tensor | None = None  # the route's interaction, where the graph holds it
 
 
 def graph_points(points) -> np.ndarray:
@@ -109,11 +109,12 @@ class OnnxDetector:
         if route not in self.routes:
             raise ConfigError(f"route {ROUTE_NAMES[route]} was not exported to {self.graph_dir} "
                               f"(it has {', '.join(self.manifest['routes'])})")
-        outs = self.sessions[ROUTE_NAMES[route]].run(None, {"points": graph_points(points)})
-        t = dict(zip(ROUTE_OUTPUTS, (torch.from_numpy(np.asarray(o)) for o in outs)))
+        session = self.sessions[ROUTE_NAMES[route]]
+        outs = session.run(None, {"points": graph_points(points)})
+        t = {o.name: torch.from_numpy(np.asarray(v)) for o, v in zip(session.get_outputs(), outs)}
         agents = Agents(t["agent_features"], t["agent_positions"], t["agent_scores"], t["agent_mask"], t["agent_cells"],
                         t["agent_code"], t["agent_boxes"])
-        return RouteOutput(HeadOutput(t["heatmap"], t["regression"]), agents, int(t["num_points"]))
+        return RouteOutput(HeadOutput(t["heatmap"], t["regression"]), agents, int(t["num_points"]), t.get("interacted"))
 
     def run_box_head(self, refined: torch.Tensor, agents: Agents):
         """(code, logits, boxes) of the box head graph."""
@@ -140,7 +141,10 @@ class OnnxDetector:
         timings["graph"] = time.perf_counter() - t
         t = time.perf_counter()
         agents = out.agents
-        refined = model.interaction(agents.features, agents.positions, agents.mask, r)
+        if out.interacted is not None:
+            refined = out.interacted  # the GHN ran inside the route graph (timed with it)
+        else:
+            refined = model.interaction(agents.features, agents.positions, agents.mask, r)
         timings["interaction"] = time.perf_counter() - t
         fwd = ForwardOutput(out.head, agents, refined, None, None, timings)
         if model.memory is not None:

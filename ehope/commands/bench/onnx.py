@@ -2,13 +2,13 @@
 
 Per route and thread count, every frame runs twice, interleaved: ``EnhancedHOPE.predict`` (eager)
 and ``OnnxDetector.predict`` (the route graph and the box head under onnxruntime's CPU provider,
-the LID routing, GHN, memory and decoding in Python as in eager). Each side loads its own
+the LID routing, memory and decoding in Python as in eager). Each side loads its own
 model, so each carries its own memory state through the frames. Two figures per side,
 median and p95 over the frames after warm-up:
 
 * ``frame``: the whole ``predict`` (routing to decoded boxes);
-* ``network``: what the route graph replaces: eager pillars + backbone + head/agents vs the
-  route graph's onnxruntime call.
+* ``network``: what the route graph replaces: eager pillars + backbone + head + agents (+ the
+  GHN, which the graph holds) vs the route graph's onnxruntime call.
 
 The frames are those of ``--dataroot`` or, without one, a generated embedded-world scene
 (``ehope.sim``, default sensor). Results: a table on stdout and JSON at ``--out``.
@@ -36,7 +36,8 @@ from ehope.io import atomic_write_json, check_writable
 from ehope.lid.router import ROUTE_NAMES
 from ehope.resources import SHIPPED_WEIGHTS
 
-EAGER_NETWORK = ("pillars", "backbone", "head")  # the eager stages the route graph replaces
+# The eager stages a route graph replaces (with the interaction where the graph holds it).
+EAGER_NETWORK = ("pillars", "backbone", "head", "agents")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,7 +94,9 @@ def time_route(eager, runner: OnnxDetector, frames: list, route: int, warmup: in
             continue
         rows["eager_frame"].append(1e3 * a.timings["total"])
         rows["onnx_frame"].append(1e3 * b.timings["total"])
-        rows["eager_network"].append(1e3 * sum(a.timings[k] for k in EAGER_NETWORK))
+        in_graph = runner.manifest["graphs"][ROUTE_NAMES[route]].get("interaction_in_graph", False)
+        stages = EAGER_NETWORK + (("interaction",) if in_graph else ())
+        rows["eager_network"].append(1e3 * sum(a.timings[k] for k in stages))
         rows["onnx_network"].append(1e3 * b.timings["graph"])
         boxes_equal += int(len(a.boxes) == len(b.boxes) and np.array_equal(a.boxes.label, b.boxes.label))
     out = {k: _stats(v) for k, v in rows.items()}
