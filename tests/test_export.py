@@ -225,6 +225,8 @@ def test_bench_onnx_reports_both_runtimes(model, graphs, tiny_dataroot, tmp_path
     assert [(r["route"], r["threads"]) for r in result["results"]] == [("shallow", 1), ("deep", 1)]
     for row in result["results"]:
         assert row["frames"] == 2 and row["frames_with_same_boxes"] == 2
+        assert max(row["max_abs_diff"].values()) <= HEAD_TOL and set(row["max_abs_diff"]) == {
+            "heatmap", "regression", "interacted"}
         for key in ("eager_frame", "onnx_frame", "eager_network", "onnx_network"):
             assert 0 < row[key]["median_ms"] <= row[key]["p95_ms"]
     assert "onnx graph" in capsys.readouterr().out
@@ -262,3 +264,15 @@ def test_row_scatter_operator_equals_the_encoder_reduction(tmp_path):
         assert np.array_equal(got[0], want[0].numpy()) and np.array_equal(got[2], want[2].numpy())
         assert np.allclose(got[1], want[1].numpy(), atol=1e-6)
         assert torch.equal(scatter_rows_op(base, rows, values, "amax"), want[0])
+
+
+def test_route_graphs_run_on_one_intra_op_thread(model, graphs, frames):
+    """With two intra-op threads onnxruntime's route graphs are not the same from run to run
+    (docs/export.md, "Threads"): the runner gives them one, whatever ``threads`` says."""
+    runner = OnnxDetector(model, graphs[0], threads=2)
+    options = {name: s.get_session_options() for name, s in runner.sessions.items()}
+    assert all(options[r].intra_op_num_threads == 1 for r in ROUTE_NAMES)
+    assert options["box_head"].intra_op_num_threads == 2
+    first = runner.run_route(1, frames[0].points)
+    again = runner.run_route(1, frames[0].points)
+    assert torch.equal(first.head.heatmap, again.head.heatmap) and torch.equal(first.interacted, again.interacted)

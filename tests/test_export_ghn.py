@@ -128,3 +128,15 @@ def test_graph_interaction_covers_ghn_and_none_only():
     assert torch.equal(none(x, torch.zeros(1, 4, 2), torch.ones(1, 4, dtype=torch.bool)), x)
     for kind in ("pairwise", "euclidean", "transformer"):
         assert graph_interaction(make_interaction(kind, 16, **({} if kind == "transformer" else {"n": 32})), 0) is None
+
+
+def test_frames_where_nobody_interacts_come_back_unchanged():
+    ghn = GrassmannHypergraphNet(GHNConfig(dim=16, n=16, routes=((2, 4),))).eval()
+    graph = GraphGHN(ghn, 0)
+    features = torch.randn(1, 6, 16)
+    far_apart = torch.arange(6, dtype=torch.float32)[None, :, None].repeat(1, 1, 2) * 30.0  # one per cell
+    for mask in (torch.ones(1, 6, dtype=torch.bool), torch.zeros(1, 6, dtype=torch.bool)):
+        with torch.no_grad():
+            assert torch.equal(graph(features, far_apart, mask), features)
+    with torch.no_grad():  # all padding, positions on one spot: still nobody
+        assert torch.equal(graph(features, torch.zeros(1, 6, 2), torch.zeros(1, 6, dtype=torch.bool)), features)

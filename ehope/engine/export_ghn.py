@@ -1,10 +1,10 @@
-"""The GHN of one route (Eq. 2–3) as a fixed-shape computation, so that it exports to ONNX
+"""The GHN of one route (Eq. 2–3) as a computation of tensors, so that it exports to ONNX
 inside the route graph (docs/export.md, "The GHN in the graph").
 
 ``GrassmannHypergraphNet`` runs its rounds as a Python loop over data-dependent groups: the
 hyperedges of round t are built from the bases round t−1 left, and the messages run as one
 batched product per hyperedge size present. ``GraphGHN`` computes the same function for one
-frame of L agent slots with tensors whose shapes do not depend on the data:
+frame of L agent slots with sorts, scatters, gathers and matmuls, no Python branch on the data:
 
 * **Canonical order.** The agents are first listed as ``spatial_order`` lists them (unshifted
   grid cell, corner distance, x, y, ``feature_key``), invalid slots last: a chain of stable
@@ -17,6 +17,10 @@ frame of L agent slots with tensors whose shapes do not depend on the data:
   (cell, pass settled, corner distance) cuts each group into chunks of at most h_max; each
   agent gets the (L, h_max) table of its hyperedge's members, padded with a zero row.
   Sorts, cumulative sums and scatters over L: O(L log L), no L × L object.
+* **Who takes part.** As in the eager module, agents alone in their cell on every grid of the
+  route are left out before the embedding, and each round runs only on the agents in a
+  hyperedge of two or more (the others keep U): gathers by ``nonzero``, so these are the only
+  sizes that depend on the data, and a spare invalid row keeps every tensor non-empty.
 * **Messages** per agent: ηY_i = (η/m)·Σ_{j∈e} W_j (W_jᵀ U_i), either factored over the
   padded member table (zero rows add nothing) or through the hyperedge's Σ_j W_jW_jᵀ summed
   into one slot per hyperedge (``GraphGHN._messages``), summed over the M grids of the round
@@ -79,8 +83,8 @@ def runs(sorted_keys: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """For rows sorted so that equal keys are adjacent: (start, size) of each row's run of
     equal ``sorted_keys`` (all keys equal), as positions in the sorted order."""
     count = sorted_keys[0].shape[0]
-    change = torch.zeros(count - 1, dtype=torch.bool, device=sorted_keys[0].device)
-    for key in sorted_keys:
+    change = sorted_keys[0][1:] != sorted_keys[0][:-1]
+    for key in sorted_keys[1:]:
         change = change | (key[1:] != key[:-1])
     first = torch.cat([torch.ones(1, dtype=torch.bool, device=change.device), change])
     run = torch.cumsum(first.long(), dim=0) - 1
@@ -170,7 +174,16 @@ class GraphGHN(nn.Module):
         tie = x_all @ (torch.frac(torch.arange(1, c.dim + 1, dtype=torch.float64) * 0.6180339887498949) - 0.5).to(x_all)
         # spatial_order: (cell column, row, corner distance, x, y, feature key), invalid slots last.
         perm = lexsort([tie, pos_all[:, 1], pos_all[:, 0], key0, cell0[:, 1], cell0[:, 0], (~valid_all).to(x_all.dtype)])
-        x, pos, valid = x_all[perm], pos_all[perm], valid_all[perm]
+        # As the eager module, only the agents that share a cell on some grid of the route take
+        # part (the others are singletons in every round: their output is their input), plus one
+        # invalid spare row at the origin, so that no tensor below is ever empty.
+        offsets = sorted({offset for t in range(rounds) for offset in c.grid_offsets(t)})
+        x_pad = torch.cat([x_all[perm], torch.zeros_like(x_all[:1])])
+        pos_pad = torch.cat([pos_all[perm], torch.zeros_like(pos_all[:1])])
+        valid_pad = torch.cat([valid_all[perm], torch.zeros_like(valid_all[:1])])
+        shares = self._shares_a_cell(pos_pad, valid_pad, side, offsets)
+        rows = torch.cat([shares[:-1].nonzero().squeeze(1), torch.full_like(perm[:1], perm.shape[0])])
+        x, pos, valid = x_pad[rows], pos_pad[rows], valid_pad[rows]
 
         weight, bias = ghn.embed.weight[:k], ghn.embed.bias[:k]  # _AgentEmbedding, without its scratch
         z = torch.addmm(bias.reshape(-1), x, weight.reshape(k * c.n, c.dim).t()).reshape(-1, k, c.n)
@@ -178,36 +191,59 @@ class GraphGHN(nn.Module):
         r0 = self._probe_energy(ut)
         eta = ghn.log_eta[self.route].exp()
         for t in range(rounds):
-            a_t = ghn.rounds[t].A.t()
-            wt = ut @ a_t  # rows of W_j = A_t U_j
-            y = torch.zeros_like(ut)
-            moved = torch.zeros_like(valid)
-            for offset in c.grid_offsets(t):
-                edge, members, size = self._hyperedges(pos, valid, ut, side, offset, k)
-                # A singleton sends no message (with several grids the agent may move on another).
-                scale = torch.where(size >= 2, eta[t] / size.to(ut.dtype), 0.0)[:, None, None]
-                y = y + scale * self._messages(ut, wt, edge, members)
+            grids = [self._hyperedges(pos, valid, ut, side, offset, k) for offset in c.grid_offsets(t)]
+            moved = grids[0][2] >= 2
+            for _, _, size in grids[1:]:
                 moved = moved | (size >= 2)
-            d = torch.eye(k, dtype=ut.dtype, device=ut.device) - y @ ut.transpose(1, 2)  # I − ηYᵀU
-            stepped = polar_fixed(y + d @ ut)  # Ū = U + η(I − UUᵀ)Y, retracted
-            ut = torch.where(moved[:, None, None], stepped, ut)
+            # Only the agents in a hyperedge of two or more take the step (Eq. 3 with an empty sum
+            # leaves U), and only they are members of one: the round runs on them alone.
+            step = moved.nonzero().squeeze(1)
+            wt = ut @ ghn.rounds[t].A.t()  # rows of W_j = A_t U_j
+            y = torch.zeros_like(ut[step])
+            for edge, members, size in grids:
+                # A singleton sends no message (with several grids the agent may move on another).
+                scale = torch.where(size[step] >= 2, eta[t] / size[step].to(ut.dtype), 0.0)[:, None, None]
+                y = y + scale * self._messages(ut, wt, step, edge, members)
+            u = ut[step]
+            d = torch.eye(k, dtype=ut.dtype, device=ut.device) - y @ u.transpose(1, 2)  # I − ηYᵀU
+            ut = ut.index_copy(0, step, polar_fixed(y + d @ u))  # Ū = U + η(I − UUᵀ)Y, retracted
         delta = ghn.readout[self.route]((self._probe_energy(ut) - r0) * (c.n / k))
-        out = x_all + delta[inverse_permutation(perm)]
-        return out.unsqueeze(0)
+        # Back to the slots: the spare row and the agents left out get 0, then the canonical order is undone.
+        delta = torch.zeros_like(x_pad).index_copy(0, rows, delta)[:-1]
+        return (x_all + delta[inverse_permutation(perm)]).unsqueeze(0)
 
-    def _messages(self, ut, wt, edge, members) -> torch.Tensor:
-        """Σ_{j∈e(i)} (W_jW_jᵀ U_i)ᵀ per agent (rows), in the cheaper of two fixed-shape forms
+    def _messages(self, ut, wt, step, edge, members) -> torch.Tensor:
+        """Σ_{j∈e(i)} (W_jW_jᵀ U_i)ᵀ (rows) for the agents ``step``, in the cheaper of two forms
         (the rule of ``flops.factored_messages`` at the padded size h_max): factored over the
-        padded member table, h_max·k < n; else the hyperedge's Σ_j W_jW_jᵀ (n × n) summed
-        into one slot per hyperedge (``edge``) and applied to each member: 4n²k per agent."""
+        padded member table, h_max·k < n; else the hyperedge's Σ_j W_jW_jᵀ (n × n), summed
+        into one slot per hyperedge (``edge``) from its members (all of them in ``step``) and
+        applied to each member: 4n²k per agent."""
         count, k, n = ut.shape
         if self.ghn.config.h_max * k < n:
-            padded = torch.cat([wt, torch.zeros_like(wt[:1])])  # slot L: a zero member
-            w_e = padded[members].reshape(count, -1, n)  # (L, h_max·k, n)
-            return (w_e @ ut.transpose(1, 2)).transpose(1, 2) @ w_e
-        outer = (wt.transpose(1, 2) @ wt).reshape(count, n * n)  # W_jW_jᵀ
-        summed = torch.zeros_like(outer).index_add(0, edge, outer)
-        return ut @ summed[edge].reshape(count, n, n)
+            padded = torch.cat([wt, torch.zeros_like(wt[:1])])  # row ``count``: a zero member
+            w_e = padded[members[step]].reshape(step.shape[0], -1, n)  # (S, h_max·k, n)
+            return (w_e @ ut[step].transpose(1, 2)).transpose(1, 2) @ w_e
+        w = wt[step]
+        outer = (w.transpose(1, 2) @ w).reshape(step.shape[0], n * n)  # W_jW_jᵀ
+        summed = torch.zeros(count, n * n, dtype=ut.dtype, device=ut.device).index_add(0, edge[step], outer)
+        return ut[step] @ summed[edge[step]].reshape(-1, n, n)
+
+    def _shares_a_cell(self, pos, valid, side: float, offsets) -> torch.Tensor:
+        """``shares_a_cell``: does the (valid) agent share its cell with another valid agent on
+        any of the grids shifted by ``offsets``?"""
+        count = pos.shape[0]
+        index = torch.arange(count, device=pos.device)
+        out = torch.zeros_like(valid)
+        for offset in offsets:
+            cell, _ = self._cells(pos, side, offset)
+            cell = cell - cell.min(dim=0).values
+            rows = cell[:, 1].max() + 1
+            cells = ((cell[:, 0].max() + 1) * rows).double()
+            group = torch.where(valid, (cell[:, 0] * rows + cell[:, 1]).double(), cells + index.double())
+            order = stable_argsort(group)
+            _, size = runs([group[order]])
+            out = out | (size[inverse_permutation(order)] > 1)
+        return out
 
     @staticmethod
     def _cells(pos: torch.Tensor, side: float, offset: float) -> tuple[torch.Tensor, torch.Tensor]:

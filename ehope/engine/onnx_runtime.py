@@ -61,9 +61,8 @@ def graph_points(points) -> np.ndarray:
 
 
 def session_options(threads: int = 1, spin: bool = False):
-    """onnxruntime options: ``threads`` intra-op threads, one inter-op, and (``spin`` False)
-    worker threads that sleep between ops instead of busy-waiting, which on a machine whose
-    cores other processes hold turns every op's hand-off into a wait for a core."""
+    """onnxruntime options: ``threads`` intra-op threads, one inter-op, and (``spin`` False) worker threads that sleep between ops instead of busy-waiting, which on a
+    machine whose cores other processes hold turns every op's hand-off into a wait for a core."""
     import onnxruntime as ort
 
     if threads < 1:
@@ -83,8 +82,16 @@ class OnnxDetector:
     ``EnhancedHOPE.predict`` frame by frame and gives the same ``Detections``.
 
     ``model`` must be the exported one (the manifest's weight fingerprint is checked): its
-    routing, interaction and memory run in Python; its pillars, backbone and heads are not used.
+    routing and memory run in Python; its pillars, backbone, heads and GHN are not used.
+
+    ``threads``: onnxruntime intra-op threads of the box head graph (torch's own setting runs the
+    Python parts). The route graphs always run on one: with more, onnxruntime's CPU ScatterND
+    with reduction="max" (the pillar max-pool) races on rows that several threads update, and
+    the same frame gives other heatmaps from run to run (benchmarks/onnx_threads.py,
+    docs/export.md "Threads").
     """
+
+    ROUTE_THREADS = 1
 
     def __init__(self, model, graph_dir, threads: int = 1, spin: bool = False):
         import onnxruntime as ort
@@ -95,12 +102,13 @@ class OnnxDetector:
         if self.manifest.get("fingerprint") != fingerprint(self.model):
             raise ConfigError(f"{graph_dir} was exported from other weights than this model's "
                               "(manifest fingerprint differs); export this checkpoint again")
-        so = session_options(threads, spin)
+        options = {BOX_HEAD: session_options(threads, spin)}
         self.sessions = {}
         for name, graph in self.manifest["graphs"].items():
             path = self.graph_dir / graph["file"]
             if not path.is_file():
                 raise ConfigError(f"{path} is missing (listed in {self.graph_dir / 'manifest.json'})")
+            so = options.get(name) or session_options(self.ROUTE_THREADS, spin)
             self.sessions[name] = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         self.routes = [ROUTE_NAMES.index(n) for n in self.manifest["routes"]]
 

@@ -8,7 +8,14 @@ median and p95 over the frames after warm-up:
 
 * ``frame``: the whole ``predict`` (routing to decoded boxes);
 * ``network``: what the route graph replaces: eager pillars + backbone + head + agents (+ the
-  GHN, which the graph holds) vs the route graph's onnxruntime call.
+  GHN, which the graph holds) vs the route graph's onnxruntime call;
+
+and, untimed, the largest difference graph vs eager of the head maps and of the GHN's output
+over the frames, and how many frames decode to the same boxes (count and labels).
+
+With ``--threads`` N, torch runs on N threads on both sides and the box head graph on N
+onnxruntime threads; the route graphs always run on one (``OnnxDetector``: with more,
+onnxruntime's output is not the same from run to run).
 
 The frames are those of ``--dataroot`` or, without one, a generated embedded-world scene
 (``ehope.sim``, default sensor). Results: a table on stdout and JSON at ``--out``.
@@ -86,7 +93,7 @@ def time_route(eager, runner: OnnxDetector, frames: list, route: int, warmup: in
     eager.reset()
     runner.model.reset()
     rows = {"eager_frame": [], "onnx_frame": [], "eager_network": [], "onnx_network": []}
-    boxes_equal = 0
+    boxes_equal, worst = 0, {}
     for i, frame in enumerate(frames):
         a = eager.predict([frame], route=route)[0]
         b = runner.predict([frame], route=route)[0]
@@ -99,9 +106,27 @@ def time_route(eager, runner: OnnxDetector, frames: list, route: int, warmup: in
         rows["eager_network"].append(1e3 * sum(a.timings[k] for k in stages))
         rows["onnx_network"].append(1e3 * b.timings["graph"])
         boxes_equal += int(len(a.boxes) == len(b.boxes) and np.array_equal(a.boxes.label, b.boxes.label))
+        for name, diff in network_parity(eager, runner, frame, route).items():
+            worst[name] = max(worst.get(name, 0.0), diff)
     out = {k: _stats(v) for k, v in rows.items()}
     out["frames"] = len(rows["eager_frame"])
     out["frames_with_same_boxes"] = boxes_equal
+    out["max_abs_diff"] = worst
+    return out
+
+
+@torch.no_grad()
+def network_parity(eager, runner: OnnxDetector, frame, route: int) -> dict[str, float]:
+    """Max abs difference, graph vs eager, of the head maps and (where the graph holds it) the
+    route's interaction of the graph's own agents, on one frame (untimed)."""
+    points = torch.as_tensor(np.asarray(frame.points, np.float32))
+    fwd = eager.forward_batch([points], eager._routing([frame], [points], route, hard=True))
+    got = runner.run_route(route, frame.points)
+    out = {"heatmap": float((got.head.heatmap - fwd.head.heatmap).abs().max()),
+           "regression": float((got.head.regression - fwd.head.regression).abs().max())}
+    if got.interacted is not None:
+        a = got.agents
+        out["interacted"] = float((got.interacted - eager.interaction(a.features, a.positions, a.mask, route)).abs().max())
     return out
 
 
@@ -137,13 +162,14 @@ def run(args: argparse.Namespace) -> int:
     points = float(np.median([f.num_points for f in frames]))
     print(f"{config.name}, {cpu_description()}, {args.frames} frames (median {points:.0f} points), ms per frame")
     print(f"{'threads':>7} {'route':<8} {'eager frame':>14} {'onnx frame':>14} {'eager net':>12} {'onnx graph':>12} "
-          f"{'net x':>6} {'same boxes':>10}")
+          f"{'net x':>6} {'same boxes':>10} {'max |diff| heatmap / GHN':>25}")
     for row in results:
         ef, of, en, on = (row[k] for k in ("eager_frame", "onnx_frame", "eager_network", "onnx_network"))
         print(f"{row['threads']:>7} {row['route']:<8} {ef['median_ms']:>6.1f} p95 {ef['p95_ms']:>4.0f} "
               f"{of['median_ms']:>6.1f} p95 {of['p95_ms']:>4.0f} {en['median_ms']:>5.1f} p95 {en['p95_ms']:>3.0f} "
               f"{on['median_ms']:>5.1f} p95 {on['p95_ms']:>3.0f} {en['median_ms'] / on['median_ms']:>6.2f} "
-              f"{row['frames_with_same_boxes']:>4}/{row['frames']}")
+              f"{row['frames_with_same_boxes']:>4}/{row['frames']}   {row['max_abs_diff']['heatmap']:.1e} / "
+              f"{row['max_abs_diff'].get('interacted', float('nan')):.1e}")
     import onnxruntime
 
     atomic_write_json(out, {"model": config.name, "checkpoint": str(args.checkpoint), "cpu": cpu_description(),
