@@ -276,3 +276,25 @@ def test_route_graphs_run_on_one_intra_op_thread(model, graphs, frames):
     first = runner.run_route(1, frames[0].points)
     again = runner.run_route(1, frames[0].points)
     assert torch.equal(first.head.heatmap, again.head.heatmap) and torch.equal(first.interacted, again.interacted)
+
+
+def test_a_model_with_recall_runs_through_the_graphs(model, graphs, frames):
+    """With the memory's recall on, the box head runs (eager) inside the memory's loop; the
+    runner takes its output and its recall slots, and still gives eager's boxes."""
+    config = dataclasses.replace(model.config, memory=dataclasses.replace(model.config.memory, recall=4,
+                                                                            recall_min_score=0.0))
+    recalling = EnhancedHOPE(config).eval()
+    missing, _ = recalling.load_state_dict(model.state_dict(), strict=False)
+    assert missing and all(name.startswith("memory.recall.") for name in missing)
+    runner = OnnxDetector(recalling, graphs[0])  # the graphs hold the same weights (fingerprint)
+    sequence = [dataclasses.replace(f, scene_token="one") for f in frames]
+    recalling.reset()
+    eager = [recalling.predict([f], route=0)[0] for f in sequence]
+    recalling.reset()
+    got = runner.predict(sequence, route=0)
+    recalling.reset()
+    assert sum(len(d.boxes) for d in eager) > 0
+    for a, b in zip(eager, got):
+        _same_boxes(a.boxes, b.boxes)
+        np.testing.assert_array_equal(a.recalled, b.recalled)
+    assert any(d.recalled.any() for d in got[1:])  # later frames did recall

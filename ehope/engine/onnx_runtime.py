@@ -160,15 +160,22 @@ class OnnxDetector:
             model._apply_memory([frame], fwd)
             timings["memory"] = time.perf_counter() - t
         t = time.perf_counter()
-        _, logits, boxes = self.run_box_head(fwd.refined, agents)
+        if fwd.out is None:
+            _, logits, boxes = self.run_box_head(fwd.refined, agents)
+        else:
+            # The memory's recall ran the box head (eager) inside its loop: what a frame reports is
+            # what the next frame recalls, and its recall slots are not the graph's L agents.
+            logits, boxes = fwd.out.logits, fwd.out.boxes
         timings["box_head"] = time.perf_counter() - t
         t = time.perf_counter()
         score, label = torch.sigmoid(logits).max(dim=-1)
         # As eager predict: a frame without a point in range is a blank map, whose peaks are the bias.
-        mask = agents.mask[0] if out.num_points > 0 else torch.zeros_like(agents.mask[0])
-        result, idx = boxes_from_tensors(boxes[0], score[0], label[0], model.config, mask)
+        mask = fwd.agents.mask[0] if out.num_points > 0 else torch.zeros_like(fwd.agents.mask[0])
+        result, idx = boxes_from_tensors(boxes[0], score[0], label[0], model.config, mask,
+                                         bounded=model.config.decode.physical_bounds)
+        recalled = None if fwd.agents.recalled is None else fwd.agents.recalled[0, idx].cpu().numpy()
         timings["decode"] = time.perf_counter() - t
         timings["total"] = sum(timings.values())
         return Detections(result, r, float(routing.d_hat[0]), fwd.refined[0, idx].detach().cpu(), timings,
                           routing.weights[0].detach().cpu().numpy(),
-                          fwd.noise[0] if fwd.noise is not None else math.nan)
+                          fwd.noise[0] if fwd.noise is not None else math.nan, recalled)
