@@ -184,15 +184,19 @@ def test_clips_are_one_scene_in_time_order():
 
 
 def test_memory_learns_through_clips(tmp_path):
-    """The memory's training signal: after two clip steps every part of it has moved, the Eq. 4 gate included."""
+    """The memory's training signal: after three clip steps every part of it has moved, the Eq. 4 gate included.
+
+    The gate reaches the loss only through the LTM's read, whose output layer starts at zero, so
+    it gets its first gradient on the second step, which the last step of a two-step schedule
+    (learning rate at zero) would waste."""
     from ehope.data import ClipDataset, collate_clips
 
     torch.set_num_threads(1)
     model = _model("static_deep", memory=True)
     before = {k: v.clone() for k, v in model.memory.state_dict().items()}
     clips = ClipDataset(FrameDataset(FRAMES), [list(range(8))], length=2, stride=1)
-    res = train(model, clips, _cfg(tmp_path, steps=2, clip_length=2), collate_fn=collate_clips,
-                model_config=model.config)
+    res = train(model, clips, _cfg(tmp_path, steps=3, clip_length=2, schedule="cosine", warmup_frac=0.0),
+                collate_fn=collate_clips, model_config=model.config)
     assert res.finished
     changed = {k for k, v in model.memory.state_dict().items() if not torch.equal(v, before[k])}
     # (gate.wr moves only where r_t > 0; these blob frames read as noisy, r_t ≈ 0)
