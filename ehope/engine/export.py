@@ -17,7 +17,7 @@ out because it is not a fixed computation of tensors:
 * the LID monitor and router pick *which* graph runs (a KD-tree TwoNN on sub-sampled points);
 * the memory holds state across frames (STM ring buffer, test-time-trained LTM weights);
 * decoding keeps a data-dependent number of boxes (greedy circle NMS per class);
-* the pairwise and Euclidean ablations of the interaction (radius graph by KD-tree; no
+* the interaction of the comparison rows (pairwise and Euclidean ablations, Transformer; no
   graph form is written for them): their route graphs end at the agents.
 
 Graphs are exported with ``torch.export.export(strict=True)`` (strict: the pillar encoder
@@ -67,7 +67,7 @@ ROUTE_OUTPUTS = {
     "agent_boxes": "head boxes decoded at the peaks (1, L, 9): x, y, z, w, l, h, yaw, vx, vy",
     "num_points": "points inside the range that were encoded (0: a blank frame, whose boxes are dropped)",
     "interacted": "agent tokens after the route's interaction (GHN, Eq. 2-3) (1, L, dim), the memory's input; "
-                  "absent where the interaction runs in Python (the pairwise and Euclidean ablations)",
+                  "absent where the interaction runs in Python (pairwise, Euclidean, Transformer)",
 }
 BOX_HEAD_INPUTS = {
     "refined": "agent tokens after interaction and memory (1, L, dim)",
@@ -83,7 +83,7 @@ BOX_HEAD_OUTPUTS = {
 }
 IN_PYTHON = {
     "lid_routing": "LID monitor + router (Eq. 1): choose which route graph runs (KD-tree TwoNN on sub-sampled points)",
-    "interaction": "only where the route graph has no 'interacted' output (the pairwise and Euclidean ablations): "
+    "interaction": "only where the route graph has no 'interacted' output (pairwise, Euclidean, Transformer): "
                    "the route's interaction in eager torch on the graph's agent tokens",
     "memory": "EpisodicMemory (Eq. 4): state across frames (STM buffer, test-time-trained LTM), eager torch",
     "decode": "score threshold, per-class circle NMS and max_detections on the box head's output",

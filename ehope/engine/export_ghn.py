@@ -35,8 +35,8 @@ frame of L agent slots with sorts, scatters, gathers and matmuls, no Python bran
 
 So the output equals the eager module's up to float rounding, as long as no Grassmann test or
 cell assignment sits within rounding of its threshold (tests/test_export.py compares them).
-Only the ``"hyper"`` edges of the GHN are covered; the pairwise ablation and the Euclidean
-one stay in Python (``graph_interaction``).
+Only the ``"hyper"`` edges of the GHN are covered; the pairwise and Euclidean ablations and the
+Transformer stay in Python (``graph_interaction``).
 """
 from __future__ import annotations
 
@@ -315,7 +315,7 @@ class GraphIdentity(nn.Module):
 
 def graph_interaction(interaction: nn.Module, route: int) -> nn.Module | None:
     """The route's interaction as a module the route graph can hold, or None when it stays in
-    Python (the pairwise and Euclidean ablations, and any other kind)."""
+    Python (the pairwise and Euclidean ablations, the Transformer, any other kind)."""
     if isinstance(interaction, GrassmannHypergraphNet) and interaction.config.edges == "hyper":
         return GraphGHN(interaction, route)
     if isinstance(interaction, NoInteraction):
