@@ -235,11 +235,8 @@ class GraphGHN(nn.Module):
         index = torch.arange(count, device=pos.device)
         out = torch.zeros_like(valid)
         for offset in offsets:
-            cell, _ = self._cells(pos, side, offset)
-            cell = cell - cell.min(dim=0).values
-            rows = cell[:, 1].max() + 1
-            cells = ((cell[:, 0].max() + 1) * rows).double()
-            group = torch.where(valid, (cell[:, 0] * rows + cell[:, 1]).double(), cells + index.double())
+            cell_id, cells, _ = self._cell_ids(pos, side, offset)
+            group = torch.where(valid, cell_id, cells + index.double())
             order = stable_argsort(group)
             _, size = runs([group[order]])
             out = out | (size[inverse_permutation(order)] > 1)
@@ -252,6 +249,15 @@ class GraphGHN(nn.Module):
         cell = torch.floor(shifted / side)
         return cell, (shifted - cell * side).norm(dim=1)
 
+    @classmethod
+    def _cell_ids(cls, pos: torch.Tensor, side: float, offset: float):
+        """(cell id per agent, number of ids, corner distance), float64: cells counted from the
+        lowest occupied one, so the ids are small integers, exact in float64."""
+        cell, key = cls._cells(pos, side, offset)
+        cell = cell - cell.min(dim=0).values
+        rows = cell[:, 1].max() + 1
+        return (cell[:, 0] * rows + cell[:, 1]).double(), ((cell[:, 0].max() + 1) * rows).double(), key
+
     def _hyperedges(self, pos, valid, ut, side: float, offset: float, k: int):
         """(hyperedge id in [0, L), members (L, h_max) with L for an empty slot, size (L,)) of
         each agent's hyperedge on one grid: ``build_hyperedges`` with the Grassmann test, in the
@@ -263,11 +269,7 @@ class GraphGHN(nn.Module):
         module's (group, corner distance, canonical index)."""
         c = self.ghn.config
         count = pos.shape[0]
-        cell, key = self._cells(pos, side, offset)
-        cell = cell - cell.min(dim=0).values  # ≥ 0: cells are small integers
-        rows = cell[:, 1].max() + 1
-        cell_id = (cell[:, 0] * rows + cell[:, 1]).double()
-        cells = (cell[:, 0].max() + 1).double() * rows.double()
+        cell_id, cells, key = self._cell_ids(pos, side, offset)
         span = 2.0 ** math.ceil(math.log2(c.eps_s) + 1)  # > every corner distance (≤ side·√2 = ε_s)
         key = key.double()
         index = torch.arange(count, device=pos.device)
