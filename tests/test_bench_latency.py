@@ -39,3 +39,25 @@ def test_latency_refuses_to_overwrite(tiny_longtail, tmp_path):
                "--threads", "1", "--out", str(out)])
     assert rc == 2
     assert out.read_text() == "{}"
+
+
+def test_latency_stacks_the_sweeps_the_checkpoint_was_trained_with(tiny_longtail, tmp_path, monkeypatch):
+    import ehope.commands.bench.latency as latency
+    from ehope.engine.checkpoint import save_weights
+    from ehope.engine.inference import load_model
+
+    model, config, _ = load_model(None)
+    ckpt = save_weights(tmp_path / "three_sweeps", model, config, extra={"data": {"sweeps": 3}})
+    seen = []
+    real = latency.time_cell
+
+    def spy(model, tracker, frames, order, route, warmup):
+        seen.append(float(frames[order[-1]].points[:, 4].max()))
+        return real(model, tracker, frames, order, route, warmup)
+
+    monkeypatch.setattr(latency, "time_cell", spy)
+    out = tmp_path / "latency.json"
+    assert main(["bench", "latency", "--checkpoint", str(ckpt), "--dataroot", str(tiny_longtail), "--frames", "1",
+                 "--warmup", "1", "--threads", "1", "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["sweeps"] == 3
+    assert seen and min(seen) > 0  # older sweeps (time lag > 0) are in the timed frames

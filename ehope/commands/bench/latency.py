@@ -21,7 +21,7 @@ import torch
 
 from ehope.commands.bench import options
 from ehope.data import NuScenesFrames
-from ehope.engine.inference import load_model, make_trackers
+from ehope.engine.inference import data_sweeps, load_model, make_trackers
 from ehope.engine.machine import cpu_description
 from ehope.errors import DataError
 from ehope.io import atomic_write_json, atomic_write_text, check_writable
@@ -121,8 +121,12 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"--split {args.split} of {args.dataroot} has {len(order)} frames; "
                         f"need more than --warmup {args.warmup}")
     order = order[: args.warmup + args.frames]
-    model, config, _ = load_model(args.checkpoint)
+    model, config, meta = load_model(args.checkpoint)
     model.eval()
+    sweeps = data_sweeps(meta)
+    if sweeps > 1:  # time what the model reads: the sweeps it was trained with, stacked
+        frames = NuScenesFrames(args.dataroot, version=args.version, split=args.split, sweeps=sweeps,
+                                with_annotations=False, nusc=frames.nusc)
     tracker = make_trackers([args.tracker])[args.tracker]
     cells = []
     for threads in args.threads:
@@ -136,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
             total = cells[-1]["stages"]["total"]
             print(f"threads {threads}  {name:<9} total {total['median_ms']:7.1f} ms median, {total['p95_ms']:7.1f} p95")
     result = {"checkpoint": str(args.checkpoint), "dataroot": str(args.dataroot), "split": args.split,
-              "frames": len(order) - args.warmup, "warmup": args.warmup, "tracker": args.tracker,
+              "sweeps": sweeps, "frames": len(order) - args.warmup, "warmup": args.warmup, "tracker": args.tracker,
               "cpu": cpu_description(), "torch": torch.__version__, "cells": cells}
     atomic_write_json(out, result, indent=2)
     table = markdown(result)

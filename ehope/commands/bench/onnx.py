@@ -35,7 +35,7 @@ import torch
 from ehope.commands.bench import options
 from ehope.commands.options import comma_list
 from ehope.engine.export import export_onnx, read_manifest, route_indices
-from ehope.engine.inference import load_model
+from ehope.engine.inference import data_sweeps, load_model
 from ehope.engine.machine import cpu_description
 from ehope.engine.onnx_runtime import OnnxDetector
 from ehope.errors import ConfigError, DataError
@@ -66,12 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite an existing --out file")
 
 
-def load_frames(args, count: int) -> list:
-    """``count`` frames of one scene (with a memory, scene order matters)."""
+def load_frames(args, count: int, sweeps: int = 1) -> list:
+    """``count`` frames of one scene (with a memory, scene order matters), ``sweeps`` stacked."""
     from ehope.data import NuScenesFrames
 
     if args.dataroot is not None:
-        frames = NuScenesFrames(args.dataroot, args.version, split=args.split)
+        frames = NuScenesFrames(args.dataroot, args.version, split=args.split, sweeps=sweeps)
         if len(frames) == 0:
             raise DataError(f"--dataroot {args.dataroot} has no frames")
         return [frames[i % len(frames)] for i in range(count)]
@@ -80,7 +80,7 @@ def load_frames(args, count: int) -> list:
     with tempfile.TemporaryDirectory(prefix="ehope-bench-onnx-") as tmp:
         root = generate_dataset(Path(tmp) / "data", "train", scenes=1, frames=min(count, 40), seed=0, force=True,
                                 progress=False)
-        frames = list(NuScenesFrames(root, "v1.0-ehope"))
+        frames = list(NuScenesFrames(root, "v1.0-ehope", sweeps=sweeps))
     return [frames[i % len(frames)] for i in range(count)]
 
 
@@ -136,11 +136,11 @@ def run(args: argparse.Namespace) -> int:
     options.at_least("--threads", args.threads, maximum=options.MAX_THREADS)
     routes = route_indices(args.routes)
     out = check_writable(args.out, force=args.force, kind="file")
-    model, config, _ = load_model(args.checkpoint)
+    model, config, meta = load_model(args.checkpoint)
     if config.detector != "ehope":
         raise ConfigError(f"ehope bench onnx: checkpoint {args.checkpoint} is a {config.detector} model; only the "
                           "Enhanced HOPE detector ('ehope') has an ONNX export")
-    frames = load_frames(args, args.warmup + args.frames)
+    frames = load_frames(args, args.warmup + args.frames, data_sweeps(meta))
     with tempfile.TemporaryDirectory(prefix="ehope-onnx-") as tmp:
         graphs = args.graphs
         if graphs is None:

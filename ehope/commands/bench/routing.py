@@ -22,6 +22,7 @@ import torch
 from ehope.commands.bench import options
 from ehope.data import NuScenesFrames
 from ehope.engine.inference import (
+    data_sweeps,
     frame_gflops,
     load_model,
     sample_families,
@@ -66,9 +67,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: {len(scenes) - len(timed)} of {len(scenes)} scenes have no more than --warmup {args.warmup} "
               "frames and are not timed")
     torch.set_num_threads(args.threads)
-    adaptive, config, _ = load_model(args.checkpoint)
+    adaptive, config, meta = load_model(args.checkpoint)
     if config.routing.mode != "lid":
         raise ConfigError(f"bench routing: {args.checkpoint} does not route by LID (mode {config.routing.mode!r})")
+    sweeps = data_sweeps(meta)
+    if sweeps > 1:  # time what the model reads: the sweeps it was trained with, stacked
+        frames = NuScenesFrames(args.dataroot, split=args.split, sweeps=sweeps, with_annotations=False,
+                                nusc=frames.nusc)
     deep, _, _ = load_model(args.checkpoint)
     adaptive.eval()
     deep.eval()
