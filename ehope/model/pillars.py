@@ -115,7 +115,9 @@ class PillarEncoder(nn.Module):
         canvas = pillars.features.new_zeros(batch_size * self.ny * self.nx, c)
         flat = (pillars.batch * self.ny + pillars.cell[:, 1]) * self.nx + pillars.cell[:, 0]
         canvas = canvas.index_copy(0, flat, pillars.features)
-        return canvas.view(batch_size, self.ny, self.nx, c).permute(0, 3, 1, 2).contiguous()
+        # The (B, C, H, W) view of the pixel-major canvas is channels-last in memory; left so
+        # (no copy to NCHW), the convolutions run faster on it (benchmarks/results/bev_layout.json).
+        return canvas.view(batch_size, self.ny, self.nx, c).permute(0, 3, 1, 2)
 
     def forward(self, points: list[torch.Tensor]) -> tuple[torch.Tensor, Pillars]:
         pillars = self.encode(points)
