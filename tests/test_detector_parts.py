@@ -22,6 +22,7 @@ from ehope.model.class_stats import (
 from ehope.model.config import (
     BackboneConfig,
     EHopeConfig,
+    HeadConfig,
     config_from_dict,
     load_config,
 )
@@ -32,7 +33,7 @@ from ehope.model.decode import (
     decode_codes,
     find_peaks,
 )
-from ehope.model.head import CODE_SIZE, HeadOutput
+from ehope.model.head import CODE_SIZE, CenterHead, HeadOutput
 from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
 from ehope.model.pillars import PillarEncoder
 from ehope.model.targets import (
@@ -312,6 +313,32 @@ def test_peaks_in_bf16_match_fp32():
     _, a16 = _agents(config, logits.bfloat16())
     assert torch.equal(a32.cells[a32.mask], a16.cells[a16.mask])
     assert a32.cells[a32.mask].tolist() == [4 * 8 + 4]
+
+
+@pytest.mark.parametrize("velocity", [True, False])
+def test_regression_at_cells_equals_the_dense_map(velocity):
+    """The code at chosen cells, computed on those cells alone, is the dense map gathered there:
+    corners and edges (the conv's zero padding), repeated and interior cells, batches of two."""
+    torch.manual_seed(0)
+    head = CenterHead(12, HeadConfig(channels=16, velocity=velocity)).eval()
+    for p in head.parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    h, w = 7, 9
+    x = torch.randn(2, 12, h, w)
+    cells = torch.tensor([[0, w - 1, (h - 1) * w, h * w - 1, 4 * w + 5, 4 * w + 5, w, 2 * w - 1],
+                          [3, 10, 17, 24, 31, 38, 45, 62]])
+    with torch.no_grad():
+        out = head(x)
+        sparse = out.code_at(cells)
+        dense = out.regression
+    assert sparse.shape == (2, 8, CODE_SIZE) and dense.shape == (2, CODE_SIZE, h, w)
+    torch.testing.assert_close(sparse, gather_cells(dense, cells), rtol=1e-5, atol=1e-5)
+    assert sparse.abs().max() > 0.1  # not all zero
+    assert bool((sparse[..., 8:] == 0).all()) is (not velocity)
+    # Gradients reach the branch's weights through the cells alone.
+    out = head(x)
+    out.code_at(cells).sum().backward()
+    assert head.regression[0].weight.grad.abs().sum() > 0
 
 
 def test_velocity_off_means_no_velocity_from_the_box_head():

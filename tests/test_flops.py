@@ -44,9 +44,10 @@ def test_hand_computed_micro_config():
     assert s["backbone.stage2"].dense == 2 * 8 * 16 * 9 * 4 + 2 * 2 * 16 * 16 * 9 * 4
     # neck: stage 1 is at the head stride (1x1 conv 8->8 on 4x4); stage 2 is upsampled x2 (per input cell)
     assert s["backbone.neck"].dense == 2 * 8 * 8 * 16 + 2 * 16 * 8 * 4 * 4
-    # head on 4x4 from 16 channels: shared 3x3 16->8, two 3x3 8->8 branches, 1x1 to 10 classes and 10 codes
-    assert s["head"].dense == 2 * 16 * 8 * 9 * 16 + 2 * (2 * 8 * 8 * 9 * 16) + 2 * 8 * 10 * 16 + 2 * 8 * 10 * 16
-    assert s["agents"].dense == 2 * 4 * (16 + 10 + 10) * 8 + 2 * 4 * 8 * 8
+    # head on 4x4 from 16 channels: shared 3x3 16->8, the heatmap branch's 3x3 8->8 and 1x1 to 10
+    # classes on every cell; the regression branch (3x3 8->8, 1x1 to 10 codes) at the 4 agents only
+    assert s["head"].dense == 2 * 16 * 8 * 9 * 16 + 2 * 8 * 8 * 9 * 16 + 2 * 8 * 10 * 16
+    assert s["agents"].dense == 2 * 4 * (16 + 10 + 10) * 8 + 2 * 4 * 8 * 8 + 2 * 4 * 8 * 9 * 8 + 2 * 4 * 8 * 10
     assert s["box_head"].dense == 2 * 4 * 16 * 16 + 2 * 4 * 16 * 16 + 2 * 4 * 16 * 20
     assert s["pillars.scatter"].other == 20 * 8 and s["interaction"].total == 0
     assert s["decode"].other == 4 * 10 * 5 + 4 * 16
@@ -59,11 +60,12 @@ def test_hand_computed_micro_config():
     assert s["backbone.stage1"].other == 2 * 8 * 16 * 9 == 2304
     assert s["backbone.stage2"].other == 3 * 16 * 4 * 9 == 1728
     assert s["backbone.neck"].other == 2 * 8 * 16 * 9 == 2304
-    # head: the shared conv's norm + ReLU, the two branches' ReLUs (8 ch on 4x4).
-    assert s["head"].other == 8 * 16 * 9 + 2 * 8 * 16 == 1408
+    # head: the shared conv's norm + ReLU, the heatmap branch's ReLU (8 ch on 4x4).
+    assert s["head"].other == 8 * 16 * 9 + 8 * 16 == 1280
     # agents: sigmoid of the 10 heatmaps twice, class max, 3x3 max-pool, top-k pass (16 cells);
-    # per agent the token MLP's ReLU + norm (8 wide) and 20 for decoding its code.
-    assert s["agents"].other == 2 * 10 * 16 * 4 + 10 * 16 + 9 * 16 + 16 + 4 * 8 * 9 + 4 * 20 == 1968
+    # per agent the token MLP's ReLU + norm (8 wide), 20 for decoding its code and the regression
+    # branch's ReLU (8 wide).
+    assert s["agents"].other == 2 * 10 * 16 * 4 + 10 * 16 + 9 * 16 + 16 + 4 * 8 * 9 + 4 * 20 + 4 * 8 == 2000
     # box head: two ReLUs of 16, the 10-code add, 10 class sigmoids and 20 decoding per agent.
     assert s["box_head"].other == 4 * (2 * 16 + 10 + 10 * 4 + 20) == 408
     shallow = count_flops(cfg, 0, 100, 20, 4)

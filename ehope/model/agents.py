@@ -72,7 +72,7 @@ class AgentEncoder(nn.Module):
         # and become two agents where an fp32 forward (inference) finds one.
         peaks = find_peaks(head.heatmap.detach().float(), self.config.agents.num_agents)
         feats = gather_cells(bev, peaks.cells)
-        code = gather_cells(head.regression, peaks.cells)
+        code = head.code_at(peaks.cells)
         # float32: under CUDA autocast fp16 scores near 1 would round to 1 and their logit to inf.
         scores = gather_cells(torch.sigmoid(head.heatmap.float()), peaks.cells)
         code = code.float()

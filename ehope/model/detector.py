@@ -59,7 +59,7 @@ from ehope.model.config import (
 from ehope.model.decode import boxes_from_tensors, decode_codes, encode_codes
 from ehope.model.head import CenterHead, HeadOutput
 from ehope.model.interaction import make_interaction
-from ehope.model.losses import focal_heatmap_loss, gather_cells, masked_l1_loss
+from ehope.model.losses import focal_heatmap_loss, masked_l1_loss
 from ehope.model.memory import EpisodicMemory, sensor_noise
 from ehope.model.pillars import PillarEncoder, Pillars
 from ehope.model.targets import build_targets
@@ -351,7 +351,7 @@ class EnhancedHOPE(nn.Module):
         weights = torch.tensor(cfg.loss.code_weights, device=self.device)
         losses = {
             "heatmap": focal_heatmap_loss(fwd.head.heatmap, targets.heatmap),
-            "regression": masked_l1_loss(gather_cells(fwd.head.regression, targets.index), targets.code,
+            "regression": masked_l1_loss(fwd.head.code_at(targets.index), targets.code,
                                          targets.mask, weights),
         }
         losses.update(agent_losses(fwd.out, fwd.agents, agent_targets(fwd.agents, boxes, cfg, recall_boxes), cfg))

@@ -144,9 +144,10 @@ def head_flops(config: EHopeConfig) -> StageFlops:
     hw = nx * ny
     cin = config.backbone.neck_channels * len(config.backbone.channels)
     ch, k = config.head.channels, config.head.num_classes
-    dense = conv_flops(cin, ch, 3, ny, nx)
-    dense += 2 * conv_flops(ch, ch, 3, ny, nx) + conv_flops(ch, k, 1, ny, nx) + conv_flops(ch, CODE_SIZE, 1, ny, nx)
-    other = ch * hw * (NORM + RELU) + 2 * ch * hw * RELU
+    # The shared conv and the heatmap branch run on every cell; the regression branch only where
+    # its code is read (the agents' peaks: agent_flops).
+    dense = conv_flops(cin, ch, 3, ny, nx) + conv_flops(ch, ch, 3, ny, nx) + conv_flops(ch, k, 1, ny, nx)
+    other = ch * hw * (NORM + RELU) + ch * hw * RELU
     return StageFlops(dense, other)
 
 
@@ -156,9 +157,12 @@ def agent_flops(config: EHopeConfig, num_agents: int) -> StageFlops:
     d = config.agents.dim
     fin = config.backbone.neck_channels * len(config.backbone.channels) + CODE_SIZE + k
     dense = linear_flops(num_agents, fin, d) + linear_flops(num_agents, d, d)
+    ch = config.head.channels  # the head's regression branch at the peaks (CenterHead.regression_at)
+    dense += linear_flops(num_agents, 9 * ch, ch) + linear_flops(num_agents, ch, CODE_SIZE)
     # peaks: sigmoid (twice: peak finding, token scores) + class max + 3x3 max-pool; top-k ~ one pass
     other = 2 * k * hw * SIGMOID + k * hw + 9 * hw + hw
     other += num_agents * d * (RELU + NORM) + num_agents * 20  # token MLP extras + code decoding
+    other += num_agents * ch * RELU
     return StageFlops(dense, other)
 
 
