@@ -9,7 +9,7 @@ import pytest
 
 import ehope
 from ehope.data import NuScenesFrames
-from ehope.engine.inference import load_model, make_trackers, run_inference
+from ehope.engine.inference import data_sweeps, load_model, make_trackers, run_inference
 from ehope.errors import ConfigError, DataError
 from ehope.resources import SHIPPED_WEIGHTS
 
@@ -23,11 +23,14 @@ def scene_frames(tiny_longtail):
     return frames, [frames[i] for i in frames.frames_of_scene(first)[:6]]
 
 
-def test_step_matches_the_evaluation_path(scene_frames):
-    """Frame for frame, the pipeline gives what ``ehope eval`` / ``ehope detect`` compute."""
-    frames, scene = scene_frames
-    model, _, _ = load_model(SHIPPED_WEIGHTS)
-    ref = run_inference(model, frames, trackers=make_trackers(["hope"]), progress=False, max_frames=len(scene))
+def test_step_matches_the_evaluation_path(scene_frames, tiny_longtail):
+    """Frame for frame, the pipeline gives what ``ehope eval`` / ``ehope detect`` compute: fed one
+    sweep per call, it stacks the past ones as the loader does for the model's sweeps."""
+    _, scene = scene_frames
+    model, _, meta = load_model(SHIPPED_WEIGHTS)
+    stacked = NuScenesFrames(tiny_longtail, version="v1.0-ehope", split="longtail", sweeps=data_sweeps(meta),
+                             with_annotations=False)
+    ref = run_inference(model, stacked, trackers=make_trackers(["hope"]), progress=False, max_frames=len(scene))
     pipe = ehope.Pipeline.from_pretrained()
     for frame in scene:
         out = pipe.step(frame.points, frame.ego_to_global, frame.timestamp * 1e-6)
@@ -35,7 +38,9 @@ def test_step_matches_the_evaluation_path(scene_frames):
         record = next(r for r in ref.records if r.sample_token == frame.sample_token)
         assert out.route == ("shallow", "medium", "deep")[record.route]
         assert out.d_hat == pytest.approx(record.d_hat, nan_ok=True)
-        np.testing.assert_allclose(out.boxes.center, want.boxes.center, atol=1e-6)
+        # The past sweeps reach the key frame through the ego poses here and the global poses in
+        # the loader: float32 rounding of the points, micrometres in the boxes.
+        np.testing.assert_allclose(out.boxes.center, want.boxes.center, atol=1e-4)
         np.testing.assert_array_equal(out.boxes.track_id, want.boxes.track_id)
         np.testing.assert_array_equal(out.held, want.held)
         assert out.latency_s > 0

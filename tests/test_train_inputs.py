@@ -211,9 +211,11 @@ def test_shipped_recipes_are_complete_runs():
 
     from ehope.resources import SHIPPED_WEIGHTS
 
-    stored = json.loads(SHIPPED_WEIGHTS.with_suffix(".json").read_text())["extra"]["train_config"]
-    recipe = load_recipe("ehope_tiny_finetune")
+    extra = json.loads(SHIPPED_WEIGHTS.with_suffix(".json").read_text())["extra"]
+    assert extra["recipe"] == "ehope_tiny_v2_memory"  # the last stage (docs/weights.md)
+    stored, recipe = extra["train_config"], load_recipe(extra["recipe"])
     assert {k: stored[k] for k in recipe.train if k != "out"} == {k: v for k, v in recipe.train.items() if k != "out"}
+    assert {k: extra["data"][k] for k in recipe.data} == recipe.data
 
 
 def test_recipe_values_are_defaults_and_flags_override_them(dataroot, tmp_path):

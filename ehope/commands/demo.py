@@ -64,7 +64,7 @@ from ehope.metrics.lid_analysis import column, draw_families
 from ehope.resources import SHIPPED_WEIGHTS as DEFAULT_WEIGHTS  # noqa: E402
 from ehope.sim import generate_dataset
 from ehope.sim.dataset import dataset_manifest, manifest_differences, read_manifest
-from ehope.sim.lidar import LidarConfig
+from ehope.sim.lidar import SENSORS, LidarConfig
 from ehope.structures import CLASS_INDEX
 from ehope.viz import draw_bev, frame_title, write_gif
 
@@ -74,8 +74,9 @@ class DemoConfig:
     out: Path = Path("runs/demo")
     scenarios: tuple[str, ...] = DEMO_SCENARIOS
     frames: int = 100  # per scene, 10 s at 10 Hz: the scripted occlusion (frames 8-62) and its aftermath
-    beams: int = 32  # the sensor the shipped weights were trained on (no domain shift);
-    azimuth_steps: int = 1000  # ... as its sensor; docs/demo.md gives the demo's run time
+    sensor: str = "nuscenes"  # the sensor the shipped weights were trained on (no domain shift)
+    beams: int | None = None  # None: the sensor's (32); docs/demo.md gives the demo's run time
+    azimuth_steps: int | None = None  # None: the sensor's
     seed: int = 0
     gif_frames: int = 60
     gif_stride: int = 2  # every 2nd frame: 5 fps of scene time at 10 Hz, half the file size
@@ -131,7 +132,8 @@ def step_dataset(ctx: DemoContext) -> None:
 
     cfg = ctx.config
     root = cfg.out / "data"
-    lidar = LidarConfig(beams=cfg.beams, azimuth_steps=cfg.azimuth_steps)
+    lidar = LidarConfig.preset(cfg.sensor, **{k: v for k, v in (("beams", cfg.beams), ("azimuth_steps", cfg.azimuth_steps))
+                                               if v is not None})
     ctx.dataroot = root
     ctx.outputs["dataroot"] = str(root)
     wanted = dataset_manifest("longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, scenarios=list(cfg.scenarios))
@@ -154,7 +156,7 @@ def step_dataset(ctx: DemoContext) -> None:
             state = "a data set of an older world" if old.get("complete") else "an unfinished data set made with other settings"
             log(f"--force: regenerating {root} ({state}: {'; '.join(diffs)})")
     log(f"data set: {len(cfg.scenarios)} long-tail scenarios (one per family) x {cfg.frames} frames, "
-        f"{cfg.beams}-beam LiDAR -> {root}")
+        f"{lidar.beams}-beam {cfg.sensor} LiDAR -> {root}")
     # force only replaces a data set of other settings (or a folder without one); a matching
     # unfinished one is resumed, not thrown away.
     generate_dataset(root, "longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, progress=cfg.progress,
@@ -279,7 +281,7 @@ def step_evaluate(ctx: DemoContext) -> None:
     table = format_metrics(ctx.metrics)
     head = (f"# Demo metrics: Enhanced HOPE ({model_config.name}, shipped weights) on the demo long-tail set\n\n"
             f"Weights `{cfg.weights.name}` (step {ctx.facts.get('trained_step')}); data `{ctx.dataroot}` "
-            f"({cfg.beams}-beam LiDAR, {cfg.frames} frames per scene). Thresholds τ1 {ctx.facts['tau1']:.3f}, "
+            f"({cfg.sensor} LiDAR, {cfg.frames} frames per scene). Thresholds τ1 {ctx.facts['tau1']:.3f}, "
             f"τ2 {ctx.facts['tau2']:.3f}. Latency is `model.predict` wall time on a machine that may be shared: "
             "noisy. Same numbers as `ehope eval` on this data.\n\n")
     md = cfg.out / "metrics.md"
@@ -396,8 +398,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
     parser.add_argument("--frames", type=int, default=DemoConfig.frames,
                         help="frames per scene of the generated data set (default: %(default)s)")
-    parser.add_argument("--beams", type=int, default=DemoConfig.beams,
-                        help="LiDAR beams of the generated data set (default: %(default)s)")
+    parser.add_argument("--sensor", choices=SENSORS, default=DemoConfig.sensor,
+                        help="LiDAR sensor of the generated data set, as in ehope simulate (default: %(default)s, "
+                             "the shipped weights' training sensor)")
+    parser.add_argument("--beams", type=argtypes.positive_int, default=None,
+                        help="LiDAR beams of the generated data set (default: the sensor's)")
     parser.add_argument("--seed", type=argtypes.seed, default=DemoConfig.seed, help="simulator seed (default: %(default)s)")
     parser.add_argument("--force", action="store_true",
                         help="redo the summary, metrics and pictures in an --out that already has them (a data set "
@@ -415,7 +420,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    run_demo(DemoConfig(out=Path(args.out), frames=args.frames, beams=args.beams, seed=args.seed, force=args.force,
+    run_demo(DemoConfig(out=Path(args.out), frames=args.frames, sensor=args.sensor, beams=args.beams, seed=args.seed, force=args.force,
                         progress=not args.no_progress, model=not args.no_model, weights=Path(args.weights),
                         threads=args.threads, workers=args.workers))
     return 0

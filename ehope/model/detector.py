@@ -426,6 +426,7 @@ class EnhancedHOPE(nn.Module):
         num_fresh = fwd.agents.mask.shape[1]
         frame_agents, frame_refined, frame_out = [], [], []
         fwd.noise = []
+        box_head_s = 0.0
         for i, frame in enumerate(frames):
             if frame.scene_token != self._memory_scene or (reset_every and i % reset_every == 0):
                 self.memory.reset()
@@ -442,7 +443,9 @@ class EnhancedHOPE(nn.Module):
             readout = self.memory(tokens=tokens[rows], positions=agents.positions[0][rows],
                                   ego_to_global=pose, timestamp=timestamp, noise=fwd.noise[-1])
             refined = tokens.index_put((rows,), readout.tokens.to(tokens.dtype))[None]
+            t = time.perf_counter()
             out = self.box_head(refined, agents)
+            box_head_s += time.perf_counter() - t
             age = torch.zeros(num_fresh + slots, device=self.device)
             if recalled is not None:
                 age[num_fresh:num_fresh + len(recalled)] = recalled.age.float()
@@ -453,6 +456,7 @@ class EnhancedHOPE(nn.Module):
         fwd.agents = Agents.stack(frame_agents)
         fwd.refined = torch.cat(frame_refined)
         fwd.out = AgentOutput(*(torch.cat([getattr(o, n) for o in frame_out]) for n in ("code", "logits", "boxes")))
+        fwd.timings["box_head"] = box_head_s  # run inside the memory's pass; predict charges it apart
 
     def reset(self) -> None:
         """Start a new episode: clear the memory's buffers and test-time weights (a no-op without memory).
@@ -477,7 +481,8 @@ class EnhancedHOPE(nn.Module):
         if self.memory is not None:
             t = time.perf_counter()
             self._apply_memory(frames, fwd)
-            fwd.timings["memory"] = time.perf_counter() - t
+            # With recall the box head ran inside the memory's pass: its own time is not the memory's.
+            fwd.timings["memory"] = time.perf_counter() - t - fwd.timings.get("box_head", 0.0)
         self._finish(fwd)
         t = time.perf_counter()
         probs = torch.sigmoid(fwd.out.logits)

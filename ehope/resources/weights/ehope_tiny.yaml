@@ -1,4 +1,5 @@
-name: ehope_tiny
+name: ehope_tiny_v2
+detector: ehope
 pillars:
   point_range:
   - -51.2
@@ -32,7 +33,7 @@ backbone:
     - 5
     - 5
   neck_channels: 32
-  out_stride: 2
+  out_stride: 1
   groups: 8
 head:
   channels: 32
@@ -55,12 +56,12 @@ routing:
   monitor: {}
   router:
     centers:
-    - 3.857
-    - 4.099
-    - 4.351
-    beta: 4.12
-    beta_start: 4.12
-    beta_end: 82.4
+    - 4.776
+    - 4.958
+    - 5.221
+    beta: 5.48
+    beta_start: 5.48
+    beta_end: 109.6
   seed: 0
 decode:
   score_threshold: 0.1
@@ -76,6 +77,8 @@ decode:
   - 0.42
   - 1.0
   max_detections: 200
+  physical_bounds: true
+  heading_from_motion: 0.0
 loss:
   heatmap: 1.0
   regression: 0.25
@@ -109,3 +112,10 @@ memory:
   gate_wr: 10.0
   gate_b: -11.0
   dropout: 0.0
+  recall: 16
+  recall_radius: 2.0
+  recall_min_score: 0.2
+  recall_decay: 0.9
+  recall_max_age: 8.0
+anchors: null
+sparse: null
