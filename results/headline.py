@@ -32,8 +32,8 @@ SOURCES = {  # every file a figure of the table comes from
     "longtail": "results/longtail_shipped.json",  # ehope eval of the shipped weights on the long-tail suite
     "routing": "benchmarks/results/routing.json",  # ehope bench routing: adaptive vs static deep per family
     "scaling": "benchmarks/results/scaling_v10.json",  # ehope bench scaling: GHN vs Transformer
-    "lid_frames": "benchmarks/results/lid_frames.csv",  # ehope lid: d̂ per frame (world v1)
-    "lid_separation": "benchmarks/results/lid_separation.csv",  # ehope lid: AUROC complex vs simple frames
+    "lid_frames": "benchmarks/results/lid_frames_v3.csv",  # ehope lid: d̂ per frame (world 3, the weights' world)
+    "lid_separation": "benchmarks/results/lid_separation_v3.csv",  # ehope lid: AUROC complex vs simple frames
     "figure6": "docs/memory_figure6_work_zone.json",  # ehope memory-case: the Figure 6 case
 }
 LID_SPACE = "d_pillar_rp"  # the LID monitor's default space (docs/lid.md)

@@ -50,11 +50,13 @@ def test_readme_headline_table_is_the_one_made_from_the_result_files(tmp_path):
 def test_a_hand_edited_figure_fails_the_check_and_a_rewrite_restores_it(tmp_path):
     committed = (ROOT / "README.md").read_text(encoding="utf-8")
     m = json.loads((ROOT / "results" / "longtail_shipped.json").read_text(encoding="utf-8"))
-    shown = f"{100 * m['map']:.1f} / {100 * m['lt_map']:.1f} (NDS"
+    hm = headline_module()
+    shown = f"{hm.with_interval(m, 'map', m['map'])} / {hm.with_interval(m, 'lt_map', m['lt_map'])} (NDS"
     assert shown in committed
     readme = tmp_path / "README.md"
-    readme.write_text(committed.replace(shown, f"{100 * m['map'] + 0.5:.1f} / {100 * m['lt_map']:.1f} (NDS"),
-                      encoding="utf-8")
+    edited = shown.replace(f"{100 * m['map']:.1f}", f"{100 * m['map'] + 0.5:.1f}", 1)
+    assert edited != shown
+    readme.write_text(committed.replace(shown, edited), encoding="utf-8")
     r = run_headline("--check", "--readme", str(readme), cwd=tmp_path)
     assert r.returncode == 1 and "differs from the result files" in r.stderr
     assert f"+| Long-tail suite: mAP / LT-mAP (paper: CARLA-LongTail, adaptive) | 71.4 / 56.8 | {shown}" in r.stderr
@@ -73,8 +75,11 @@ def test_a_changed_result_file_fails_the_check_and_its_intervals_appear(tmp_path
     r = run_headline("--check", "--root", str(root), cwd=tmp_path)
     assert r.returncode == 1
     table = headline_module().table(root)
-    assert "| 20.0 (17.1–23.5) / 6.6 (NDS 19.8; embedded long-tail suite) |" in table
-    assert "50 % (3/6 events, 95 % interval 25–75 %) vs 0 % (greedy and Kalman)" in table
+    # Only mAP and the HOPE tracker's Occ-Track have intervals now; the other figures show none.
+    assert f"| 20.0 (17.1–23.5) / {100 * m['lt_map']:.1f} (NDS {100 * m['nds']:.1f}; embedded long-tail suite) |" in table
+    hope = m["occlusion"]["hope"]
+    occ = f"{100 * hope['occ_track']:.1f}".removesuffix(".0")
+    assert f"{occ} % ({hope['successes']}/{hope['events']} events, 95 % interval 25–75 %) vs 0 % (greedy and Kalman)" in table
     # Another result file: the routing benchmark's highway row.
     routing = root / "benchmarks" / "results" / "routing.json"
     r = json.loads(routing.read_text(encoding="utf-8"))

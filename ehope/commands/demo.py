@@ -48,7 +48,7 @@ DEMO_SCENARIOS = (
     "intersection_busy_crosswalks",
     "construction_left_lane_closed",
     "weather_heavy_rain_urban",
-    "occlusion_parked_car_truck",
+    "occlusion_roadside_bus",
 )
 GIF_FAMILY = "occlusion"
 from ehope.data import NuScenesFrames
@@ -73,7 +73,7 @@ from ehope.viz import draw_bev, frame_title, write_gif
 class DemoConfig:
     out: Path = Path("runs/demo")
     scenarios: tuple[str, ...] = DEMO_SCENARIOS
-    frames: int = 100  # per scene, 10 s at 10 Hz: the scripted occlusion (frames 8-62) and its aftermath
+    frames: int = 100  # per scene, 10 s at 10 Hz: the scripted occlusions (about 5.8 s each) and their aftermath
     sensor: str = "nuscenes"  # the sensor the shipped weights were trained on (no domain shift)
     beams: int | None = None  # None: the sensor's (32); docs/demo.md gives the demo's run time
     azimuth_steps: int | None = None  # None: the sensor's
