@@ -21,11 +21,12 @@ from pathlib import Path
 CELL = r"""
 import json, sys, time, statistics, torch
 from ehope.data import NuScenesFrames
-from ehope.engine.inference import load_model
+from ehope.engine.inference import data_sweeps, load_model
 torch.set_num_threads(int(sys.argv[2]))
-frames = NuScenesFrames(sys.argv[1], split="longtail", with_annotations=False)
+model, _, meta = load_model(None)
+# The frames as the weights were trained on them: their stacked sweeps.
+frames = NuScenesFrames(sys.argv[1], split="longtail", sweeps=data_sweeps(meta), with_annotations=False)
 order = [i for s in frames.scene_names() for i in frames.frames_of_scene(s)][: int(sys.argv[3]) + 3]
-model, _, _ = load_model(None)
 times = []
 for k, i in enumerate(order):
     f = frames[i]
