@@ -295,7 +295,9 @@ def test_detect_on_a_folder_of_kitti_scans(kitti_folder, tmp_path, capsys):
         np.testing.assert_allclose(read_points(folder / f"{i:06d}.bin")[:, :4], pts[:, :4], atol=1e-3)
     out = tmp_path / "det"
     assert main(["detect", str(folder), "--out", str(out), "--no-progress", "--tracker", "none"]) == 0
-    assert "3 kitti (the KITTI velodyne frame" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "3 kitti (the KITTI velodyne frame" in printed
+    assert "trained on 3 stacked sweeps; a folder gives one sweep per file" in printed  # the shipped weights
     doc = json.loads((out / "detections.json").read_text())
     assert doc["input_kind"] == "folder" and "kitti" in doc["input_points"]
     assert [f["sample_token"] for f in doc["frames"]] == ["000000.bin", "000001.bin", "000002.bin"]

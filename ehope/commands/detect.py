@@ -166,6 +166,11 @@ def run(args: argparse.Namespace) -> int:
     if kind == "dataroot":
         frames = NuScenesFrames(source, version=args.version, split=args.split, sweeps=data_sweeps(meta),
                                 with_annotations=False)
+    elif data_sweeps(meta) > 1:
+        # A folder carries no ego poses, so past files cannot be moved into the current frame.
+        print(f"note: {args.checkpoint} was trained on {data_sweeps(meta)} stacked sweeps; a folder gives one sweep "
+              "per file (no ego poses to stack them with), so expect fewer detections and no velocity; a dataroot, "
+              "or ehope.Pipeline with ego poses, stacks them")
     if len(frames) == 0:
         raise DataError(f"{source}: no frames (split {args.split!r})")
     trackers = make_trackers([args.tracker], args.device) if args.tracker != "none" else {}
