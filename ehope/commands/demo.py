@@ -132,8 +132,8 @@ def step_dataset(ctx: DemoContext) -> None:
 
     cfg = ctx.config
     root = cfg.out / "data"
-    lidar = LidarConfig.preset(cfg.sensor, **{k: v for k, v in (("beams", cfg.beams), ("azimuth_steps", cfg.azimuth_steps))
-                                               if v is not None})
+    given = {"beams": cfg.beams, "azimuth_steps": cfg.azimuth_steps}
+    lidar = LidarConfig.preset(cfg.sensor, **{k: v for k, v in given.items() if v is not None})
     ctx.dataroot = root
     ctx.outputs["dataroot"] = str(root)
     wanted = dataset_manifest("longtail", frames=cfg.frames, seed=cfg.seed, lidar=lidar, scenarios=list(cfg.scenarios))
@@ -420,7 +420,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    run_demo(DemoConfig(out=Path(args.out), frames=args.frames, sensor=args.sensor, beams=args.beams, seed=args.seed, force=args.force,
-                        progress=not args.no_progress, model=not args.no_model, weights=Path(args.weights),
-                        threads=args.threads, workers=args.workers))
+    run_demo(DemoConfig(out=Path(args.out), frames=args.frames, sensor=args.sensor, beams=args.beams, seed=args.seed,
+                        force=args.force, progress=not args.no_progress, model=not args.no_model,
+                        weights=Path(args.weights), threads=args.threads, workers=args.workers))
     return 0

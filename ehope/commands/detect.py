@@ -163,12 +163,12 @@ def run(args: argparse.Namespace) -> int:
         kind = "folder"
         print(f"reading {frames.describe()}")
     model, _, meta = load_model(args.checkpoint, args.config, args.device)
+    sweeps = data_sweeps(meta)
     if kind == "dataroot":
-        frames = NuScenesFrames(source, version=args.version, split=args.split, sweeps=data_sweeps(meta),
-                                with_annotations=False)
-    elif data_sweeps(meta) > 1:
+        frames = NuScenesFrames(source, version=args.version, split=args.split, sweeps=sweeps, with_annotations=False)
+    elif sweeps > 1:
         # A folder carries no ego poses, so past files cannot be moved into the current frame.
-        print(f"note: {args.checkpoint} was trained on {data_sweeps(meta)} stacked sweeps; a folder gives one sweep "
+        print(f"note: {args.checkpoint} was trained on {sweeps} stacked sweeps; a folder gives one sweep "
               "per file (no ego poses to stack them with), so expect fewer detections and no velocity; a dataroot, "
               "or ehope.Pipeline with ego poses, stacks them")
     if len(frames) == 0:

@@ -102,5 +102,5 @@ class CenterHead(nn.Module):
     def _velocity_gate(self, code: torch.Tensor, dim: int) -> torch.Tensor:
         if self.config.velocity:
             return code
-        kept, _ = code.split([8, CODE_SIZE - 8], dim=dim)  # no velocity regressed: (vx, vy) = 0
-        return torch.cat([kept, torch.zeros_like(code.narrow(dim, 8, CODE_SIZE - 8))], dim=dim)
+        kept, velocity = code.split([8, CODE_SIZE - 8], dim=dim)  # no velocity regressed: (vx, vy) = 0
+        return torch.cat([kept, torch.zeros_like(velocity)], dim=dim)
